@@ -1,0 +1,32 @@
+"""jaxdelay: Monte-Carlo robustness studies of the adaptive regulator of Abidi & Soo (ICINCO 2019).
+
+The regulator drives a scalar plant with unknown parameters and an unknown, upper-bounded input delay
+to zero ("Discrete-time Adaptive Regulation of Systems with Uncertain Upper-bounded Input Delay: A State
+Substitution Approach"). Equation numbers in this package are the paper's.
+
+Importing jaxdelay switches JAX to 64-bit floats process-wide (``jax_enable_x64``): the regulator
+divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draws reach 1e100 before
+they are classified, so float32 is not offered.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from jaxdelay import paper, reference  # noqa: E402
+from jaxdelay.config import RegulatorConfig  # noqa: E402
+from jaxdelay.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
+from jaxdelay.simulate import Trajectory, simulate  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DiscretePlant",
+    "RegulatorConfig",
+    "Trajectory",
+    "delay_bound_steps",
+    "discretize",
+    "paper",
+    "reference",
+    "simulate",
+]

@@ -1,0 +1,70 @@
+"""Input checks shared by the public entry points.
+
+Every check raises ``ValueError`` naming the offending field and the allowed range, and runs on
+concrete (host) values before anything is traced or computed: bad input is an error, a diverging
+draw is not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_float_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array whose every entry is finite."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a real number or array of real numbers, got {value!r}") from err
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return arr
+
+
+def positive(name: str, value) -> np.ndarray:
+    """A finite array with every entry > 0."""
+    arr = as_float_array(name, value)
+    if not np.all(arr > 0):
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    return arr
+
+
+def non_negative(name: str, value) -> np.ndarray:
+    """A finite array with every entry >= 0."""
+    arr = as_float_array(name, value)
+    if not np.all(arr >= 0):
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return arr
+
+
+def non_negative_int(name: str, value) -> np.ndarray:
+    """An int64 array of whole numbers >= 0 (floats such as 3.0 are accepted, 3.5 is not)."""
+    arr = np.asarray(value)
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+    if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr) & (arr == np.round(arr))):
+        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+    arr = arr.astype(np.int64)
+    if not np.all(arr >= 0):
+        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+    return arr
+
+
+def batch_size(fields: dict[str, np.ndarray]) -> int | None:
+    """The common leading length of the batched (1-D) fields, ``None`` when all are scalars.
+
+    Scalars broadcast; every non-scalar field must be 1-D with the same length.
+    """
+    size = None
+    for name, arr in fields.items():
+        if arr.ndim == 0:
+            continue
+        if arr.ndim != 1:
+            raise ValueError(f"{name} must be a scalar or a 1-D array of draws, got shape {arr.shape}")
+        if size is None:
+            size = arr.shape[0]
+        elif arr.shape[0] != size:
+            raise ValueError(f"{name} has {arr.shape[0]} draws but other fields have {size}")
+    if size == 0:
+        raise ValueError("a batch needs at least one draw, got arrays of length 0")
+    return size

@@ -1,0 +1,116 @@
+"""Regulator settings, checked once when they are made."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from jaxdelay import _validate
+
+# The paper's initial estimate (Section 4): phi_hat_0 = 0.1 and every psi_hat_0 = 0.4.
+PAPER_THETA0_PHI = 0.1
+PAPER_THETA0_PSI = 0.4
+
+
+@dataclass(frozen=True)
+class RegulatorConfig:
+    """Settings of the adaptive regulator (15), (17)-(22).
+
+    Each scalar setting is one value for every draw or a 1-D array with one value per draw.
+
+    Attributes:
+        p: delay bound in steps (Assumption 1), a whole number ``>= 0``; the parameter vector has
+            ``p + 3`` entries.
+        phi_min: lower bound on ``phi`` (Assumption 2) used by L (19), ``> 0``.
+        gamma_min: lower bound on ``gamma1 + gamma2`` (Assumption 3) used by L (22), ``> 0``.
+        P0: initial covariance of (18): a scalar ``> 0`` (meaning ``P0 * I``), one such scalar per
+            draw, or a symmetric positive-definite ``(p + 3, p + 3)`` matrix (single ``p`` only).
+        theta0: initial estimate ``[phi_hat_0, psi_hat_0 .. psi_hat_{p+1}]``, finite, length ``p + 3``
+            (single ``p`` only); ``None`` means the paper's ``[0.1, 0.4, ..., 0.4]``. It passes
+            through L before the first step, as every estimate does.
+        k0: the step up to which adaptation is held (17)-(18), a whole number ``>= 0``.
+    """
+
+    p: object
+    phi_min: object
+    gamma_min: object
+    P0: object = 5.0
+    theta0: object = None
+    k0: object = 0
+
+    def __post_init__(self):
+        p = _validate.non_negative_int("p", self.p)
+        fields = {
+            "p": p,
+            "phi_min": _validate.positive("phi_min", self.phi_min),
+            "gamma_min": _validate.positive("gamma_min", self.gamma_min),
+            "k0": _validate.non_negative_int("k0", self.k0),
+        }
+        single_p = int(p) if p.ndim == 0 else None
+        P0 = _validate.as_float_array("P0", self.P0)
+        if P0.ndim <= 1:
+            fields["P0"] = _validate.positive("P0", P0)
+        else:
+            _check_covariance(P0, single_p)
+        _validate.batch_size(fields)
+        if self.theta0 is not None:
+            theta0 = _validate.as_float_array("theta0", self.theta0)
+            if single_p is None:
+                raise ValueError("theta0 as a vector needs a single p (got one p per draw); use theta0=None")
+            if theta0.shape != (single_p + 3,):
+                raise ValueError(f"theta0 must have length p + 3 = {single_p + 3}, got shape {theta0.shape}")
+        for name, value in (("p", p), ("k0", fields["k0"])):
+            object.__setattr__(self, name, value if value.ndim else int(value))
+
+    @property
+    def p_max(self) -> int:
+        """The largest delay bound among the draws: vectors are padded to ``p_max + 3``."""
+        return int(np.max(self.p))
+
+    def padded_arrays(self, n_draws: int) -> dict[str, np.ndarray]:
+        """Per-draw settings as float64/int64 arrays, vectors padded to ``n = p_max + 3``.
+
+        Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
+        ``(n_draws, n)`` and ``P0`` of shape ``(n_draws, n, n)``. Padded entries of ``mask`` and ``theta0``
+        are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
+        regressor is zero there, so that block never changes).
+        """
+        n = self.p_max + 3
+        p = np.broadcast_to(self.p, (n_draws,)).astype(np.int64)
+        index = np.arange(n)
+        mask = (index[None, :] < (p[:, None] + 3)).astype(np.float64)
+        if self.theta0 is None:
+            theta0 = np.where(index == 0, PAPER_THETA0_PHI, PAPER_THETA0_PSI)[None, :] * mask
+        else:
+            theta0 = np.broadcast_to(np.asarray(self.theta0, dtype=np.float64), (n_draws, n))
+        P0 = np.asarray(self.P0, dtype=np.float64)
+        if P0.ndim <= 1:
+            scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
+            P0 = scale[:, :, None] * np.eye(n)[None]
+        else:
+            P0 = np.broadcast_to(P0, (n_draws, n, n))
+        return {
+            "p": p,
+            "phi_min": np.broadcast_to(np.asarray(self.phi_min, dtype=np.float64), (n_draws,)),
+            "gamma_min": np.broadcast_to(np.asarray(self.gamma_min, dtype=np.float64), (n_draws,)),
+            "k0": np.broadcast_to(np.asarray(self.k0, dtype=np.int64), (n_draws,)),
+            "mask": mask,
+            "theta0": np.ascontiguousarray(theta0),
+            "P0": np.ascontiguousarray(P0),
+        }
+
+
+def _check_covariance(P0: np.ndarray, single_p: int | None) -> None:
+    """A matrix P0 must be (p + 3) x (p + 3), symmetric and positive definite."""
+    if single_p is None:
+        raise ValueError("P0 as a matrix needs a single p (got one p per draw); give a scalar P0 instead")
+    n = single_p + 3
+    if P0.shape != (n, n):
+        raise ValueError(f"P0 must be a scalar or a ({n}, {n}) matrix for p = {single_p}, got shape {P0.shape}")
+    if not np.allclose(P0, P0.T, rtol=1e-12, atol=0.0):
+        raise ValueError("P0 must be symmetric")
+    try:
+        np.linalg.cholesky(P0)
+    except np.linalg.LinAlgError as err:
+        raise ValueError("P0 must be positive definite (its Cholesky factorization failed)") from err

@@ -1,0 +1,34 @@
+"""The paper's Section 4 example and the defaults chosen where the paper is silent, in one place."""
+
+from __future__ import annotations
+
+from jaxdelay.config import RegulatorConfig
+from jaxdelay.plant import DiscretePlant
+
+#: Plant (45): ``x[k+1] = 1.05 x[k] + 1.0 u[k-d] + 1.1 u[k-d-1]``: unstable (phi > 1) with a
+#: sampled zero at -1.1, outside the unit circle.
+PHI, GAMMA1, GAMMA2 = 1.05, 1.0, 1.1
+#: Initial state of Section 4.
+X0 = 2.0
+#: Initial covariance of Section 4: ``P0 = 5 I``.
+P0 = 5.0
+#: The paper does not state phi_min (Assumption 2). 0.5 admits every plant with ``a T >= -ln 2`` and
+#: leaves a margin of 2x below the example's phi = 1.05.
+PHI_MIN = 0.5
+#: The paper does not state gamma_min (Assumption 3). 0.01 is far below the example's
+#: gamma1 + gamma2 = 2.1; it only matters when L's reset (22) fires.
+GAMMA_MIN = 0.01
+#: The paper does not state k0; 0 adapts from the first step on.
+K0 = 0
+#: The twelve (p, d) cases of Figs. 2-7: p = 5 with d = 0..5, p = 10 with d = 5..10.
+CASES = tuple((5, d) for d in range(6)) + tuple((10, d) for d in range(5, 11))
+
+
+def plant(d) -> DiscretePlant:
+    """Plant (45) with delay ``d`` (an int or an array of ints)."""
+    return DiscretePlant(PHI, GAMMA1, GAMMA2, d)
+
+
+def config(p) -> RegulatorConfig:
+    """The Section 4 regulator for delay bound ``p``: ``P0 = 5 I``, ``theta0 = [0.1, 0.4, ..., 0.4]``."""
+    return RegulatorConfig(p=p, phi_min=PHI_MIN, gamma_min=GAMMA_MIN, P0=P0, theta0=None, k0=K0)

@@ -1,0 +1,114 @@
+"""The plant: a scalar system with input delay, sampled by zero-order hold.
+
+Continuous time (4): ``xdot = a x + b u(t - tau)``. Sampling with period ``T`` and writing the delay as
+``tau = d T + eps`` with ``0 <= eps < T`` gives the discrete plant (5)::
+
+    x[k+1] = phi x[k] + gamma1 u[k-d] + gamma2 u[k-d-1]
+
+with ``phi = exp(a T)``, ``gamma1 = b * int_0^(T-eps) exp(a s) ds`` and
+``gamma2 = b * int_(T-eps)^T exp(a s) ds``: during the first ``eps`` of a sampling interval the
+hold still applies the older input.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdelay import _validate
+
+# tau / T computed in floating point misses an integer by a few ulps (0.3 / 0.1 = 2.9999999999999996).
+# A quotient that close to an integer is taken as that integer, so tau = 3 T means d = 3, eps = 0 and not
+# d = 2, eps = T - 1e-17. 8 ulps covers the division plus the rounding of tau and T themselves.
+_INTEGER_SNAP_ULPS = 8
+
+
+class DiscretePlant(NamedTuple):
+    """The sampled plant (5): ``x[k+1] = phi x[k] + gamma1 u[k-d] + gamma2 u[k-d-1]``.
+
+    Each field is a scalar for one plant or a 1-D array of draws. A pytree, so it passes through
+    ``jax.vmap`` and ``jax.jit`` as it is.
+    """
+
+    phi: object  # shape=() or (B,), float: exp(a T)
+    gamma1: object  # shape=() or (B,), float: weight of u[k-d]
+    gamma2: object  # shape=() or (B,), float: weight of u[k-d-1]
+    d: object  # shape=() or (B,), int: whole-step part of the delay
+
+
+def _snapped_floor(ratio):
+    """floor(ratio), except that a ratio within a few ulps of an integer is that integer."""
+    nearest = jnp.round(ratio)
+    close = jnp.abs(ratio - nearest) <= _INTEGER_SNAP_ULPS * jnp.finfo(jnp.float64).eps * jnp.maximum(1.0, ratio)
+    return jnp.where(close, nearest, jnp.floor(ratio))
+
+
+def _exprel(z):
+    """expm1(z) / z, equal to 1 at z = 0, accurate for every z (no cancellation as z -> 0)."""
+    safe = jnp.where(z == 0.0, 1.0, z)
+    return jnp.where(z == 0.0, 1.0, jnp.expm1(safe) / safe)
+
+
+def zoh(a, b, tau, T) -> DiscretePlant:
+    """Exact zero-order-hold sampling of (4); pure and traceable, no input checks (see ``discretize``)."""
+    a, b, tau, T = (jnp.asarray(v, dtype=jnp.float64) for v in (a, b, tau, T))
+    d = _snapped_floor(tau / T)
+    eps = jnp.clip(tau - d * T, 0.0, T)
+    held = T - eps  # how long u[k-d] acts within the interval
+    # int_0^h exp(a s) ds = h * exprel(a h): exact at a = 0 and free of cancellation as a -> 0.
+    gamma1 = b * held * _exprel(a * held)
+    # int_(T-eps)^T exp(a s) ds = exp(a (T-eps)) * int_0^eps exp(a s) ds, again without cancellation.
+    gamma2 = b * jnp.exp(a * held) * eps * _exprel(a * eps)
+    return DiscretePlant(jnp.exp(a * T), gamma1, gamma2, d.astype(jnp.int64))
+
+
+def discretize(a, b, tau, T) -> DiscretePlant:
+    """Sample ``xdot = a x + b u(t - tau)`` (4) with period ``T`` by exact zero-order hold.
+
+    Args:
+        a, b: plant parameters, finite; scalars or 1-D arrays of draws.
+        tau: input delay, ``>= 0``. Split as ``tau = d T + eps`` with ``0 <= eps < T``; a ``tau`` within a
+            few ulps of a whole multiple of ``T`` counts as that multiple (``eps = 0``).
+        T: sampling period, ``> 0``.
+
+    Returns:
+        ``DiscretePlant(phi, gamma1, gamma2, d)`` of (5), with ``phi = exp(a T)``,
+        ``gamma1 = b int_0^(T-eps) exp(a s) ds`` and ``gamma2 = b int_(T-eps)^T exp(a s) ds``.
+
+    Raises:
+        ValueError: non-finite ``a`` or ``b``, ``tau < 0``, ``T <= 0``, mismatched batch lengths, or
+            ``a T`` so large that ``phi`` overflows.
+
+    >>> plant = discretize(0.0, 2.0, 0.25, 0.1)   # an integrator, tau = 2 T + 0.05
+    >>> int(plant.d), float(plant.gamma1), float(plant.gamma2)
+    (2, 0.1, 0.1)
+    """
+    fields = {
+        "a": _validate.as_float_array("a", a),
+        "b": _validate.as_float_array("b", b),
+        "tau": _validate.non_negative("tau", tau),
+        "T": _validate.positive("T", T),
+    }
+    _validate.batch_size(fields)
+    plant = zoh(**fields)
+    if not np.all(np.isfinite(np.asarray(plant.phi))) or not np.all(np.isfinite(np.asarray(plant.gamma1))):
+        raise ValueError("a * T is too large: phi = exp(a T) overflows float64 (need a * T < 709)")
+    return plant
+
+
+def delay_bound_steps(tau_p, T):
+    """The delay bound in steps, ``p``, from the bound ``tau_p`` on the delay (Assumption 1).
+
+    Assumption 1 asks ``p T <= tau_p <= (p + 1) T``; this returns ``p = floor(tau_p / T)``. When
+    ``tau_p`` is a whole multiple of ``T`` both that multiple and the one below satisfy the assumption;
+    the larger is returned so that every delay ``tau <= tau_p`` has ``d = floor(tau / T) <= p``.
+
+    >>> int(delay_bound_steps(0.55, 0.1))
+    5
+    """
+    tau_p = _validate.non_negative("tau_p", tau_p)
+    T = _validate.positive("T", T)
+    _validate.batch_size({"tau_p": tau_p, "T": T})
+    return np.asarray(_snapped_floor(jnp.asarray(tau_p / T))).astype(np.int64)

@@ -1,0 +1,100 @@
+"""The paper's regulator, one equation group per function.
+
+Every function acts on one draw; ``jax.vmap`` maps them over a batch. Vectors are padded to a common
+length ``n = p_max + 3`` so that draws with different delay bounds ``p`` share one compiled kernel:
+``theta = [phi, psi_0 .. psi_{p_max+1}]`` and ``zeta = [x, u_k, u_{k-1} .. u_{k-p_max-1}]``, with the
+entries past a draw's own ``p + 2`` masked to zero. Zero entries stay zero through every function here,
+which is why a padded run equals the unpadded one.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def true_theta(phi, gamma1, gamma2, d, n):
+    """The true parameter vector of (6)-(7), padded to length ``n``.
+
+    ``theta = [phi, psi_0 .. psi_{n-2}]`` with ``psi_d = gamma1``, ``psi_{d+1} = gamma2`` and every
+    other ``psi`` zero. Entries that fall past the end (``d > n - 3``) are dropped: such a plant is not
+    of the form (6) and the caller must not use the result (see ``representable``).
+    """
+    psi_index = jnp.arange(n - 1)
+    psi = jnp.where(psi_index == d, gamma1, 0.0) + jnp.where(psi_index == d + 1, gamma2, 0.0)
+    return jnp.concatenate([jnp.asarray(phi)[None], psi])
+
+
+def representable(gamma2, d, p):
+    """Whether the plant (5) has the form (6) for delay bound ``p``: every nonzero ``psi_i`` has ``i <= p + 1``."""
+    return (d <= p) | ((d == p + 1) & (gamma2 == 0.0))
+
+
+def regressor(x, u, zeta_prev, mask):
+    """The signal vector of (6): ``zeta_k = [x_k, u_k, u_{k-1} .. u_{k-p-1}]`` from ``zeta_{k-1}``."""
+    return mask * jnp.concatenate([jnp.stack([x, u]), zeta_prev[1:-1]])
+
+
+def project(theta, phi_min, gamma_min, mask):
+    """The operator L of (19), (21) and (22); returns ``(L[theta], whether L changed theta)``.
+
+    (19) lifts ``phi_hat`` to ``phi_min``. If every ``psi_hat_j <= 0`` (22) sets all of them to
+    ``gamma_min / (p + 2)`` (Remark 3: the delay is unknown, so the bound is spread evenly); otherwise
+    (21) clips each negative one to zero. ``mask`` marks this draw's own ``p + 3`` entries.
+    """
+    phi = jnp.maximum(theta[0], phi_min)
+    psi, psi_mask = theta[1:], mask[1:]
+    all_non_positive = jnp.all((psi <= 0.0) | (psi_mask == 0.0))
+    spread = gamma_min / jnp.sum(psi_mask) * psi_mask
+    psi = jnp.where(all_non_positive, spread, jnp.maximum(psi, 0.0))
+    projected = jnp.concatenate([phi[None], psi])
+    return projected, jnp.any(projected != theta)
+
+
+def betas(theta):
+    """``beta_hat_0 .. beta_hat_{p+1}`` of (13), by the recurrence that inverts (12).
+
+    (12) reads ``psi_{p+1} = phi beta_{p+1}``, ``psi_i = phi beta_i - beta_{i+1}`` and
+    ``psi_0 = beta_0 - beta_1``; solved from the top down it needs no powers of ``phi`` (which
+    overflow for small ``phi_min`` and long ``p``) and costs O(p). Padding (``psi = 0`` past the draw's
+    ``p + 1``) gives ``beta = 0`` there, exactly.
+    """
+    phi, psi = theta[0], theta[1:]
+    top = psi.shape[0] - 1
+    beta = [None] * (top + 1)
+    beta[top] = psi[top] / phi
+    for i in range(top - 1, 0, -1):
+        beta[i] = (psi[i] + beta[i + 1]) / phi
+    beta[0] = psi[0] + beta[1]  # top >= 1: theta has p + 3 >= 3 entries
+    return jnp.stack(beta)
+
+
+def state_substitution(x, beta, zeta_prev):
+    """``x_k + sum_{i=1}^{p+1} beta_i u_{k-i}``: eta_k of (8) with ``beta_hat_{k-1}``, eta_hat_k of (9) with ``beta_hat_k``.
+
+    ``zeta_prev = zeta_{k-1} = [x_{k-1}, u_{k-1}, u_{k-2}, ...]`` holds ``u_{k-i}`` at index ``i``.
+    """
+    return x + jnp.sum(beta[1:] * zeta_prev[1:-1])
+
+
+def control(theta, beta, eta_hat):
+    """The control law (15): ``u_k = -phi_hat_k eta_hat_k / beta_hat_{0,k}``."""
+    return -theta[0] * eta_hat / beta[0]
+
+
+def rls_update(theta, P, zeta_prev, eta):
+    """Recursive least squares, (17) before L and (18): returns ``(theta_hat_{k-1} + P_k zeta eta, P_k)``.
+
+    Uses ``P_k zeta = P_{k-1} zeta / (1 + zeta' P_{k-1} zeta)``, which follows from (18), so the gain
+    costs a vector division instead of a second matrix-vector product. ``P_k`` stays exactly symmetric:
+    the correction is an outer product of one vector with itself.
+    """
+    P_zeta = jnp.sum(P * zeta_prev[None, :], axis=1)  # elementwise, fuses better than a batched matvec
+    denominator = 1.0 + jnp.dot(zeta_prev, P_zeta)
+    P_next = P - jnp.outer(P_zeta, P_zeta) / denominator
+    return theta + (P_zeta / denominator) * eta, P_next
+
+
+def lyapunov(theta_true, theta_hat, P_inv):
+    """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``."""
+    error = theta_true - theta_hat
+    return jnp.dot(error, P_inv @ error)

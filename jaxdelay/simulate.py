@@ -1,0 +1,119 @@
+"""``simulate``: one plant or a batch of plants under the regulator, full trajectories returned."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from jaxdelay import _validate, kernel
+from jaxdelay import regulator as reg
+from jaxdelay.config import RegulatorConfig
+from jaxdelay.plant import DiscretePlant
+
+
+class Trajectory(NamedTuple):
+    """A closed-loop run, every array indexed by step ``k = 0 .. n_steps-1`` (after a draw axis in a batch).
+
+    Attributes:
+        x: state ``x_k``; ``x[..., 0]`` is ``x0``.
+        u: input ``u_k`` applied at step k (15).
+        eta: ``eta_k`` of (8) (``eta_0 = x0``: the input history starts at zero).
+        eta_hat: ``eta_hat_k`` of (9).
+        theta_hat: estimate ``theta_hat_k`` of (17) after L, shape ``(..., n_steps, p + 3)``; in a batch with
+            several ``p`` it is padded to ``p_max + 3`` with zeros.
+        V: Lyapunov function (24) from the true theta; NaN for a draw whose plant is not of the form
+            (6) for its ``p`` (``d > p``).
+        projected: whether L changed the RLS estimate at step k.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    eta: np.ndarray
+    eta_hat: np.ndarray
+    theta_hat: np.ndarray
+    V: np.ndarray
+    projected: np.ndarray
+
+
+def check_plant(plant: DiscretePlant) -> dict[str, np.ndarray]:
+    """A ``DiscretePlant``'s fields as checked host arrays (finite gains, whole ``d >= 0``)."""
+    if not isinstance(plant, DiscretePlant):
+        raise ValueError(f"plant must be a DiscretePlant (see jaxdelay.discretize), got {type(plant).__name__}")
+    return {
+        "phi": _validate.as_float_array("plant.phi", plant.phi),
+        "gamma1": _validate.as_float_array("plant.gamma1", plant.gamma1),
+        "gamma2": _validate.as_float_array("plant.gamma2", plant.gamma2),
+        "d": _validate.non_negative_int("plant.d", plant.d),
+    }
+
+
+def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0):
+    """Checked, padded per-draw arrays: ``(DrawParams, x0, P0, theta0, history_length, batch)``.
+
+    ``batch`` is ``None`` when every input is a scalar (one draw).
+    """
+    fields = check_plant(plant)
+    fields["x0"] = _validate.as_float_array("x0", x0)
+    batch = _validate.batch_size(
+        {**fields, "config.p": np.asarray(config.p), "config.phi_min": np.asarray(config.phi_min),
+         "config.gamma_min": np.asarray(config.gamma_min), "config.k0": np.asarray(config.k0),
+         "config.P0": np.asarray(config.P0) if np.ndim(config.P0) <= 1 else np.zeros(())}
+    )
+    n_draws = batch or 1
+    settings = config.padded_arrays(n_draws)
+    draws = {name: np.broadcast_to(value, (n_draws,)) for name, value in fields.items()}
+    n = settings["mask"].shape[1]
+    theta_true = jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None))(
+        draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n
+    )
+    params = kernel.DrawParams(
+        phi=draws["phi"],
+        gamma1=draws["gamma1"],
+        gamma2=draws["gamma2"],
+        d=draws["d"],
+        mask=settings["mask"],
+        phi_min=settings["phi_min"],
+        gamma_min=settings["gamma_min"],
+        k0=settings["k0"],
+        theta_true=theta_true,
+        representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
+    )
+    history_length = int(np.max(draws["d"])) + 2
+    return params, draws["x0"], settings["P0"], settings["theta0"], history_length, batch
+
+
+def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) -> Trajectory:
+    """Run the adaptive regulator on a plant (or a batch of plants) for ``n_steps`` steps.
+
+    Args:
+        plant: the sampled plant (5), from ``discretize`` or given directly. Its ``d`` may exceed
+            ``config.p``: the run then shows a plant the regulator's model cannot describe.
+        config: regulator settings.
+        x0: initial state, finite.
+        n_steps: horizon, a whole number ``>= 1``.
+
+    Returns:
+        A ``Trajectory`` of numpy arrays of shape ``(n_steps,)`` for one draw, or ``(B, n_steps)`` when the
+        plant's fields, ``x0`` or the config's settings are 1-D arrays of ``B`` draws (scalars broadcast).
+        Draws with different ``p`` are padded to the largest and share one compiled kernel. A diverging
+        run is returned as it is (huge, infinite or NaN values), not raised.
+
+    Raises:
+        ValueError: any input out of range, before anything is computed.
+    """
+    steps = _validate.non_negative_int("n_steps", n_steps)
+    if steps.ndim != 0 or int(steps) < 1:
+        raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")
+    params, x0, P0, theta0, history_length, batch = build_draws(plant, config, x0)
+    with np.errstate(all="ignore"):
+        info = jax.device_get(
+            kernel.rollout_batch(params, x0, P0, theta0, n_steps=int(steps), history_length=history_length)
+        )
+    if batch is None:
+        info = jax.tree.map(lambda a: a[0], info)
+    return Trajectory(
+        x=info.x, u=info.u, eta=info.eta, eta_hat=info.eta_hat, theta_hat=info.theta_hat, V=info.V,
+        projected=info.projected,
+    )
