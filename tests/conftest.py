@@ -1,0 +1,24 @@
+"""Tests run strict: x64 (jaxdelay's own setting, asserted here) and no implicit rank promotion."""
+
+import os
+
+import jax
+import pytest
+from hypothesis import HealthCheck, settings
+
+import jaxdelay  # noqa: F401  (switches on x64)
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# "ci" is derandomized and bounded so the suite's time is predictable; "thorough" is for local runs:
+#   HYPOTHESIS_PROFILE=thorough python -m pytest
+settings.register_profile(
+    "ci", derandomize=True, max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("thorough", max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _x64_is_on():
+    assert jax.config.jax_enable_x64, "importing jaxdelay must switch on 64-bit floats"

@@ -1,0 +1,224 @@
+"""The JAX kernel against the numpy loop reference, padding, vmap, retracing, and the paper's 12 cases."""
+
+import numpy as np
+import pytest
+
+import jaxdelay as jd
+from jaxdelay import kernel, paper, reference
+
+# Past a large transient this regulator's outcome can hinge on rounding (issue 2: one float64 draw
+# converged in one evaluation order and diverged in another). Kernel and reference are therefore
+# compared only while |x| < TRANSIENT_CUTOFF * |x0|; the analyses measure what happens beyond.
+TRANSIENT_CUTOFF = 1e6
+RTOL = 1e-10
+
+
+def compare_with_reference(traj, ref, x0, n_max=None):
+    """Compare at rtol 1e-10 on the first ``n_max`` steps before |x| first reaches the cutoff.
+
+    Each quantity's absolute tolerance is 1e-10 times its largest magnitude before the cutoff.
+    Returns how many steps were compared.
+    """
+    small = np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0)
+    horizon = small.size if small.all() else int(np.argmin(small))
+    n_compare = horizon if n_max is None else min(horizon, n_max)
+    p3 = ref["theta_hat"].shape[1]
+    mine = {"x": traj.x, "u": traj.u, "eta_hat": traj.eta_hat, "theta_hat": traj.theta_hat[:, :p3]}
+    for name, value in mine.items():
+        scale = np.abs(ref[name][:horizon]).max(initial=0.0)
+        np.testing.assert_allclose(
+            value[:n_compare], ref[name][:n_compare], rtol=RTOL, atol=RTOL * scale, err_msg=name
+        )
+    assert np.all(traj.theta_hat[:, p3:] == 0.0), "padding of theta_hat must stay zero"
+    np.testing.assert_array_equal(traj.projected[:n_compare], ref["projected"][:n_compare])
+    return n_compare
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    runs = {}
+    for p, ds in ((5, np.arange(0, 6)), (10, np.arange(5, 11))):
+        traj = jd.simulate(paper.plant(ds), paper.config(p), paper.X0, 400)
+        for i, d in enumerate(ds):
+            runs[(p, int(d))] = jd.Trajectory(*(field[i] for field in traj))
+    return runs
+
+
+@pytest.mark.parametrize("p,d", paper.CASES)
+def test_paper_cases_match_reference(paper_runs, p, d):
+    ref = reference.simulate(
+        paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p, paper.X0, 400, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN
+    )
+    assert compare_with_reference(paper_runs[(p, d)], ref, paper.X0) == 400
+
+
+@pytest.mark.parametrize("p,d", paper.CASES)
+def test_paper_cases_reach_1e_minus_8_by_step_400(paper_runs, p, d):
+    x, u = paper_runs[(p, d)].x, paper_runs[(p, d)].u
+    assert abs(x[-1]) < 1e-8 and abs(u[-1]) < 1e-8
+    assert np.all(np.isfinite(x))
+
+
+NAMES = ("x", "u", "theta_hat")
+
+
+def relative_deviation(a, b, horizon):
+    """|a - b| per step (max over trailing axes), relative to the largest |b| over the horizon."""
+    a, b = np.asarray(a)[:horizon], np.asarray(b)[:horizon]
+    deviation = np.abs(a - b).reshape(horizon, -1).max(axis=1)
+    return deviation / max(np.abs(b).max(), np.finfo(float).tiny)
+
+
+def random_draws(n, seed):
+    """Random plants and settings over a wide range, including d > p, b < 0 and k0 > 0."""
+    rng = np.random.default_rng(seed)
+    T = rng.uniform(0.05, 0.5, n)
+    plant = jd.discretize(rng.uniform(-2, 2, n), rng.uniform(-1, 3, n), rng.uniform(0, 12, n) * T, T)
+    config = jd.RegulatorConfig(
+        p=rng.integers(0, 9, n),
+        phi_min=rng.uniform(0.05, 1.0, n),
+        gamma_min=rng.uniform(0.001, 0.5, n),
+        P0=10 ** rng.uniform(-1, 2, n),
+        k0=rng.integers(0, 6, n),
+    )
+    return plant, config, rng.uniform(-5, 5, n)
+
+
+def test_random_draws_match_reference():
+    """200 wide random draws (d > p, b < 0, k0 > 0 included) against the loop reference.
+
+    Some of these draws are ill-conditioned: moving x0 by one ulp moves the reference's own x by 1e-6
+    relative within 100 steps while |x| stays far below the cutoff. No implementation can match another
+    to 1e-10 there, so each draw is compared at rtol 1e-10 up to the step where its own sensitivity (the
+    reference against itself with x0, P0 or phi_min one ulp off, the largest relative change in x, u or
+    theta_hat) passes 1e-12, and over the rest of its pre-cutoff horizon the kernel must stay within
+    1000 times that sensitivity (measured when this test was written: at most 32 times, median 0.8):
+    its error is rounding, amplified by the closed loop as the reference's own is, and nothing more.
+    """
+    n, steps = 200, 150
+    plant, config, x0 = random_draws(n, seed=7)
+    traj = jd.simulate(plant, config, x0, steps)
+    compared, beyond_p = [], 0
+    for i in range(n):
+        d, p = int(plant.d[i]), int(config.p[i])
+        beyond_p += d > p
+        args = (float(plant.phi[i]), float(plant.gamma1[i]), float(plant.gamma2[i]), d, p)
+        settings = dict(phi_min=config.phi_min[i], gamma_min=config.gamma_min[i], P0=config.P0[i], k0=int(config.k0[i]))
+        ref = reference.simulate(*args, x0[i], steps, **settings)
+        nudged = [  # the reference against itself, with one input one ulp off
+            reference.simulate(*args, np.nextafter(x0[i], np.inf), steps, **settings),
+            reference.simulate(*args, x0[i], steps, **{**settings, "P0": np.nextafter(settings["P0"], np.inf)}),
+            reference.simulate(*args, x0[i], steps, **{**settings, "phi_min": np.nextafter(settings["phi_min"], 1)}),
+        ]
+        small = np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0[i])
+        horizon = steps if small.all() else int(np.argmin(small))
+        sensitivity = np.maximum.accumulate(
+            np.max([relative_deviation(run[name], ref[name], horizon) for run in nudged for name in NAMES], axis=0)
+        )
+        well_conditioned = int(np.searchsorted(sensitivity, 1e-12, side="right"))
+        mine = jd.Trajectory(*(f[i] for f in traj))
+        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned))
+        own = {"x": mine.x, "u": mine.u, "theta_hat": mine.theta_hat[:, : p + 3]}
+        error = np.max([relative_deviation(own[name], ref[name], horizon) for name in NAMES], axis=0)
+        assert np.all(error <= 1e3 * sensitivity + 1e-10), f"draw {i}: kernel error beyond rounding amplification"
+    assert beyond_p >= 20, "the sample must exercise d > p"
+    # The strict comparison is not vacuous: most draws are well conditioned over the whole horizon.
+    compared = np.array(compared)
+    assert np.median(compared) >= 100 and np.mean(compared >= 10) > 0.9, np.percentile(compared, [10, 50])
+
+
+def test_padded_run_equals_unpadded():
+    plant = jd.DiscretePlant(np.array([1.05, 0.9]), np.array([1.0, 0.4]), np.array([1.1, 0.2]), np.array([2, 6]))
+    config = jd.RegulatorConfig(p=np.array([2, 7]), phi_min=0.5, gamma_min=0.01)
+    batch = jd.simulate(plant, config, np.array([2.0, -1.0]), 120)
+    for i, p in enumerate((2, 7)):
+        single = jd.simulate(jd.DiscretePlant(*(f[i] for f in plant)), jd.RegulatorConfig(p, 0.5, 0.01), [2.0, -1.0][i], 120)
+        for name in ("x", "u", "eta", "eta_hat", "V"):
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-13, atol=1e-300, err_msg=name)
+        np.testing.assert_allclose(batch.theta_hat[i, :, : p + 3], single.theta_hat, rtol=1e-13, atol=1e-300)
+        assert np.all(batch.theta_hat[i, :, p + 3 :] == 0.0)
+
+
+def test_vmap_equals_loop_of_single_runs():
+    plant, config, x0 = random_draws(6, seed=3)
+    batch = jd.simulate(plant, jd.RegulatorConfig(4, 0.3, 0.05, P0=config.P0), x0, 80)
+    for i in range(6):
+        single = jd.simulate(
+            jd.DiscretePlant(*(f[i] for f in plant)), jd.RegulatorConfig(4, 0.3, 0.05, P0=config.P0[i]), x0[i], 80
+        )
+        for name in ("x", "u", "eta", "theta_hat"):
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-13, atol=1e-300)
+
+
+def test_second_call_with_same_shapes_does_not_retrace():
+    plant, config, x0 = random_draws(8, seed=11)
+    jd.simulate(plant, config, x0, 50)
+    compiled = kernel.rollout_batch._cache_size()
+    plant2, config2, x02 = random_draws(8, seed=11)  # same shapes, same d_max and p_max
+    jd.simulate(plant2, config2, x02 * 0.5, 50)
+    assert kernel.rollout_batch._cache_size() == compiled
+
+
+def test_eta_8_is_the_prediction_error_16():
+    """Under (15), eta_k of (8) equals x_k - theta_hat_{k-1} . zeta_{k-1}, whatever d is."""
+    for d in (1, 7):  # d = 7 > p: the identity is algebraic and holds for any plant
+        traj = jd.simulate(paper.plant(d), paper.config(4), paper.X0, 60)
+        p = 4
+        u = np.concatenate([np.zeros(p + 2), traj.u])  # u[k + p + 2] = u_k, zeros before step 0
+        for k in range(1, 60):
+            zeta = np.r_[traj.x[k - 1], [u[k - 1 - i + p + 2] for i in range(p + 2)]]
+            expected = traj.x[k] - traj.theta_hat[k - 1] @ zeta
+            assert traj.eta[k] == pytest.approx(expected, rel=1e-9, abs=1e-12 * np.abs(traj.x[:k + 1]).max())
+
+
+def test_bound_violated_runs_and_diverges_without_raising():
+    traj = jd.simulate(jd.DiscretePlant(1.2, 1.0, 0.5, 9), jd.RegulatorConfig(2, 0.5, 0.01), 1.0, 2000)
+    assert np.all(np.isnan(traj.V)), "V needs the true theta, which p = 2 cannot hold for d = 9"
+    assert not np.all(np.isfinite(traj.x)) or np.abs(traj.x).max() > 1e12
+
+
+def test_single_draw_shapes_and_step_indexing():
+    traj = jd.simulate(paper.plant(3), paper.config(5), 2.0, 30)
+    assert traj.x.shape == (30,) and traj.theta_hat.shape == (30, 8)
+    assert traj.x[0] == 2.0 and traj.eta[0] == 2.0
+    # u[k] is applied at step k: x_{k+1} = 1.05 x_k + u_{k-3} + 1.1 u_{k-4}
+    u = np.r_[np.zeros(4), traj.u]
+    np.testing.assert_allclose(traj.x[1:], 1.05 * traj.x[:-1] + u[1:-4] + 1.1 * u[:-5], rtol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(p=-1, phi_min=0.5, gamma_min=0.1), "p must be a whole number >= 0"),
+        (dict(p=2.5, phi_min=0.5, gamma_min=0.1), "p must be a whole number"),
+        (dict(p=3, phi_min=0.0, gamma_min=0.1), "phi_min must be > 0"),
+        (dict(p=3, phi_min=0.5, gamma_min=-1.0), "gamma_min must be > 0"),
+        (dict(p=3, phi_min=0.5, gamma_min=0.1, P0=-1.0), "P0 must be > 0"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, P0=np.diag([1.0, 1.0, -1.0, 1.0])), "P0 must be positive definite"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, P0=np.eye(3)), r"P0 must be a scalar or a \(4, 4\) matrix"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, P0=np.triu(np.ones((4, 4)))), "P0 must be symmetric"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, theta0=[1.0, 0.1, 0.1]), "theta0 must have length p \\+ 3 = 4"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, theta0=[1.0, 0.1, np.nan, 0.1]), "theta0 must be finite"),
+        (dict(p=1, phi_min=0.5, gamma_min=0.1, k0=-2), "k0 must be a whole number >= 0"),
+        (dict(p=[1, 2], phi_min=[0.5, 0.5, 0.5], gamma_min=0.1), "draws"),
+    ],
+)
+def test_config_rejects_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jd.RegulatorConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "plant,x0,n_steps,match",
+    [
+        (jd.DiscretePlant(1.0, 1.0, 0.0, 0), np.inf, 10, "x0 must be finite"),
+        (jd.DiscretePlant(1.0, 1.0, 0.0, 0), 1.0, 0, "n_steps must be a whole number >= 1"),
+        (jd.DiscretePlant(1.0, 1.0, 0.0, -1), 1.0, 10, "plant.d must be a whole number >= 0"),
+        (jd.DiscretePlant(np.nan, 1.0, 0.0, 0), 1.0, 10, "plant.phi must be finite"),
+        (jd.DiscretePlant([1.0, 1.1], 1.0, 0.0, 0), [1.0, 2.0, 3.0], 10, "draws"),
+        ((1.0, 1.0, 0.0, 0), 1.0, 10, "plant must be a DiscretePlant"),
+    ],
+)
+def test_simulate_rejects_bad_input(plant, x0, n_steps, match):
+    with pytest.raises(ValueError, match=match):
+        jd.simulate(plant, jd.RegulatorConfig(2, 0.5, 0.01), x0, n_steps)
