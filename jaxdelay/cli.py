@@ -1,0 +1,250 @@
+"""The ``jaxdelay`` command line: ``jaxdelay <command> [options]`` (also ``python -m jaxdelay``).
+
+Commands:
+    paper   re-run the paper's Section 4 example (Figs. 2-7): table of metrics and six PNG figures.
+
+Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
+errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
+
+Adding a command: write ``_add_<name>(subparsers)`` that calls ``subparsers.add_parser(...)``, adds its
+options and ``set_defaults(run=<function(args, out, err) -> int>)``, and append it to ``_COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from jaxdelay import metrics, paper
+from jaxdelay.simulate import simulate
+
+__all__ = ["main"]
+
+
+class UsageError(Exception):
+    """A bad command line, already formatted as ``prog: error: message``."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser that raises ``UsageError`` instead of printing usage and exiting.
+
+    ``main`` turns it into one line on stderr and exit code 2; subparsers inherit the class.
+    """
+
+    def error(self, message):
+        raise UsageError(f"{self.prog}: error: {message} (see '{self.prog} --help')")
+
+
+# --- argument types: each raises ArgumentTypeError, which argparse reports through error() ----------
+
+
+def _whole_number_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {minimum}, got {text!r}")
+        return value
+
+    parse.__name__ = f"whole number >= {minimum}"
+    return parse
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+# --- jaxdelay paper ------------------------------------------------------------------------------------
+
+#: The paper's figures: for each delay bound p, the figure numbers of (eta, u, x) and the delay of the
+#: eta figure (d = p: "when d = 5 and p = 5", "when d = 10 and p = 10").
+_PAPER_FIGURES = {5: (2, 3, 4), 10: (5, 6, 7)}
+
+
+def _add_paper(subparsers) -> None:
+    cmd = subparsers.add_parser(
+        "paper",
+        help="re-run the paper's Section 4 example (Figs. 2-7)",
+        description=(
+            "Simulate plant (45), x[k+1] = 1.05 x[k] + u[k-d] + 1.1 u[k-d-1] from x0 = 2 with P0 = 5 I and "
+            "theta0 = [0.1, 0.4, ..., 0.4], for p = 5 (d = 0..5) and p = 10 (d = 5..10). Print a table of "
+            "settling step, peak |x|, peak |u| and final |x| per case, and write six PNG figures "
+            "fig2_eta_p5_d5.png .. fig7_x_p10.png."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/paper"), help="directory for the figures")
+    cmd.add_argument("--steps", type=_whole_number_at_least(1), default=400, help="horizon in steps")
+    cmd.add_argument(
+        "--tol",
+        type=_non_negative_float,
+        default=1e-8,
+        help="settling tolerance, relative: a run has settled at k once |x_j| <= tol * |x0| for all j >= k",
+    )
+    cmd.set_defaults(run=_run_paper)
+
+
+def _paper_groups() -> list[tuple[int, list[int]]]:
+    """``paper.CASES`` grouped by p, in order: ``[(5, [0..5]), (10, [5..10])]``."""
+    groups: dict[int, list[int]] = {}
+    for p, d in paper.CASES:
+        groups.setdefault(p, []).append(d)
+    return list(groups.items())
+
+
+def _format_table(p: int, ds: list[int], traj, steps: int, tol: float) -> list[str]:
+    settle = np.atleast_1d(metrics.settle_step(traj.x, tol))
+    peak_x = np.atleast_1d(metrics.peak_abs(traj.x))
+    peak_u = np.atleast_1d(metrics.peak_abs(traj.u))
+    final_x = np.atleast_1d(metrics.final_abs(traj.x))
+    last = f"|x_{steps - 1}|"
+    lines = [
+        f"p = {p}, d = {ds[0]}..{ds[-1]}: {steps} steps from x0 = {paper.X0:g}; "
+        f"settle = first k with |x_j| <= {tol:g} * |x0| for all j >= k (-1: not settled)",
+        f"{'p':>3} {'d':>3} {'settle':>7} {'peak |x|':>11} {'peak |u|':>11} {last:>11}",
+    ]
+    for i, d in enumerate(ds):
+        lines.append(
+            f"{p:>3} {d:>3} {int(settle[i]):>7} {peak_x[i]:>11.4e} {peak_u[i]:>11.4e} {final_x[i]:>11.4e}"
+        )
+    return lines
+
+
+def _run_paper(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay import plots  # matplotlib only for the commands that draw
+
+    start = time.perf_counter()
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"jaxdelay paper: error: cannot create --out {str(args.out)!r}: {exc.strerror or exc}", file=err)
+        return 1
+    settings = dict(x0=paper.X0, P0=paper.P0, theta0=None, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN)
+    written: list[Path] = []
+    for p, ds in _paper_groups():
+        traj = simulate(paper.plant(np.asarray(ds)), paper.config(p), paper.X0, args.steps)
+        for line in _format_table(p, ds, traj, args.steps, args.tol):
+            print(line, file=out)
+        print(file=out)
+
+        fig_eta, fig_u, fig_x = _PAPER_FIGURES[p]
+        window = plots.transient_window(traj.x)  # one window for the group's figures, set by x
+        i_eta = ds.index(p) if p in ds else len(ds) - 1
+        d_eta = ds[i_eta]
+        figures = [
+            (
+                f"fig{fig_eta}_eta_p{p}_d{d_eta}.png",
+                plots.plot_eta(
+                    traj.eta[i_eta],
+                    traj.eta_hat[i_eta],
+                    n_show=window,
+                    title=rf"Fig. {fig_eta}: $\eta_k$ and $\hat\eta_k$ converge to zero"
+                    + "\n"
+                    + plots.settings_title(p=p, d=d_eta, **settings),
+                ),
+            ),
+            (
+                f"fig{fig_u}_u_p{p}.png",
+                plots.plot_inputs(
+                    traj.u,
+                    ds,
+                    n_show=window,
+                    title=rf"Fig. {fig_u}: control input $u_k$ for each delay $d$"
+                    + "\n"
+                    + plots.settings_title(p=p, d=ds, **settings),
+                ),
+            ),
+            (
+                f"fig{fig_x}_x_p{p}.png",
+                plots.plot_states(
+                    traj.x,
+                    ds,
+                    n_show=window,
+                    title=rf"Fig. {fig_x}: state regulation $x_k$ for each delay $d$"
+                    + "\n"
+                    + plots.settings_title(p=p, d=ds, **settings),
+                ),
+            ),
+        ]
+        for name, (fig, _axes) in figures:
+            try:
+                written.append(plots.save(fig, args.out / name))
+            except OSError as exc:
+                print(f"jaxdelay paper: error: cannot write {str(args.out / name)!r}: {exc.strerror or exc}", file=err)
+                return 1
+    for path in written:
+        print(f"wrote {path}", file=out)
+    print(f"done in {time.perf_counter() - start:.1f} s", file=out)
+    return 0
+
+
+# --- the parser and main -------------------------------------------------------------------------------
+
+_COMMANDS = (_add_paper,)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxdelay`` parser with one subparser per entry of ``_COMMANDS``."""
+    from jaxdelay import __version__
+
+    parser = _Parser(
+        prog="jaxdelay",
+        description="Adaptive regulation of plants with uncertain upper-bounded input delay (Abidi & Soo, 2019).",
+    )
+    parser.add_argument("--version", action="version", version=f"jaxdelay {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in _COMMANDS:
+        add(subparsers)
+    return parser
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def main(argv: list[str] | None = None, *, out: TextIO | None = None, err: TextIO | None = None) -> int:
+    """Run the ``jaxdelay`` command line and return its exit code (it does not call ``sys.exit``).
+
+    Args:
+        argv: the arguments after the program name; ``None`` reads ``sys.argv[1:]``. Items may be
+            ``str`` or ``os.PathLike`` (e.g. a pytest ``tmp_path``).
+        out, err: streams for the report and for error messages (default ``sys.stdout``/``sys.stderr``).
+
+    Returns:
+        0 on success, 2 for a bad command line or a value the package rejects (one line on ``err``),
+        1 for an I/O failure; ``--help`` and ``--version`` return 0.
+    """
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        print(_one_line(exc), file=err)
+        return 2
+    except SystemExit as exc:  # --help / --version print and exit 0
+        return exc.code if isinstance(exc.code, int) else 0
+    try:
+        return int(args.run(args, out, err))
+    except ValueError as exc:
+        print(f"jaxdelay {args.command}: error: {_one_line(exc)}", file=err)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,138 @@
+"""Scalar summaries of closed-loop runs: settling step, peak and final magnitude.
+
+Plain numpy, no JAX: these are the reference definitions. A JAX sweep engine that accumulates the
+same quantities inside a ``lax.scan`` is meant to be tested against them, so every rule below is
+exact and stated in terms a running accumulator can reproduce.
+
+Conventions shared by every function:
+
+* The **last axis is the step** ``k = 0 .. n-1``; any leading axes (draws, cases, grids) are kept, so
+  ``x`` of shape ``(B, n)`` gives results of shape ``(B,)`` and a single run of shape ``(n,)`` gives a
+  0-d numpy scalar.
+* A **non-finite sample** (NaN, +inf, -inf) is the worst possible value: it violates every settling
+  threshold and its magnitude counts as ``+inf``.
+* ``x`` must have at least one axis and at least one step; anything else raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["final_abs", "peak_abs", "settle_step", "settle_threshold"]
+
+
+def _as_runs(name: str, x) -> np.ndarray:
+    """``x`` as a float64 array with a non-empty last (step) axis."""
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be an array of real numbers, got {type(x).__name__}") from err
+    if arr.ndim == 0:
+        raise ValueError(f"{name} must have a step axis (its last axis), got a scalar")
+    if arr.shape[-1] == 0:
+        raise ValueError(f"{name} must have at least one step, got shape {arr.shape}")
+    return arr
+
+
+def _magnitude(arr: np.ndarray) -> np.ndarray:
+    """``|arr|`` with every non-finite entry (NaN included) mapped to ``+inf``."""
+    return np.where(np.isfinite(arr), np.abs(arr), np.inf)
+
+
+def _check_tol(tol) -> float:
+    try:
+        value = float(tol)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"tol must be a real number >= 0, got {tol!r}") from err
+    if not (np.isfinite(value) and value >= 0.0):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    return value
+
+
+def settle_threshold(x, tol) -> np.ndarray:
+    """The bound a run must stay within to count as settled: ``tol * |x_0|``, or ``tol`` if ``x_0 == 0``.
+
+    Args:
+        x: runs, last axis = step.
+        tol: relative tolerance, finite and ``>= 0``.
+
+    Returns:
+        float64 array of shape ``x.shape[:-1]``:
+
+        * ``tol * |x_0|`` (computed as exactly that float64 product) when ``x_0`` is finite and non-zero;
+        * ``tol`` itself when ``x_0 == 0`` (a relative bound would be 0, i.e. "exactly zero forever",
+          which rounding alone defeats; the tolerance is then read as absolute);
+        * NaN when ``x_0`` is not finite: no sample satisfies ``|x_j| <= NaN``, so such a run never
+          settles.
+    """
+    arr = _as_runs("x", x)
+    tol = _check_tol(tol)
+    x0 = arr[..., 0]
+    with np.errstate(invalid="ignore"):
+        threshold = np.where(x0 == 0.0, tol, tol * np.abs(x0))
+    return np.where(np.isfinite(x0), threshold, np.nan)
+
+
+def settle_step(x, tol):
+    """The first step from which the run stays within ``tol`` of zero, relative to ``|x_0|``.
+
+    ``settle_step(x, tol)`` is the smallest ``k`` such that ``|x_j| <= settle_threshold(x, tol)`` for
+    every ``j = k .. n-1`` (the whole recorded horizon), and ``-1`` when no such ``k`` exists, which is
+    exactly when the last sample ``x_{n-1}`` violates the bound. The threshold is ``tol * |x_0|``, or the
+    absolute ``tol`` when ``x_0 == 0`` (see ``settle_threshold``). Non-finite samples always violate,
+    and a run with a non-finite ``x_0`` never settles.
+
+    Equivalently, with ``last`` the index of the last violating sample (``-1`` if none):
+    ``settle_step = last + 1`` if ``last < n - 1`` else ``-1``. A scan only needs to carry ``last``.
+
+    Consequences worth knowing: the result can be ``0`` only if ``x_0`` itself is within the bound,
+    which it always is when ``tol >= 1`` or ``x_0 == 0``; and a run that enters the band, leaves it and
+    comes back is judged by its last excursion only.
+
+    Args:
+        x: runs, last axis = step, shape ``(..., n)`` with ``n >= 1``.
+        tol: relative tolerance, a finite float ``>= 0``.
+
+    Returns:
+        int64, shape ``x.shape[:-1]`` (a numpy scalar for a single run).
+
+    >>> int(settle_step([2.0, 1.0, 0.01, -0.001, 0.0], 0.01))
+    2
+    >>> int(settle_step([2.0, 0.0, 1.0], 0.01))
+    -1
+    """
+    arr = _as_runs("x", x)
+    threshold = settle_threshold(arr, tol)
+    with np.errstate(invalid="ignore"):
+        ok = _magnitude(arr) <= threshold[..., None]  # NaN threshold or inf magnitude -> False
+    n = arr.shape[-1]
+    # Trailing run of satisfied samples: logical-and accumulated from the end backwards.
+    trailing = np.logical_and.accumulate(ok[..., ::-1], axis=-1).sum(axis=-1)
+    result = np.where(trailing > 0, n - trailing, -1).astype(np.int64)
+    return result[()]
+
+
+def peak_abs(x):
+    """The largest magnitude over the steps: ``max_k |x_k|``, ``+inf`` if any sample is non-finite.
+
+    Args:
+        x: runs, last axis = step, shape ``(..., n)`` with ``n >= 1``.
+
+    Returns:
+        float64, shape ``x.shape[:-1]`` (a numpy scalar for a single run).
+    """
+    arr = _as_runs("x", x)
+    return _magnitude(arr).max(axis=-1)[()]
+
+
+def final_abs(x):
+    """The magnitude at the last step, ``|x_{n-1}|``, ``+inf`` if that sample is non-finite.
+
+    Args:
+        x: runs, last axis = step, shape ``(..., n)`` with ``n >= 1``.
+
+    Returns:
+        float64, shape ``x.shape[:-1]`` (a numpy scalar for a single run).
+    """
+    arr = _as_runs("x", x)
+    return _magnitude(arr[..., -1])[()]
