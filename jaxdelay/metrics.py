@@ -18,7 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["final_abs", "peak_abs", "settle_step", "settle_threshold"]
+__all__ = ["OUTCOMES", "final_abs", "peak_abs", "settle_step", "settle_threshold"]
+
+#: A draw's outcome class; the ``outcome`` column of a sweep holds the index into this tuple.
+#: ``converged``: settled by the horizon (``settle_step >= 0``) and never diverged. ``not_settled``: finite
+#: and within the divergence bound throughout, but not settled by the horizon. ``diverged``: ``|x|`` passed
+#: the divergence bound. ``non_finite``: a NaN or infinity appeared in x, u or theta_hat first.
+OUTCOMES = ("converged", "not_settled", "diverged", "non_finite")
 
 
 def _as_runs(name: str, x) -> np.ndarray:
