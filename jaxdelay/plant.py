@@ -45,10 +45,16 @@ def _snapped_floor(ratio):
     return jnp.where(close, nearest, jnp.floor(ratio))
 
 
+# Below this |z| exprel uses its Taylor series 1 + z/2 + z^2/6: the first term dropped, z^3/24, is
+# under 5e-17 there (half an ulp of 1), and unlike expm1(z)/z the series has the right derivative at 0.
+_EXPREL_SERIES_BELOW = 1e-5
+
+
 def _exprel(z):
-    """expm1(z) / z, equal to 1 at z = 0, accurate for every z (no cancellation as z -> 0)."""
-    safe = jnp.where(z == 0.0, 1.0, z)
-    return jnp.where(z == 0.0, 1.0, jnp.expm1(safe) / safe)
+    """expm1(z) / z, equal to 1 at z = 0, accurate (and smooth) for every z: no cancellation as z -> 0."""
+    small = jnp.abs(z) < _EXPREL_SERIES_BELOW
+    safe = jnp.where(small, 1.0, z)
+    return jnp.where(small, 1.0 + z * (0.5 + z / 6.0), jnp.expm1(safe) / safe)
 
 
 def zoh(a, b, tau, T) -> DiscretePlant:
@@ -82,7 +88,7 @@ def discretize(a, b, tau, T) -> DiscretePlant:
             ``a T`` so large that ``phi`` overflows.
 
     >>> plant = discretize(0.0, 2.0, 0.25, 0.1)   # an integrator, tau = 2 T + 0.05
-    >>> int(plant.d), float(plant.gamma1), float(plant.gamma2)
+    >>> int(plant.d), round(float(plant.gamma1), 12), round(float(plant.gamma2), 12)
     (2, 0.1, 0.1)
     """
     fields = {
@@ -93,8 +99,11 @@ def discretize(a, b, tau, T) -> DiscretePlant:
     }
     _validate.batch_size(fields)
     plant = zoh(**fields)
-    if not np.all(np.isfinite(np.asarray(plant.phi))) or not np.all(np.isfinite(np.asarray(plant.gamma1))):
-        raise ValueError("a * T is too large: phi = exp(a T) overflows float64 (need a * T < 709)")
+    for name in ("phi", "gamma1", "gamma2"):
+        if not np.all(np.isfinite(np.asarray(getattr(plant, name)))):
+            raise ValueError(
+                f"{name} overflows float64: a * T (phi = exp(a T), needs a * T < 709) or b is too large"
+            )
     return plant
 
 
