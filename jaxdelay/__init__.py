@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxdelay import paper, reference  # noqa: E402
 from jaxdelay.config import RegulatorConfig  # noqa: E402
 from jaxdelay.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
-from jaxdelay.simulate import Trajectory, simulate  # noqa: E402
+from jaxdelay.simulation import Trajectory, simulate  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -22,7 +22,7 @@ from typing import TextIO
 import numpy as np
 
 from jaxdelay import metrics, paper
-from jaxdelay.simulate import simulate
+from jaxdelay.simulation import simulate
 
 __all__ = ["main"]
 

@@ -63,33 +63,46 @@ class RegulatorConfig:
         for name, value in (("p", p), ("k0", fields["k0"])):
             object.__setattr__(self, name, value if value.ndim else int(value))
 
+    def per_draw_fields(self) -> dict[str, np.ndarray]:
+        """The settings that may hold one value per draw, by name, as arrays (for batch-size checks)."""
+        fields = {f"config.{name}": np.asarray(getattr(self, name)) for name in ("p", "phi_min", "gamma_min", "k0")}
+        if np.ndim(self.P0) <= 1:
+            fields["config.P0"] = np.asarray(self.P0)
+        return fields
+
     @property
     def p_max(self) -> int:
         """The largest delay bound among the draws: vectors are padded to ``p_max + 3``."""
         return int(np.max(self.p))
 
-    def padded_arrays(self, n_draws: int) -> dict[str, np.ndarray]:
-        """Per-draw settings as float64/int64 arrays, vectors padded to ``n = p_max + 3``.
+    def padded_arrays(self, n_draws: int, n: int | None = None) -> dict[str, np.ndarray]:
+        """Per-draw settings as float64/int64 arrays, vectors padded to ``n`` (default ``p_max + 3``).
 
         Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
         ``(n_draws, n)`` and ``P0`` of shape ``(n_draws, n, n)``. Padded entries of ``mask`` and ``theta0``
         are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
         regressor is zero there, so that block never changes).
         """
-        n = self.p_max + 3
+        if n is None:
+            n = self.p_max + 3
+        elif n < self.p_max + 3:
+            raise ValueError(f"padded length n = {n} is shorter than p_max + 3 = {self.p_max + 3}")
         p = np.broadcast_to(self.p, (n_draws,)).astype(np.int64)
         index = np.arange(n)
         mask = (index[None, :] < (p[:, None] + 3)).astype(np.float64)
         if self.theta0 is None:
             theta0 = np.where(index == 0, PAPER_THETA0_PHI, PAPER_THETA0_PSI)[None, :] * mask
         else:
-            theta0 = np.broadcast_to(np.asarray(self.theta0, dtype=np.float64), (n_draws, n))
+            theta0 = np.asarray(self.theta0, dtype=np.float64)
+            theta0 = np.broadcast_to(np.pad(theta0, (0, n - theta0.size)), (n_draws, n))
         P0 = np.asarray(self.P0, dtype=np.float64)
         if P0.ndim <= 1:
             scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
             P0 = scale[:, :, None] * np.eye(n)[None]
         else:
-            P0 = np.broadcast_to(P0, (n_draws, n, n))
+            block = np.eye(n)
+            block[: P0.shape[0], : P0.shape[0]] = P0
+            P0 = np.broadcast_to(block, (n_draws, n, n))
         return {
             "p": p,
             "phi_min": np.broadcast_to(np.asarray(self.phi_min, dtype=np.float64), (n_draws,)),

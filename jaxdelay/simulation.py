@@ -49,22 +49,26 @@ def check_plant(plant: DiscretePlant) -> dict[str, np.ndarray]:
     }
 
 
-def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0):
+def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | None = None,
+                history_length: int | None = None):
     """Checked, padded per-draw arrays: ``(DrawParams, x0, P0, theta0, history_length, batch)``.
 
-    ``batch`` is ``None`` when every input is a scalar (one draw).
+    ``batch`` is ``None`` when every input is a scalar (one draw). By default vectors are padded to
+    ``n = p_max + 3`` and the plant keeps ``max d + 2`` past inputs; a sweep fixes both for every chunk,
+    so that one compiled kernel serves them all.
     """
     fields = check_plant(plant)
     fields["x0"] = _validate.as_float_array("x0", x0)
-    batch = _validate.batch_size(
-        {**fields, "config.p": np.asarray(config.p), "config.phi_min": np.asarray(config.phi_min),
-         "config.gamma_min": np.asarray(config.gamma_min), "config.k0": np.asarray(config.k0),
-         "config.P0": np.asarray(config.P0) if np.ndim(config.P0) <= 1 else np.zeros(())}
-    )
+    batch = _validate.batch_size({**fields, **config.per_draw_fields()})
     n_draws = batch or 1
-    settings = config.padded_arrays(n_draws)
+    settings = config.padded_arrays(n_draws, n)
     draws = {name: np.broadcast_to(value, (n_draws,)) for name, value in fields.items()}
     n = settings["mask"].shape[1]
+    needed = int(np.max(draws["d"])) + 2
+    if history_length is None:
+        history_length = needed
+    elif history_length < needed:
+        raise ValueError(f"history_length = {history_length} cannot hold the inputs of d = {needed - 2}")
     theta_true = jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None))(
         draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n
     )
@@ -80,7 +84,6 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0):
         theta_true=theta_true,
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
-    history_length = int(np.max(draws["d"])) + 2
     return params, draws["x0"], settings["P0"], settings["theta0"], history_length, batch
 
 
