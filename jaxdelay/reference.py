@@ -51,7 +51,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     """Run the closed loop of one draw for ``n_steps`` steps.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
-    ``theta_hat`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
+    ``theta_hat`` and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
     ``projected`` (L changed the RLS estimate at step k).
     """
     n = p + 3
@@ -62,7 +62,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     beta = betas(theta_hat)
     u_past = {}  # u_past[j] = u_j; inputs before step 0 are zero
     x = float(x0)
-    out = {name: [] for name in ("x", "u", "eta", "eta_hat", "theta_hat", "P", "projected")}
+    out = {name: [] for name in ("x", "u", "eta", "eta_hat", "theta_hat", "zeta", "P", "projected")}
     zeta_prev = np.zeros(n)
 
     def u_at(j):
@@ -83,7 +83,8 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
         u_past[k] = u
         zeta_prev = np.array([x] + [u_at(k - i) for i in range(p + 2)])  # zeta_k (6)
         for name, value in (("x", x), ("u", u), ("eta", eta), ("eta_hat", eta_hat),
-                            ("theta_hat", theta_hat.copy()), ("P", P.copy()), ("projected", projected)):
+                            ("theta_hat", theta_hat.copy()), ("zeta", zeta_prev), ("P", P.copy()),
+                            ("projected", projected)):
             out[name].append(value)
         x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
     return {name: np.array(values) for name, values in out.items()}
