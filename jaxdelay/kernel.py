@@ -31,6 +31,15 @@ class DrawParams(NamedTuple):
     representable: jax.Array  # shape=(), bool: the plant has the form (6) for this p
 
 
+class Start(NamedTuple):
+    """A draw's initial conditions (a pytree of arrays; add a leading axis for a batch)."""
+
+    x0: jax.Array  # shape=(): initial state
+    P0: jax.Array  # shape=(n, n): initial covariance of (18), padded with an identity block
+    P0_inv: jax.Array  # shape=(n, n): its inverse, for V (24); computed on the host, so the kernel calls no LAPACK
+    theta0: jax.Array  # shape=(n,): initial estimate before L, padded with zeros
+
+
 class RegulatorState(NamedTuple):
     """What the regulator carries from step k-1 into step k."""
 
@@ -68,18 +77,18 @@ class StepInfo(NamedTuple):
     projected: jax.Array  # shape=(), bool: L changed the RLS estimate at step k
 
 
-def initial_state(params: DrawParams, x0, P0, theta0, history_length: int) -> LoopState:
+def initial_state(params: DrawParams, start: Start, history_length: int) -> LoopState:
     """The state before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too), zero input history."""
-    theta_hat, _ = reg.project(theta0, params.phi_min, params.gamma_min, params.mask)
-    n = theta0.shape[0]
+    theta_hat, _ = reg.project(start.theta0, params.phi_min, params.gamma_min, params.mask)
+    dtype = start.theta0.dtype
     regulator = RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),
-        P=P0,
-        P_inv=jnp.linalg.inv(P0),
-        zeta=jnp.zeros(n, dtype=theta0.dtype),
+        P=start.P0,
+        P_inv=start.P0_inv,
+        zeta=jnp.zeros(start.theta0.shape[0], dtype=dtype),
     )
-    plant = PlantState(x=jnp.asarray(x0, dtype=theta0.dtype), u_history=jnp.zeros(history_length, dtype=theta0.dtype))
+    plant = PlantState(x=jnp.asarray(start.x0, dtype=dtype), u_history=jnp.zeros(history_length, dtype=dtype))
     return LoopState(k=jnp.zeros((), dtype=jnp.int64), regulator=regulator, plant=plant)
 
 
@@ -119,14 +128,14 @@ def step(params: DrawParams, state: LoopState) -> tuple[LoopState, StepInfo]:
     return LoopState(k=state.k + 1, regulator=regulator, plant=plant), info
 
 
-def rollout(params: DrawParams, x0, P0, theta0, n_steps: int, history_length: int) -> StepInfo:
+def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int) -> StepInfo:
     """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis."""
-    init = initial_state(params, x0, P0, theta0, history_length)
+    init = initial_state(params, start, history_length)
     _, info = jax.lax.scan(lambda state, _: step(params, state), init, None, length=n_steps)
     return info
 
 
 @partial(jax.jit, static_argnames=("n_steps", "history_length"))
-def rollout_batch(params: DrawParams, x0, P0, theta0, *, n_steps: int, history_length: int) -> StepInfo:
+def rollout_batch(params: DrawParams, start: Start, *, n_steps: int, history_length: int) -> StepInfo:
     """``rollout`` over a leading draw axis of every argument, compiled once per shape."""
-    return jax.vmap(partial(rollout, n_steps=n_steps, history_length=history_length))(params, x0, P0, theta0)
+    return jax.vmap(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)

@@ -122,10 +122,11 @@ def _finish(acc: Accumulator, x0, n_steps: int, params) -> dict[str, jax.Array]:
     }
 
 
-def rollout_metrics(params: kernel.DrawParams, x0, P0, theta0, *, n_steps: int, history_length: int,
+def rollout_metrics(params: kernel.DrawParams, start: kernel.Start, *, n_steps: int, history_length: int,
                     settings: MetricSettings) -> dict[str, jax.Array]:
     """Run one draw for ``n_steps`` steps and return its metrics, keeping no trajectory."""
-    init = kernel.initial_state(params, x0, P0, theta0, history_length)
+    init = kernel.initial_state(params, start, history_length)
+    x0 = start.x0
     threshold = jnp.where(x0 != 0, settings.settle_tol * jnp.abs(x0), settings.settle_tol)
 
     def body(carry, _):
@@ -136,12 +137,12 @@ def rollout_metrics(params: kernel.DrawParams, x0, P0, theta0, *, n_steps: int, 
         loop = jax.tree.map(lambda new, old: jnp.where(acc.alive, new, old), advanced, loop)
         return (loop, acc), None
 
-    (_, acc), _ = jax.lax.scan(body, (init, _start(theta0.dtype)), None, length=n_steps)
+    (_, acc), _ = jax.lax.scan(body, (init, _start(x0.dtype)), None, length=n_steps)
     return _finish(acc, x0, n_steps, params)
 
 
-def batch_metrics(params, x0, P0, theta0, *, n_steps: int, history_length: int, settings: MetricSettings):
+def batch_metrics(params, start, *, n_steps: int, history_length: int, settings: MetricSettings):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep jits and shards it)."""
     return jax.vmap(partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings))(
-        params, x0, P0, theta0
+        params, start
     )

@@ -51,7 +51,7 @@ def check_plant(plant: DiscretePlant) -> dict[str, np.ndarray]:
 
 def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | None = None,
                 history_length: int | None = None):
-    """Checked, padded per-draw arrays: ``(DrawParams, x0, P0, theta0, history_length, batch)``.
+    """Checked, padded per-draw arrays: ``(DrawParams, Start, history_length, batch)``.
 
     ``batch`` is ``None`` when every input is a scalar (one draw). By default vectors are padded to
     ``n = p_max + 3`` and the plant keeps ``max d + 2`` past inputs; a sweep fixes both for every chunk,
@@ -84,7 +84,10 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         theta_true=theta_true,
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
-    return params, draws["x0"], settings["P0"], settings["theta0"], history_length, batch
+    start = kernel.Start(
+        x0=draws["x0"], P0=settings["P0"], P0_inv=np.linalg.inv(settings["P0"]), theta0=settings["theta0"]
+    )
+    return params, start, history_length, batch
 
 
 def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) -> Trajectory:
@@ -109,10 +112,10 @@ def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) ->
     steps = _validate.non_negative_int("n_steps", n_steps)
     if steps.ndim != 0 or int(steps) < 1:
         raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")
-    params, x0, P0, theta0, history_length, batch = build_draws(plant, config, x0)
+    params, start, history_length, batch = build_draws(plant, config, x0)
     with np.errstate(all="ignore"):
         info = jax.device_get(
-            kernel.rollout_batch(params, x0, P0, theta0, n_steps=int(steps), history_length=history_length)
+            kernel.rollout_batch(params, start, n_steps=int(steps), history_length=history_length)
         )
     if batch is None:
         info = jax.tree.map(lambda a: a[0], info)

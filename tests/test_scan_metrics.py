@@ -54,11 +54,11 @@ def draws():
     plant = jd.discretize(rng.uniform(-1, 1, n), rng.uniform(0.5, 20, n), rng.uniform(0, 1.0, n), T)
     config = jd.RegulatorConfig(p=rng.integers(1, 9, n), phi_min=0.5, gamma_min=0.01, P0=rng.uniform(1, 10, n))
     x0 = rng.uniform(-5, 5, n)
-    params, x0a, P0, theta0, history, _ = build_draws(plant, config, x0)
+    params, start, history, _ = build_draws(plant, config, x0)
     settings = scan_metrics.MetricSettings(TOL, BOUND)
     got = jax.device_get(
         jax.jit(lambda *a: scan_metrics.batch_metrics(*a, n_steps=STEPS, history_length=history, settings=settings))(
-            params, x0a, P0, theta0
+            params, start
         )
     )
     return plant, config, x0, got
@@ -107,9 +107,9 @@ def test_metrics_are_finite_even_for_diverging_draws(draws):
 
 
 def run_one(plant, config, x0, steps, bound=1e12, tol=TOL):
-    params, x0a, P0, theta0, history, _ = build_draws(plant, config, np.atleast_1d(x0))
+    params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
     settings = scan_metrics.MetricSettings(tol, bound)
-    out = scan_metrics.batch_metrics(params, x0a, P0, theta0, n_steps=steps, history_length=history, settings=settings)
+    out = scan_metrics.batch_metrics(params, start, n_steps=steps, history_length=history, settings=settings)
     return {name: np.asarray(value)[0] for name, value in out.items()}
 
 

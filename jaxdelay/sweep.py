@@ -1,0 +1,340 @@
+"""Monte-Carlo sweeps: draw plants from a ``SweepSpec``, run them in chunks on every device, save, resume.
+
+Data flows one way: spec -> draws (``spec.sample``, keyed by draw index) -> kernel (scan over time, vmap
+over draws, ``shard_map`` over devices) -> per-draw metrics -> ``Results``.
+
+Layout on disk (``out`` given)::
+
+    out/sweep.json             what is being run: spec fingerprint, spec, chunk size (written first)
+    out/chunks/chunk_000042.npz draws [42 C, 43 C) as a Results file, written atomically
+    out/results.npz            every draw, once the sweep is complete (one process)
+    out/shard_001.npz          one process's draws, in a multi-process run (``jaxdelay merge`` joins them)
+
+A chunk file is the unit of crash safety: it is written to a temporary file, fsynced and renamed, so
+after a SIGKILL each chunk is either complete or absent. ``resume=True`` re-reads the valid chunk files
+(a corrupt or foreign one is recomputed, never used) and computes only the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from datetime import datetime, timezone
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from jaxdelay import __version__, kernel, scan_metrics
+from jaxdelay.config import RegulatorConfig
+from jaxdelay.plant import DiscretePlant
+from jaxdelay.results import Results, load_results
+from jaxdelay.simulation import build_draws
+from jaxdelay.spec import SweepSpec
+
+#: Draws per device per kernel call. Small chunks keep each draw's state in cache; the design notes
+#: measured 3x lower throughput at 512 than at 256 in one layout (benchmarks/ re-measures it).
+DEFAULT_CHUNK_SIZE = 256
+
+_MANIFEST = "sweep.json"
+_CHUNK_DIR = "chunks"
+
+#: The trajectory fields kept for ``keep_trajectories``.
+_TRAJECTORY_FIELDS = ("x", "u", "eta", "eta_hat", "theta_hat", "V")
+
+
+def _chunk_path(out: Path, chunk: int) -> Path:
+    return out / _CHUNK_DIR / f"chunk_{chunk:06d}.npz"
+
+
+def shard_path(out: Path, process: int) -> Path:
+    """Where process ``process`` of a multi-process run writes its draws."""
+    return Path(out) / f"shard_{process:03d}.npz"
+
+
+def _check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a whole number >= 1, got {value!r}")
+    return int(value)
+
+
+class _Engine:
+    """The compiled pieces of one sweep: sampler, and the metrics kernel sharded over devices."""
+
+    def __init__(self, spec: SweepSpec, chunk_size: int, devices):
+        self.spec = spec
+        self.devices = list(devices)
+        self.group = chunk_size * len(self.devices)  # draws per kernel call
+        self.n = spec.p_max + 3
+        self.history_length = spec.d_max + 2
+        self.sample = jax.jit(spec.sample)
+        settings = scan_metrics.MetricSettings(spec.settle_tol, spec.divergence_bound)
+        per_device = partial(
+            scan_metrics.batch_metrics, n_steps=spec.n_steps, history_length=self.history_length, settings=settings
+        )
+        mesh = Mesh(np.array(self.devices), ("draws",))
+        # Draws are independent: each device runs its slice with no communication. No collectives, so
+        # the varying-across-devices type check (which trips over the scan's constant initial carry) is off.
+        self.metrics = jax.jit(
+            jax.shard_map(per_device, mesh=mesh, in_specs=P("draws"), out_specs=P("draws"), check_vma=False)
+        )
+
+    def draws(self, indices: np.ndarray):
+        """Sampled columns (numpy) and the kernel's padded inputs for these draw indices."""
+        columns = jax.device_get(self.sample(jnp.asarray(indices, dtype=jnp.int64)))
+        plant = DiscretePlant(columns["phi"], columns["gamma1"], columns["gamma2"], columns["d"])
+        fixed_p = self.spec.theta0 is not None  # a theta0 vector implies one p for every draw
+        config = RegulatorConfig(
+            p=int(columns["p"][0]) if fixed_p else columns["p"],
+            phi_min=columns["phi_min"],
+            gamma_min=columns["gamma_min"],
+            P0=columns["P0"],
+            theta0=self.spec.theta0,
+            k0=columns["k0"],
+        )
+        params, start, _, _ = build_draws(plant, config, columns["x0"], n=self.n, history_length=self.history_length)
+        return columns, (params, start)
+
+    def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """Columns (parameters and metrics) for ``len(indices) == self.group`` draws."""
+        columns, inputs = self.draws(indices)
+        metric_columns = jax.device_get(self.metrics(*inputs))
+        return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
+
+    def trajectories(self, indices) -> dict[str, np.ndarray]:
+        """Full trajectories of a few draws, re-run from their keys (the same draws the sweep ran)."""
+        _, (params, start) = self.draws(np.asarray(indices))
+        info = jax.device_get(
+            kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length)
+        )
+        return {"draw": np.asarray(indices, dtype=np.int64), **{name: getattr(info, name) for name in _TRAJECTORY_FIELDS}}
+
+
+def _local_devices(devices):
+    available = jax.local_devices()
+    if devices is None:
+        return available
+    count = _check_positive_int("devices", devices)
+    if count > len(available):
+        raise ValueError(
+            f"devices = {count} but JAX has {len(available)} local device(s); on CPU set the count before JAX "
+            "starts (jaxdelay.use_cpu_devices, or the CLI's --devices)"
+        )
+    return available[:count]
+
+
+def _open_manifest(out: Path, spec: SweepSpec, chunk_size: int, resume: bool) -> None:
+    """Create ``out/sweep.json``, or check it against this run when resuming."""
+    manifest = {"fingerprint": spec.fingerprint(), "chunk_size": chunk_size, "spec": spec.to_dict()}
+    path = out / _MANIFEST
+    if path.exists():
+        if not resume:
+            raise ValueError(f"{out} already holds a sweep ({path}); pass resume=True (--resume) or choose another out")
+        try:
+            existing = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(f"cannot read {path}: {err}") from err
+        if existing.get("fingerprint") != manifest["fingerprint"]:
+            raise ValueError(f"{out} holds a sweep of a different spec; resume needs the same spec (or another out)")
+        if existing.get("chunk_size") != chunk_size:
+            raise ValueError(
+                f"{out} was run with chunk_size = {existing.get('chunk_size')}; resume with the same chunk size"
+            )
+        return
+    (out / _CHUNK_DIR).mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_chunk(path: Path, chunk: int, draws: np.ndarray, fingerprint: str) -> Results | None:
+    """A finished chunk file, or ``None`` if it is absent, unreadable or not this chunk of this sweep."""
+    if not path.exists():
+        return None
+    try:
+        part = load_results(path)
+    except ValueError as err:
+        print(f"jaxdelay: recomputing chunk {chunk}: {err}", file=sys.stderr)
+        return None
+    if (part.metadata.get("fingerprint") != fingerprint or part.metadata.get("chunk") != chunk
+            or not np.array_equal(part.columns.get("draw"), draws)):
+        print(f"jaxdelay: recomputing chunk {chunk}: {path} belongs to another sweep or chunk", file=sys.stderr)
+        return None
+    return part
+
+
+def _my_chunks(n_chunks: int, process_index: int, process_count: int) -> range:
+    """Process ``process_index``'s contiguous, disjoint share of the chunks."""
+    return range(n_chunks * process_index // process_count, n_chunks * (process_index + 1) // process_count)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out=None,
+    *,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    devices: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    keep_trajectories=(),
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> Results:
+    """Run every draw of ``spec`` and return its per-draw parameters and metrics.
+
+    Args:
+        spec: the study.
+        out: directory for crash-safe chunk files and the results (``None``: keep everything in memory).
+        chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles).
+        devices: how many local JAX devices to shard over (default all). On CPU, one XLA device uses one
+            core: see ``use_cpu_devices``.
+        resume: continue the sweep already in ``out`` (same spec and chunk size), computing only the
+            chunks that are missing or fail verification.
+        progress: show a progress bar (draws, draws/s, time left) on stderr.
+        keep_trajectories: draw indices whose full trajectories to keep (``Results.trajectories``).
+        process_index, process_count: this process's share of a multi-process run (default: JAX's
+            ``jax.process_index()`` and ``jax.process_count()``, set by ``jax.distributed.initialize``).
+
+    Returns:
+        ``Results`` with this process's draws: all of them in a single-process run. With ``out`` it is
+        also saved, as ``out/results.npz`` (one process) or ``out/shard_NNN.npz`` (several).
+
+    Raises:
+        ValueError: bad arguments, or a resume that does not match what ``out`` holds; before any compute.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(spec, SweepSpec):
+        raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    chunk_size = _check_positive_int("chunk_size", chunk_size)
+    process_index = jax.process_index() if process_index is None else process_index
+    process_count = jax.process_count() if process_count is None else _check_positive_int("process_count", process_count)
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
+    keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
+    if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
+        raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
+    n_chunks = -(-spec.n_draws // chunk_size)
+    mine = _my_chunks(n_chunks, process_index, process_count)
+    if not mine:
+        raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
+    engine = _Engine(spec, chunk_size, _local_devices(devices))
+    fingerprint = spec.fingerprint()
+    if out is not None:
+        out = Path(out)
+        _open_manifest(out, spec, chunk_size, resume)
+
+    start = time.perf_counter()
+    parts: dict[int, Results] = {}
+    if out is not None and resume:
+        for chunk in mine:
+            part = _read_chunk(_chunk_path(out, chunk), chunk, _chunk_draws(chunk, chunk_size, spec.n_draws), fingerprint)
+            if part is not None:
+                parts[chunk] = part
+    todo = [chunk for chunk in mine if chunk not in parts]
+    n_mine = sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine)
+    bar = tqdm(total=n_mine, unit="draw", disable=not progress, smoothing=0.1, dynamic_ncols=True,
+               initial=n_mine - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo))
+    per_call = len(engine.devices)
+    for first in range(0, len(todo), per_call):
+        group = todo[first : first + per_call]
+        wanted = [_chunk_draws(c, chunk_size, spec.n_draws) for c in group]
+        indices = np.concatenate(wanted)
+        # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
+        padded = np.concatenate([indices, np.full(engine.group - indices.size, indices[-1])])
+        columns = engine.run(padded)
+        offset = 0
+        for chunk, draws in zip(group, wanted, strict=True):
+            part = Results(
+                {name: col[offset : offset + draws.size] for name, col in columns.items()},
+                spec=spec.to_dict(),
+                metadata={"fingerprint": fingerprint, "chunk": chunk, "chunk_size": chunk_size},
+                grid_axes=spec.grid_axes,
+            )
+            offset += draws.size
+            if out is not None:
+                part.save(_chunk_path(out, chunk))
+            parts[chunk] = part
+            bar.update(draws.size)
+    bar.close()
+
+    metadata = _metadata(spec, engine, chunk_size, process_count, time.perf_counter() - start)
+    results = Results.concat([parts[c] for c in mine], metadata=metadata)
+    if keep.size:
+        mine_keep = keep[np.isin(keep, results.columns["draw"])]
+        if mine_keep.size:
+            results = Results(results.columns, results.spec, results.metadata, results.grid_axes,
+                              engine.trajectories(mine_keep))
+    if out is not None:
+        results.save(out / "results.npz" if process_count == 1 else shard_path(out, process_index))
+    return results
+
+
+def _chunk_draws(chunk: int, chunk_size: int, n_draws: int) -> np.ndarray:
+    return np.arange(chunk * chunk_size, min((chunk + 1) * chunk_size, n_draws), dtype=np.int64)
+
+
+def _metadata(spec: SweepSpec, engine: _Engine, chunk_size: int, process_count: int, wall_time: float) -> dict:
+    return {
+        "seed": spec.seed,
+        "n_draws": spec.n_draws,
+        "n_steps": spec.n_steps,
+        "fingerprint": spec.fingerprint(),
+        "jaxdelay_version": __version__,
+        "jax_version": jax.__version__,
+        "numpy_version": np.__version__,
+        "precision": "float64",
+        "devices": [str(d) for d in engine.devices],
+        "chunk_size": chunk_size,
+        "process_count": process_count,
+        "wall_time_s": round(wall_time, 3),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def merge(out) -> Results:
+    """Join the shards of a multi-process sweep in ``out`` into ``out/results.npz`` and return them.
+
+    Every draw ``0 .. n_draws-1`` must be present exactly once.
+    """
+    out = Path(out)
+    try:
+        manifest = json.loads((out / _MANIFEST).read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{out} does not hold a jaxdelay sweep ({out / _MANIFEST}: {err})") from err
+    shards = sorted(out.glob("shard_*.npz"))
+    if not shards:
+        raise ValueError(f"no shard_*.npz files in {out}")
+    parts = [load_results(path) for path in shards]
+    for path, part in zip(shards, parts, strict=True):
+        if part.metadata.get("fingerprint") != manifest["fingerprint"]:
+            raise ValueError(f"{path} belongs to a different sweep than {out / _MANIFEST}")
+    merged = Results.concat(parts)  # refuses a draw present twice
+    n_draws = merged.metadata["n_draws"]
+    missing = np.setdiff1d(np.arange(n_draws), merged.columns["draw"])
+    if missing.size:
+        raise ValueError(f"{missing.size} of {n_draws} draws are missing from the shards (first: {missing[:5].tolist()})")
+    merged.save(out / "results.npz")
+    return merged
+
+
+def use_cpu_devices(n: int) -> None:
+    """Split the CPU into ``n`` XLA devices (one core each) so a sweep can use ``n`` cores.
+
+    Must run before JAX starts its backend (before the first computation); raises ``ValueError`` after.
+    """
+    n = _check_positive_int("n", n)
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:  # the backend is already up
+        if len(jax.local_devices()) != n:
+            raise ValueError(f"cannot set {n} CPU devices: JAX has already started with {len(jax.local_devices())}") from err
