@@ -2,6 +2,9 @@
 
 Commands:
     paper   re-run the paper's Section 4 example (Figs. 2-7): table of metrics and six PNG figures.
+    sweep   run a Monte-Carlo study from a TOML spec (or the embedded default); save, plot, resume.
+    show    print the summary of saved results.
+    merge   join the shards of a multi-process sweep.
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -192,9 +195,142 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
     return 0
 
 
+# --- jaxdelay sweep / show / merge ----------------------------------------------------------------------
+
+
+def _add_sweep(subparsers) -> None:
+    cmd = subparsers.add_parser(
+        "sweep",
+        help="run a Monte-Carlo robustness study (default: the embedded p x d study)",
+        description=(
+            "Draw plants and regulator settings from CONFIG.toml (or the embedded default study: a p x d grid "
+            "with random a, b, delay fraction and x0 around the paper's example), run every draw through the "
+            "regulator, and write DIR/results.npz, a settling-time heatmap and an outcome-rate plot. Finished "
+            "chunks are saved as they complete, so an interrupted sweep continues with --resume."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
+    cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
+    cmd.add_argument("--chunk-size", type=_whole_number_at_least(1), default=None,
+                     help="draws per device per kernel call (default: jaxdelay.sweep.DEFAULT_CHUNK_SIZE)")
+    cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None,
+                     help="CPU devices, one core each (default: every core)")
+    cmd.add_argument("--resume", action="store_true", help="continue the sweep already in --out")
+    cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cmd.add_argument("--keep-trajectories", type=_index_list, default=(), metavar="I,J,...",
+                     help="draw indices whose full trajectories to keep in results.npz")
+    group = cmd.add_argument_group("several processes (jax.distributed)")
+    group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
+    group.add_argument("--num-processes", type=_whole_number_at_least(1), help="processes in the run")
+    group.add_argument("--process-id", type=_whole_number_at_least(0), help="this process's index")
+    cmd.set_defaults(run=_run_sweep)
+
+
+def _index_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated draw indices, got {text!r}") from None
+    if any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"draw indices must be >= 0, got {text!r}")
+    return values
+
+
+def _start_jax(args) -> None:
+    """Process-wide JAX setup, before JAX computes anything: CPU devices, then the distributed runtime."""
+    import os
+
+    import jax
+
+    from jaxdelay import sweep
+
+    distributed = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in distributed) and not all(v is not None for v in distributed):
+        raise ValueError("--coordinator, --num-processes and --process-id go together")
+    sweep.use_cpu_devices(args.devices or os.cpu_count() or 1)
+    if args.coordinator is not None:
+        if args.process_id >= args.num_processes:
+            raise ValueError(f"--process-id must be in [0, {args.num_processes - 1}], got {args.process_id}")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+
+
+def _write_sweep_figures(results, out_dir: Path, out: TextIO) -> None:
+    from jaxdelay import plots
+
+    figures = []
+    if len(results.grid_axes) >= 2:
+        figures.append(("settle_heatmap.png", plots.plot_grid_heatmap(results, "settle_median")))
+        figures.append(("failure_heatmap.png", plots.plot_grid_heatmap(results, "failure_rate")))
+    figures.append(("outcome_rates.png", plots.plot_outcome_rates(results)))
+    for name, (fig, _axes) in figures:
+        print(f"wrote {plots.save(fig, out_dir / name)}", file=out)
+
+
+def _report(results, out: TextIO) -> None:
+    meta = results.metadata
+    print(
+        f"{len(results)} draws x {meta.get('n_steps')} steps, seed {meta.get('seed')}, {meta.get('precision')}, "
+        f"{len(meta.get('devices', []))} device(s), {meta.get('wall_time_s')} s",
+        file=out,
+    )
+    print(results.summary(), file=out)
+
+
+def _run_sweep(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay import spec as spec_module
+    from jaxdelay import sweep
+
+    _start_jax(args)
+    spec = spec_module.default_spec() if args.config is None else spec_module.SweepSpec.from_toml(args.config)
+    chunk_size = sweep.DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
+    results = sweep.run_sweep(
+        spec, args.out, chunk_size=chunk_size, resume=args.resume, progress=not args.no_progress,
+        keep_trajectories=args.keep_trajectories,
+    )
+    if results.metadata["process_count"] > 1:
+        print(f"wrote this process's shard to {args.out}; when every process is done: jaxdelay merge {args.out}",
+              file=out)
+        return 0
+    _report(results, out)
+    print(f"wrote {args.out / 'results.npz'}", file=out)
+    _write_sweep_figures(results, args.out, out)
+    return 0
+
+
+def _add_show(subparsers) -> None:
+    cmd = subparsers.add_parser("show", help="print the summary of saved sweep results")
+    cmd.add_argument("path", type=Path, help="a sweep's output directory or its results.npz")
+    cmd.set_defaults(run=_run_show)
+
+
+def _run_show(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay.results import load_results
+
+    path = args.path / "results.npz" if args.path.is_dir() else args.path
+    _report(load_results(path), out)
+    return 0
+
+
+def _add_merge(subparsers) -> None:
+    cmd = subparsers.add_parser("merge", help="join the shards of a multi-process sweep into results.npz")
+    cmd.add_argument("dir", type=Path, help="the sweep's output directory")
+    cmd.set_defaults(run=_run_merge)
+
+
+def _run_merge(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay import sweep
+
+    results = sweep.merge(args.dir)
+    _report(results, out)
+    print(f"wrote {args.dir / 'results.npz'}", file=out)
+    _write_sweep_figures(results, args.dir, out)
+    return 0
+
+
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper,)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -135,7 +135,26 @@ def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int)
     return info
 
 
+def vmap_draws(fn):
+    """``jax.vmap(fn)`` over a leading draw axis, run with at least two draws.
+
+    XLA compiles a batch of one to scalar code that contracts multiplies and adds into FMAs differently
+    from the vector code of any larger batch; one ulp of difference becomes 1e-9 within 100 steps of
+    this closed loop. A lone draw is therefore run beside a copy of itself, so that a draw's result does
+    not depend on how many draws share its kernel call.
+    """
+    batched = jax.vmap(fn)
+
+    def run(*args):
+        if jax.tree.leaves(args)[0].shape[0] != 1:
+            return batched(*args)
+        pair = jax.tree.map(lambda leaf: jnp.concatenate([leaf, leaf]), args)
+        return jax.tree.map(lambda leaf: leaf[:1], batched(*pair))
+
+    return run
+
+
 @partial(jax.jit, static_argnames=("n_steps", "history_length"))
 def rollout_batch(params: DrawParams, start: Start, *, n_steps: int, history_length: int) -> StepInfo:
     """``rollout`` over a leading draw axis of every argument, compiled once per shape."""
-    return jax.vmap(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)
+    return vmap_draws(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)

@@ -38,11 +38,14 @@ class DiscretePlant(NamedTuple):
     d: object  # shape=() or (B,), int: whole-step part of the delay
 
 
-def _snapped_floor(ratio):
-    """floor(ratio), except that a ratio within a few ulps of an integer is that integer."""
-    nearest = jnp.round(ratio)
-    close = jnp.abs(ratio - nearest) <= _INTEGER_SNAP_ULPS * jnp.finfo(jnp.float64).eps * jnp.maximum(1.0, ratio)
-    return jnp.where(close, nearest, jnp.floor(ratio))
+def _snapped_floor(ratio, xp=jnp):
+    """floor(ratio), except that a ratio within a few ulps of an integer is that integer.
+
+    ``xp`` is ``jax.numpy`` (traceable) or ``numpy`` (host side: starts no JAX backend).
+    """
+    nearest = xp.round(ratio)
+    close = xp.abs(ratio - nearest) <= _INTEGER_SNAP_ULPS * np.finfo(np.float64).eps * xp.maximum(1.0, ratio)
+    return xp.where(close, nearest, xp.floor(ratio))
 
 
 # Below this |z| exprel uses its Taylor series 1 + z/2 + z^2/6: the first term dropped, z^3/24, is
@@ -120,4 +123,4 @@ def delay_bound_steps(tau_p, T):
     tau_p = _validate.non_negative("tau_p", tau_p)
     T = _validate.positive("T", T)
     _validate.batch_size({"tau_p": tau_p, "T": T})
-    return np.asarray(_snapped_floor(jnp.asarray(tau_p / T))).astype(np.int64)
+    return _snapped_floor(tau_p / T, np).astype(np.int64)

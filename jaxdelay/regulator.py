@@ -9,7 +9,21 @@ which is why a padded run equals the unpadded one.
 
 from __future__ import annotations
 
+import functools
+import operator
+
 import jax.numpy as jnp
+
+
+def ordered_sum(v):
+    """Sum over the last axis strictly left to right.
+
+    ``jnp.sum`` lowers to an XLA reduce whose association depends on how XLA vectorizes it, and that
+    depends on the batch size: one ulp of difference at step 3 grows to 1e-9 by step 100 in this closed
+    loop. An unrolled chain of adds is evaluated the same way for every batch size, chunk and device,
+    which is what makes a draw's result independent of how the sweep was cut up.
+    """
+    return functools.reduce(operator.add, [v[..., j] for j in range(v.shape[-1])])
 
 
 def true_theta(phi, gamma1, gamma2, d, n):
@@ -73,7 +87,7 @@ def state_substitution(x, beta, zeta_prev):
 
     ``zeta_prev = zeta_{k-1} = [x_{k-1}, u_{k-1}, u_{k-2}, ...]`` holds ``u_{k-i}`` at index ``i``.
     """
-    return x + jnp.sum(beta[1:] * zeta_prev[1:-1])
+    return x + ordered_sum(beta[1:] * zeta_prev[1:-1])
 
 
 def control(theta, beta, eta_hat):
@@ -88,8 +102,8 @@ def rls_update(theta, P, zeta_prev, eta):
     costs a vector division instead of a second matrix-vector product. ``P_k`` stays exactly symmetric:
     the correction is an outer product of one vector with itself.
     """
-    P_zeta = jnp.sum(P * zeta_prev[None, :], axis=1)  # elementwise, fuses better than a batched matvec
-    denominator = 1.0 + jnp.dot(zeta_prev, P_zeta)
+    P_zeta = ordered_sum(P * zeta_prev[None, :])  # elementwise, fuses better than a batched matvec
+    denominator = 1.0 + ordered_sum(zeta_prev * P_zeta)
     P_next = P - jnp.outer(P_zeta, P_zeta) / denominator
     return theta + (P_zeta / denominator) * eta, P_next
 
@@ -97,4 +111,4 @@ def rls_update(theta, P, zeta_prev, eta):
 def lyapunov(theta_true, theta_hat, P_inv):
     """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``."""
     error = theta_true - theta_hat
-    return jnp.dot(error, P_inv @ error)
+    return ordered_sum(error * ordered_sum(P_inv * error[None, :]))

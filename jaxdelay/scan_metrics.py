@@ -143,6 +143,6 @@ def rollout_metrics(params: kernel.DrawParams, start: kernel.Start, *, n_steps: 
 
 def batch_metrics(params, start, *, n_steps: int, history_length: int, settings: MetricSettings):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep jits and shards it)."""
-    return jax.vmap(partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings))(
-        params, start
-    )
+    return kernel.vmap_draws(
+        partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
+    )(params, start)

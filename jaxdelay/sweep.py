@@ -43,6 +43,7 @@ from jaxdelay.spec import SweepSpec
 DEFAULT_CHUNK_SIZE = 256
 
 _MANIFEST = "sweep.json"
+_MANIFEST_WAIT_S = 120  # how long processes 1.. wait for process 0 to create the manifest
 _CHUNK_DIR = "chunks"
 
 #: The trajectory fields kept for ``keep_trajectories``.
@@ -129,31 +130,49 @@ def _local_devices(devices):
     return available[:count]
 
 
-def _open_manifest(out: Path, spec: SweepSpec, chunk_size: int, resume: bool) -> None:
-    """Create ``out/sweep.json``, or check it against this run when resuming."""
-    manifest = {"fingerprint": spec.fingerprint(), "chunk_size": chunk_size, "spec": spec.to_dict()}
+def _open_manifest(out: Path, spec: SweepSpec, chunk_size: int, resume: bool, process_index: int) -> None:
+    """Create ``out/sweep.json`` (process 0), or check it against this run (resume, other processes)."""
+    # Draws come from jax.random: a different jax could draw differently, so a resume must use the same one.
+    manifest = {"fingerprint": spec.fingerprint(), "chunk_size": chunk_size, "jax_version": jax.__version__,
+                "spec": spec.to_dict()}
     path = out / _MANIFEST
+    if process_index > 0:  # process 0 writes it; the others wait for it and check they run the same sweep
+        deadline = time.monotonic() + _MANIFEST_WAIT_S
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if not path.exists():
+            raise ValueError(f"process 0 did not create {path} within {_MANIFEST_WAIT_S} s")
+        _check_manifest(path, manifest)
+        return
     if path.exists():
         if not resume:
             raise ValueError(f"{out} already holds a sweep ({path}); pass resume=True (--resume) or choose another out")
-        try:
-            existing = json.loads(path.read_text())
-        except (OSError, ValueError) as err:
-            raise ValueError(f"cannot read {path}: {err}") from err
-        if existing.get("fingerprint") != manifest["fingerprint"]:
-            raise ValueError(f"{out} holds a sweep of a different spec; resume needs the same spec (or another out)")
-        if existing.get("chunk_size") != chunk_size:
-            raise ValueError(
-                f"{out} was run with chunk_size = {existing.get('chunk_size')}; resume with the same chunk size"
-            )
+        _check_manifest(path, manifest)
         return
     (out / _CHUNK_DIR).mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
+    tmp = path.with_name(f".{_MANIFEST}.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
         json.dump(manifest, f, indent=1, sort_keys=True)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _check_manifest(path: Path, manifest: dict) -> None:
+    try:
+        existing = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read {path}: {err}") from err
+    out = path.parent
+    if existing.get("fingerprint") != manifest["fingerprint"]:
+        raise ValueError(f"{out} holds a sweep of a different spec; resume needs the same spec (or another out)")
+    if existing.get("jax_version") != manifest["jax_version"]:
+        raise ValueError(
+            f"{out} was run with jax {existing.get('jax_version')}, this is jax {jax.__version__}: its random "
+            "draws may differ, so it cannot be resumed; start a new out"
+        )
+    if existing.get("chunk_size") != manifest["chunk_size"]:
+        raise ValueError(f"{out} was run with chunk_size = {existing.get('chunk_size')}; resume with the same chunk size")
 
 
 def _read_chunk(path: Path, chunk: int, draws: np.ndarray, fingerprint: str) -> Results | None:
@@ -231,7 +250,7 @@ def run_sweep(
     fingerprint = spec.fingerprint()
     if out is not None:
         out = Path(out)
-        _open_manifest(out, spec, chunk_size, resume)
+        _open_manifest(out, spec, chunk_size, resume, process_index)
 
     start = time.perf_counter()
     parts: dict[int, Results] = {}

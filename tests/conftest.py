@@ -1,4 +1,4 @@
-"""Tests run strict: x64 (jaxdelay's own setting, asserted here) and no implicit rank promotion."""
+"""Tests run strict: x64 (jaxdelay's own setting, asserted here), no implicit rank promotion, two CPU devices."""
 
 import os
 
@@ -7,8 +7,12 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 import jaxdelay  # noqa: F401  (switches on x64)
+from jaxdelay import sweep
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# Two XLA CPU devices, so sweep tests can compare one device with two in this process.
+TEST_DEVICES = 2
+sweep.use_cpu_devices(TEST_DEVICES)
 
 # "ci" is derandomized and bounded so the suite's time is predictable; "thorough" is for local runs:
 #   HYPOTHESIS_PROFILE=thorough python -m pytest

@@ -59,7 +59,7 @@ def test_paper_cases_reach_1e_minus_8_by_step_400(paper_runs, p, d):
     assert np.all(np.isfinite(x))
 
 
-NAMES = ("x", "u", "theta_hat")
+NAMES = ("x", "u", "eta_hat", "theta_hat")
 
 
 def relative_deviation(a, b, horizon):
@@ -90,7 +90,7 @@ def test_random_draws_match_reference():
     Some of these draws are ill-conditioned: moving x0 by one ulp moves the reference's own x by 1e-6
     relative within 100 steps while |x| stays far below the cutoff. No implementation can match another
     to 1e-10 there, so each draw is compared at rtol 1e-10 up to the step where its own sensitivity (the
-    reference against itself with x0, P0 or phi_min one ulp off, the largest relative change in x, u or
+    reference against itself with x0, P0 or phi_min one ulp off, the largest relative change in x, u, eta_hat or
     theta_hat) passes 1e-12, and over the rest of its pre-cutoff horizon the kernel must stay within
     1000 times that sensitivity (measured when this test was written: at most 32 times, median 0.8):
     its error is rounding, amplified by the closed loop as the reference's own is, and nothing more.
@@ -118,7 +118,7 @@ def test_random_draws_match_reference():
         well_conditioned = int(np.searchsorted(sensitivity, 1e-12, side="right"))
         mine = jd.Trajectory(*(f[i] for f in traj))
         compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned))
-        own = {"x": mine.x, "u": mine.u, "theta_hat": mine.theta_hat[:, : p + 3]}
+        own = {"x": mine.x, "u": mine.u, "eta_hat": mine.eta_hat, "theta_hat": mine.theta_hat[:, : p + 3]}
         error = np.max([relative_deviation(own[name], ref[name], horizon) for name in NAMES], axis=0)
         assert np.all(error <= 1e3 * sensitivity + 1e-10), f"draw {i}: kernel error beyond rounding amplification"
     assert beyond_p >= 20, "the sample must exercise d > p"
@@ -133,9 +133,12 @@ def test_padded_run_equals_unpadded():
     batch = jd.simulate(plant, config, np.array([2.0, -1.0]), 120)
     for i, p in enumerate((2, 7)):
         single = jd.simulate(jd.DiscretePlant(*(f[i] for f in plant)), jd.RegulatorConfig(p, 0.5, 0.01), [2.0, -1.0][i], 120)
+        # Equal to rounding: vectors of another length are vectorized, and so rounded, differently.
         for name in ("x", "u", "eta", "eta_hat", "V"):
-            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-13, atol=1e-300, err_msg=name)
-        np.testing.assert_allclose(batch.theta_hat[i, :, : p + 3], single.theta_hat, rtol=1e-13, atol=1e-300)
+            expected = getattr(single, name)
+            np.testing.assert_allclose(getattr(batch, name)[i], expected, rtol=1e-13,
+                                       atol=1e-13 * np.abs(expected).max(), err_msg=name)
+        np.testing.assert_allclose(batch.theta_hat[i, :, : p + 3], single.theta_hat, rtol=1e-13, atol=1e-15)
         assert np.all(batch.theta_hat[i, :, p + 3 :] == 0.0)
 
 
