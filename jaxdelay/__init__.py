@@ -9,24 +9,39 @@ divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draw
 they are classified, so float32 is not offered.
 """
 
+import importlib.metadata
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
+__version__ = importlib.metadata.version("jaxdelay")  # one place: pyproject.toml
+
 from jaxdelay import paper, reference  # noqa: E402
 from jaxdelay.config import RegulatorConfig  # noqa: E402
+from jaxdelay.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
+from jaxdelay.results import Results, Summary, load_results  # noqa: E402
 from jaxdelay.simulation import Trajectory, simulate  # noqa: E402
-
-__version__ = "0.1.0"
+from jaxdelay.spec import SweepSpec, default_spec  # noqa: E402
+from jaxdelay.sweep import merge, run_sweep, use_cpu_devices  # noqa: E402
 
 __all__ = [
+    "OUTCOMES",
     "DiscretePlant",
     "RegulatorConfig",
+    "Results",
+    "Summary",
+    "SweepSpec",
     "Trajectory",
+    "default_spec",
     "delay_bound_steps",
     "discretize",
+    "load_results",
+    "merge",
     "paper",
     "reference",
+    "run_sweep",
     "simulate",
+    "use_cpu_devices",
 ]

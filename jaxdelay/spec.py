@@ -678,11 +678,11 @@ DEFAULT_SPEC_TOML = """\
 #   tau = (d + delay_fraction) T with delay_fraction in [0, 1): the fraction splits the input
 #                           over two samples, and gamma2 > gamma1 (a zero outside the unit
 #                           circle, as in the paper) once it exceeds about 1/2.
-# The grid crosses p = 1..8 with d = 0..8; every (p, d) cell gets 40 random plants and initial
-# states: 8 * 9 cells * 40 = 2880 draws.
+# The grid crosses p = 1..10 with d = 0..10; every (p, d) cell gets 100 random plants and
+# initial states: 10 * 11 cells * 100 = 11000 draws.
 
 seed = 0          # draw i uses only fold_in(key(seed), i): any chunking gives the same draws
-n_steps = 500     # simulated steps per draw
+n_steps = 600     # simulated steps per draw
 T = 0.1           # sampling period
 x0 = { uniform = [-5.0, 5.0] }   # initial state (the paper's is 2.0)
 
@@ -702,9 +702,9 @@ settle_tol = 1e-3          # settled once |x_j| <= 1e-3 |x_0| for all later j
 divergence_bound = 1e12    # a draw with |x| beyond this is diverged
 
 [grid]            # cell = (p, d), p varying slowest
-replicates = 40
-p = [1, 2, 3, 4, 5, 6, 7, 8]
-d = [0, 1, 2, 3, 4, 5, 6, 7, 8]
+replicates = 100
+p = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+d = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
 """
 
 
