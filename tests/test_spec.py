@@ -658,17 +658,17 @@ def test_theta0_and_metrics_properties():
 def test_default_spec():
     s = default_spec()
     assert s == SweepSpec.from_dict(tomllib.loads(DEFAULT_SPEC_TOML))
-    assert s.n_draws == 8 * 9 * 40 == s.n_cells * s.replicates
-    assert s.grid_axes == (("p", tuple(range(1, 9))), ("d", tuple(range(9))))
-    assert s.form == "continuous" and s.p_max == 8 and s.d_max in (8, 9)
+    assert s.n_draws == 10 * 11 * 100 == s.n_cells * s.replicates
+    assert s.grid_axes == (("p", tuple(range(1, 11))), ("d", tuple(range(11))))
+    assert s.form == "continuous" and s.p_max == 10 and s.d_max in (10, 11)
     assert s.fingerprint() == default_spec().fingerprint()
     col = {k: np.asarray(v) for k, v in s.sample(jnp.arange(0, s.n_draws, 7)).items()}
     assert np.all((col["phi"] >= 1.0) & (col["phi"] < math.exp(0.1)))
     gain = col["gamma1"] + col["gamma2"]
     assert np.all((gain >= 0.5) & (gain < 2.7)) and gain.min() < 1.0 and gain.max() > 2.0
     assert np.any(col["gamma2"] > col["gamma1"]) and np.any(col["gamma2"] < col["gamma1"])
-    cells = list(itertools.product(range(1, 9), range(9)))
+    cells = list(itertools.product(range(1, 11), range(11)))
     index = np.arange(0, s.n_draws, 7)
-    np.testing.assert_array_equal(col["p"], [cells[i // 40][0] for i in index])
-    np.testing.assert_array_equal(col["d"], [cells[i // 40][1] for i in index])
+    np.testing.assert_array_equal(col["p"], [cells[i // 100][0] for i in index])
+    np.testing.assert_array_equal(col["d"], [cells[i // 100][1] for i in index])
     assert np.all(np.abs(col["x0"]) <= 5.0)
