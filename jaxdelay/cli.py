@@ -148,40 +148,18 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
         window = plots.transient_window(traj.x)  # one window for the group's figures, set by x
         i_eta = ds.index(p) if p in ds else len(ds) - 1
         d_eta = ds[i_eta]
+
+        def title(number: int, what: str, d) -> str:
+            return f"Fig. {number}: {what}\n" + plots.settings_title(p=p, d=d, **settings)
+
         figures = [
-            (
-                f"fig{fig_eta}_eta_p{p}_d{d_eta}.png",
-                plots.plot_eta(
-                    traj.eta[i_eta],
-                    traj.eta_hat[i_eta],
-                    n_show=window,
-                    title=rf"Fig. {fig_eta}: $\eta_k$ and $\hat\eta_k$ converge to zero"
-                    + "\n"
-                    + plots.settings_title(p=p, d=d_eta, **settings),
-                ),
-            ),
-            (
-                f"fig{fig_u}_u_p{p}.png",
-                plots.plot_inputs(
-                    traj.u,
-                    ds,
-                    n_show=window,
-                    title=rf"Fig. {fig_u}: control input $u_k$ for each delay $d$"
-                    + "\n"
-                    + plots.settings_title(p=p, d=ds, **settings),
-                ),
-            ),
-            (
-                f"fig{fig_x}_x_p{p}.png",
-                plots.plot_states(
-                    traj.x,
-                    ds,
-                    n_show=window,
-                    title=rf"Fig. {fig_x}: state regulation $x_k$ for each delay $d$"
-                    + "\n"
-                    + plots.settings_title(p=p, d=ds, **settings),
-                ),
-            ),
+            (f"fig{fig_eta}_eta_p{p}_d{d_eta}.png",
+             plots.plot_eta(traj.eta[i_eta], traj.eta_hat[i_eta], n_show=window,
+                            title=title(fig_eta, r"$\eta_k$ and $\hat\eta_k$ converge to zero", d_eta))),
+            (f"fig{fig_u}_u_p{p}.png",
+             plots.plot_inputs(traj.u, ds, n_show=window, title=title(fig_u, r"control input $u_k$ for each delay $d$", ds))),
+            (f"fig{fig_x}_x_p{p}.png",
+             plots.plot_states(traj.x, ds, n_show=window, title=title(fig_x, r"state regulation $x_k$ for each delay $d$", ds))),
         ]
         for name, (fig, _axes) in figures:
             try:
