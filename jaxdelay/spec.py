@@ -527,9 +527,12 @@ class SweepSpec:
 
     @classmethod
     def from_toml(cls, path) -> SweepSpec:
-        """A spec from a TOML file."""
-        with open(path, "rb") as f:
-            text = f.read().decode("utf-8")
+        """A spec from a TOML file; a missing, unreadable or non-UTF-8 file is a ``ValueError``."""
+        try:
+            with open(path, "rb") as f:
+                text = f.read().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise ValueError(f"cannot read the sweep spec {path}: {err}") from err
         return cls.from_toml_text(text, str(path))
 
     def replace(self, **changes) -> SweepSpec:

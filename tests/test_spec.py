@@ -672,3 +672,12 @@ def test_default_spec():
     np.testing.assert_array_equal(col["p"], [cells[i // 100][0] for i in index])
     np.testing.assert_array_equal(col["d"], [cells[i // 100][1] for i in index])
     assert np.all(np.abs(col["x0"]) <= 5.0)
+
+
+def test_from_toml_reports_a_missing_or_binary_file_as_value_error(tmp_path):
+    with pytest.raises(ValueError, match="cannot read the sweep spec"):
+        SweepSpec.from_toml(tmp_path / "missing.toml")
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(ValueError, match="cannot read the sweep spec"):
+        SweepSpec.from_toml(binary)
