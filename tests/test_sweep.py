@@ -215,3 +215,25 @@ def test_two_processes_on_the_distributed_runtime(tmp_path, baseline):
     _, stderr = merged.communicate(timeout=300)
     assert merged.returncode == 0, stderr
     assert_same_columns(load_results(out / "results.npz"), baseline)
+
+
+def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, capsys):
+    from jaxdelay.cli import main
+
+    config = tmp_path / "grid.toml"
+    config.write_text(
+        SPEC.replace("n_draws = 40\n", "").replace("p = { integers = [1, 8] }", "")
+        .replace("tau = { uniform = [0.0, 0.8] }", "delay_fraction = { uniform = [0.0, 1.0] }")
+        + "\n[grid]\nreplicates = 4\np = [1, 2, 3]\nd = [0, 1, 2, 3]\n"
+    )
+    out = tmp_path / "run"
+    assert main(["sweep", config, "--out", out, "--devices", 2, "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "48 draws x 120 steps" in printed
+    assert len([line for line in printed.splitlines() if "] " in line]) == 1 + 12, "an overall row and one per cell"
+    for name in ("results.npz", "settle_heatmap.png", "failure_heatmap.png", "outcome_rates.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert main(["show", out]) == 0
+    assert "48 draws x 120 steps" in capsys.readouterr().out
+    assert main(["sweep", config, "--out", out, "--devices", 2, "--no-progress"]) == 2  # refuses to clobber
+    assert "already holds a sweep" in capsys.readouterr().err
