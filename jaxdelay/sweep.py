@@ -22,6 +22,7 @@ import os
 import sys
 import time
 from datetime import datetime, timezone
+import functools
 from functools import partial
 from pathlib import Path
 
@@ -74,17 +75,9 @@ class _Engine:
         self.group = chunk_size * len(self.devices)  # draws per kernel call
         self.n = spec.p_max + 3
         self.history_length = spec.d_max + 2
-        self.sample = jax.jit(spec.sample)
+        self.sample = spec.sample  # jitted and cached by spec.py
         settings = scan_metrics.MetricSettings(spec.settle_tol, spec.divergence_bound)
-        per_device = partial(
-            scan_metrics.batch_metrics, n_steps=spec.n_steps, history_length=self.history_length, settings=settings
-        )
-        mesh = Mesh(np.array(self.devices), ("draws",))
-        # Draws are independent: each device runs its slice with no communication. No collectives, so
-        # the varying-across-devices type check (which trips over the scan's constant initial carry) is off.
-        self.metrics = jax.jit(
-            jax.shard_map(per_device, mesh=mesh, in_specs=P("draws"), out_specs=P("draws"), check_vma=False)
-        )
+        self.metrics = _sharded_metrics(spec.n_steps, self.history_length, settings, tuple(self.devices))
 
     def draws(self, indices: np.ndarray):
         """Sampled columns (numpy) and the kernel's padded inputs for these draw indices."""
@@ -115,6 +108,17 @@ class _Engine:
             kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length)
         )
         return {"draw": np.asarray(indices, dtype=np.int64), **{name: getattr(info, name) for name in _TRAJECTORY_FIELDS}}
+
+
+@functools.lru_cache(maxsize=32)
+def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.MetricSettings, devices: tuple):
+    """The metrics kernel, jitted and sharded over ``devices``; one per static configuration, so repeated
+    sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats) do not trace again."""
+    per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
+    mesh = Mesh(np.array(devices), ("draws",))
+    # Draws are independent: each device runs its slice with no communication. No collectives, so
+    # the varying-across-devices type check (which trips over the scan's constant initial carry) is off.
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=P("draws"), out_specs=P("draws"), check_vma=False))
 
 
 def _local_devices(devices):

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -237,3 +238,12 @@ def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, caps
     assert "48 draws x 120 steps" in capsys.readouterr().out
     assert main(["sweep", config, "--out", out, "--devices", 2, "--no-progress"]) == 2  # refuses to clobber
     assert "already holds a sweep" in capsys.readouterr().err
+
+
+def test_a_second_sweep_with_the_same_shapes_does_not_compile_again(baseline):
+    spec = small_spec(seed=99)  # other draws, same shapes as the baseline's spec
+    sweep.run_sweep(spec, chunk_size=7, devices=1, progress=False)
+    compiled = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    sweep.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
+    again = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    assert again == compiled
