@@ -5,6 +5,7 @@ Commands:
     sweep   run a Monte-Carlo study from a TOML spec (or the embedded default); save, plot, resume.
     show    print the summary of saved results.
     merge   join the shards of a multi-process sweep.
+    falsify look for draws of a spec that break a requirement, and shrink the first one found.
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -306,9 +307,61 @@ def _run_merge(args, out: TextIO, err: TextIO) -> int:
     return 0
 
 
+# --- jaxdelay falsify ------------------------------------------------------------------------------------
+
+
+def _add_falsify(subparsers) -> None:
+    cmd = subparsers.add_parser(
+        "falsify",
+        help="search a spec's draws for one that violates a requirement, and shrink it",
+        description=(
+            "Run the draws of CONFIG.toml through the sweep engine, check the requirement on every draw's "
+            "parameter and metric columns, and shrink the first draw that violates it to a simpler one that "
+            "still does (smaller d, p and |x0|, rounder parameters). Prints the minimal counterexample and a spec "
+            "that reproduces it. Exit code 0: every draw satisfies the requirement; 1: a counterexample was "
+            "found; 2: a bad spec or requirement."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cmd.add_argument("config", type=Path, help="sweep spec (TOML): the region to search")
+    cmd.add_argument(
+        "--require", required=True, metavar="EXPR",
+        help="what every draw must satisfy, e.g. 'settle_step <= 300 and settle_step >= 0': column names "
+             "(parameters and metrics; outcome names such as converged are constants), numbers, + - * / // %% **, "
+             "comparisons, and/or/not",
+    )
+    cmd.add_argument("--max-draws", type=_whole_number_at_least(1), default=10_000,
+                     help="run at most this many of the spec's draws")
+    cmd.add_argument("--no-shrink", action="store_true", help="report the first violating draw as it is")
+    cmd.add_argument("--max-shrink-runs", type=_whole_number_at_least(0), default=8,
+                     help="engine runs to spend shrinking")
+    cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None,
+                     help="CPU devices to shard each run over, one core each (None: a single device)")
+    cmd.set_defaults(run=_run_falsify)
+
+
+def _run_falsify(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay import sweep, testing
+    from jaxdelay.spec import SweepSpec
+
+    if args.devices is not None:
+        sweep.use_cpu_devices(args.devices)
+    try:
+        text = args.config.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
+    spec = SweepSpec.from_toml_text(text, str(args.config))
+    result = testing.falsify(
+        spec, args.require, max_draws=args.max_draws, shrink=not args.no_shrink,
+        max_shrink_runs=args.max_shrink_runs, devices=args.devices or 1,
+    )
+    print(result.report(), file=out)
+    return 1 if result.found else 0
+
+
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify)
 
 
 def build_parser() -> argparse.ArgumentParser:

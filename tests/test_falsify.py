@@ -1,0 +1,240 @@
+"""The falsifier (jaxdelay.testing.falsify): finds and shrinks a planted failure, reports none on the paper's
+own cases, parses requirements safely, and its command line exits 0 / 1 / 2."""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxdelay as jd
+from jaxdelay import cli, sweep, testing
+from jaxdelay.spec import SweepSpec
+
+#: Every draw has d > p on an unstable plant: the regulator's model (6) cannot describe it.
+PLANTED = """
+seed = 2
+n_draws = 64
+n_steps = 300
+x0 = { uniform = [-5.0, 5.0] }
+
+[plant]
+phi = { uniform = [1.1, 1.3] }
+gamma1 = { uniform = [0.5, 2.0] }
+gamma2 = { uniform = [0.0, 1.0] }
+d = { integers = [4, 6] }
+
+[regulator]
+p = { integers = [0, 2] }
+"""
+
+#: The paper's Section 4 example: plant (45) from x0 = 2, P0 = 5 I, theta0 = [0.1, 0.4, ..., 0.4].
+PAPER = """
+seed = 0
+n_steps = 400
+x0 = 2.0
+
+[plant]
+phi = 1.05
+gamma1 = 1.0
+gamma2 = 1.1
+
+[regulator]
+p = {p}
+phi_min = 0.5
+gamma_min = 0.01
+P0 = 5.0
+
+[metrics]
+settle_tol = 1e-8
+
+[grid]
+replicates = 1
+d = {ds}
+"""
+
+
+@pytest.fixture(scope="module")
+def planted():
+    return testing.falsify(SweepSpec.from_toml_text(PLANTED), "outcome == converged")
+
+
+def test_planted_failure_is_found_in_every_draw(planted):
+    assert planted.found and planted.n_draws == 64 and planted.n_failures == 64
+    failing = planted.failures.columns
+    assert np.all(failing["d"] > failing["p"]) and np.all(failing["outcome"] != jd.OUTCOMES.index("converged"))
+    assert planted.first_failure["draw"] == 0
+
+
+def test_planted_failure_is_shrunk_to_a_simpler_one_that_still_fails(planted):
+    first, small = planted.first_failure, planted.counterexample
+    assert planted.shrink_runs >= 1 and planted.reproduced
+    assert small["outcome_name"] != "converged"
+    assert small["d"] + small["p"] < first["d"] + first["p"] and small["d"] > small["p"]
+    assert abs(small["x0"]) <= abs(first["x0"])
+    for name in ("phi", "gamma1", "gamma2", "x0"):  # rounder: at most two significant digits (first has 16)
+        assert float(f"{small[name]:.1e}") == small[name], (name, small[name])
+    # The reported spec reproduces it through the engine, on its own.
+    again = sweep.run_sweep(planted.counterexample_spec, None, chunk_size=1, devices=1, progress=False)
+    assert again.columns["outcome"][0] == small["outcome"]
+    assert planted.parameters() == {k: small[k] for k in planted.parameters()}
+    text = planted.report()
+    assert "64 of 64 draws violate 'outcome == converged'" in text and "[plant]" in text
+
+
+@pytest.mark.parametrize("spec", [jd.default_spec(), SweepSpec.from_toml_text(PLANTED)], ids=["default", "planted"])
+def test_spec_toml_reads_back_to_the_same_spec(spec):
+    assert SweepSpec.from_toml_text(testing.spec_toml(spec)) == spec
+
+
+@pytest.mark.parametrize("p,ds", [(5, list(range(0, 6))), (10, list(range(5, 11)))])
+def test_no_counterexample_on_the_papers_twelve_cases(p, ds):
+    spec = SweepSpec.from_toml_text(PAPER.format(p=p, ds=ds))
+    result = testing.falsify(spec, "outcome == converged and final_abs_x < 1e-8 and peak_ratio < 1e6")
+    assert not result.found and result.n_draws == len(ds) and result.counterexample is None
+    assert "no counterexample" in result.report()
+
+
+def test_a_callable_requirement_works_and_is_checked():
+    spec = SweepSpec.from_toml_text(PAPER.format(p=5, ds=[0, 5]))
+    result = testing.falsify(spec, lambda c: c["d"] < 5, shrink=False)
+    assert result.found and result.n_failures == 1 and result.counterexample["d"] == 5
+    assert result.counterexample["outcome_name"] == "converged"  # the requirement decides, not the outcome
+
+
+COLUMNS = {"settle_step": np.array([10, 350, -1]), "d": np.array([0, 2, 5]), "p": np.array([5, 5, 2]),
+           "outcome": np.array([0, 0, 2]), "x0": np.array([2.0, -1.0, 0.5])}
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("settle_step <= 300 and settle_step >= 0", [True, False, False]),
+    ("0 <= settle_step <= 300", [True, False, False]),
+    ("d > p or outcome == converged", [True, True, True]),
+    ("not (outcome == diverged)", [True, True, False]),
+    ("x0 * x0 < 2 ** 2 and -x0 != 1", [False, False, True]),
+    ("(d + 1) // 2 % 2 == 1 or settle_step / 10 > 30", [False, True, True]),
+    ("True", [True, True, True]),
+])
+def test_predicates_evaluate_elementwise_on_columns(text, expected):
+    predicate = testing.parse_predicate(text, COLUMNS)
+    np.testing.assert_array_equal(predicate(COLUMNS), expected)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("settle_step.real > 0", "attribute access"),
+    ("abs(x0) < 1", "function calls"),
+    ("__import__('os').system('true') == 0", "function calls"),
+    ("().__class__.__bases__[0] == 1", "subscripts"),
+    ("().__class__ == 1", "attribute access"),
+    ("COLUMNS['d'] > 0", "subscripts"),
+    ("unknown_column > 1", "unknown name 'unknown_column'"),
+    ("d > 'a'", "only numbers"),
+    ("(lambda: 1)() == 1", "function calls"),
+    ("d in p", "'in' / 'is'"),
+    ("settle_step + 1", "must be a comparison"),
+    ("settle_step and d > 1", "each side of and/or"),
+    ("not d", "'not' must apply"),
+    ("[d for d in p] == 1", "comprehensions"),
+    ("d >", "not a valid expression"),
+    ("1 if d else 0 == 1", "conditional"),
+])
+def test_predicate_parser_rejects_unsafe_or_unknown_expressions(text, match):
+    with pytest.raises(ValueError, match=match):
+        testing.parse_predicate(text, COLUMNS)
+
+
+def test_falsify_rejects_a_bad_requirement_before_running_anything(monkeypatch):
+    def no_runs(*args, **kwargs):
+        raise AssertionError("the engine ran")
+
+    monkeypatch.setattr(testing, "_run", no_runs)
+    spec = SweepSpec.from_toml_text(PAPER.format(p=5, ds=[0]))
+    for bad in ("settle_steps >= 0", "outcome.real == 0", "open('x') == 1"):
+        with pytest.raises(ValueError):
+            testing.falsify(spec, bad)
+    with pytest.raises(ValueError, match="max_draws"):
+        testing.falsify(spec, "d >= 0", max_draws=0)
+    with pytest.raises(ValueError, match="boolean array"):  # tried on empty columns first
+        testing.falsify(spec, lambda c: c["d"] * 1.0)
+    with pytest.raises(ValueError, match="string expression or a callable"):
+        testing.falsify(spec, 42)
+
+
+# --- the command line -----------------------------------------------------------------------------------
+
+
+def run_cli(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    code = cli.main(["falsify", *argv], out=out, err=err)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_cli_exits_0_when_every_draw_satisfies_the_requirement(tmp_path):
+    config = tmp_path / "paper.toml"
+    config.write_text(PAPER.format(p=5, ds=list(range(6))))
+    code, out, err = run_cli(config, "--require", "outcome == converged and settle_step <= 300")
+    assert (code, err) == (0, "")
+    assert "no counterexample: all 6 draws satisfy" in out
+
+
+def test_cli_exits_1_and_prints_the_minimal_counterexample(tmp_path):
+    config = tmp_path / "planted.toml"
+    config.write_text(PLANTED.replace("n_draws = 64", "n_draws = 8"))
+    code, out, err = run_cli(config, "--require", "settle_step <= 300 and settle_step >= 0", "--max-shrink-runs", "1")
+    assert (code, err) == (1, "")
+    assert "8 of 8 draws violate" in out and "minimal counterexample" in out
+    spec_text = out.split("reproduce it with this spec:\n", 1)[1]
+    spec = SweepSpec.from_toml_text("\n".join(line[2:] for line in spec_text.splitlines()))
+    assert spec.n_draws == 1 and spec.plant["d"] > spec.regulator["p"]
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--require", "abs(x0) < 1"], "function calls"),
+    (["--require", "nonexistent >= 0"], "unknown name 'nonexistent'"),
+    ([], "the following arguments are required: --require"),
+    (["--require", "d >= 0", "--max-draws", "0"], "must be a whole number >= 1"),
+])
+def test_cli_exits_2_on_a_bad_requirement(tmp_path, argv, match):
+    config = tmp_path / "paper.toml"
+    config.write_text(PAPER.format(p=5, ds=[0]))
+    code, out, err = run_cli(config, *argv)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and match in err, err
+
+
+@pytest.mark.parametrize("text,match", [
+    (PAPER.format(p=5, ds=[0]) + "\n[surprise]\nx = 1\n", "surprise is not a known key"),
+    ("seed = 0\nn_draws = [\n", "invalid TOML"),
+    (None, "cannot read"),
+])
+def test_cli_exits_2_on_a_bad_spec(tmp_path, text, match):
+    config = tmp_path / "spec.toml"
+    if text is not None:
+        config.write_text(text)
+    code, out, err = run_cli(config, "--require", "d >= 0")
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and match in err and err.startswith("jaxdelay falsify: error:"), err
+
+
+NO_HYPOTHESIS = """
+import sys
+sys.modules["hypothesis"] = None  # as if the test extra were not installed
+import jaxdelay.testing as testing
+assert testing.parse_predicate("d <= p")({"d": [1], "p": [2]}).tolist() == [True]
+try:
+    testing.plants()
+except ImportError as err:
+    assert "pip install 'jaxdelay[test]'" in str(err), err
+else:
+    raise SystemExit("plants() worked without hypothesis")
+"""
+
+
+def test_testing_imports_and_parses_without_hypothesis():
+    """hypothesis is only in the test extra: jaxdelay.testing imports without it (the falsifier and the CLI
+    need none of it), and the strategies say where to get it."""
+    done = subprocess.run([sys.executable, "-c", NO_HYPOTHESIS], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
