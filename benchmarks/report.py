@@ -67,8 +67,13 @@ def throughput_tables(data: dict) -> str:
     runs = data.get("runs") or [data]
     out.append("\nRuns (the `run` column above):\n")
     for i, run in enumerate(runs):
+        n_rows = sum(1 for r in rows if r.get("run", 0) == i)
+        if not n_rows:
+            out.append(f"* run {i}: `{run['command']}`: every row re-measured by a later run")
+            continue
         compile_s = ", ".join(f"{k} {v:.1f} s" for k, v in (run.get("numba_compile_s") or {}).items())
-        out.append(f"* run {i}: `{run['command']}`, jaxdelay {run['versions'].get('jaxdelay_git', '(commit not recorded)')}, "
+        commit = run["versions"].get("jaxdelay_git") or "(commit not recorded)"
+        out.append(f"* run {i} ({n_rows} rows): `{run['command']}`, jaxdelay {commit}, "
                    f"load average {run['machine']['load_average_at_start']} at start, "
                    f"{run.get('load_average_at_end', '?')} at end; numba compile {compile_s or 'not recorded'}")
     return "\n".join(out)
