@@ -39,8 +39,8 @@ from jaxdelay.results import Results, load_results
 from jaxdelay.simulation import build_draws
 from jaxdelay.spec import SweepSpec
 
-#: Draws per device per kernel call. Small chunks keep each draw's state in cache; the design notes
-#: measured 3x lower throughput at 512 than at 256 in one layout (benchmarks/ re-measures it).
+#: Draws per device per kernel call. The design notes saw 3x lower throughput at 512 than at 256 in
+#: another layout; with this kernel, benchmarks/scaling.py found no difference from 64 to 1024 beyond noise.
 DEFAULT_CHUNK_SIZE = 256
 
 _MANIFEST = "sweep.json"
