@@ -1,0 +1,138 @@
+"""Smoke test of the analyses scripts: each runs with --quick into a temporary directory, writes the figures
+it lists and a JSON of numbers that are sane and consistent with each other."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
+SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov")
+
+
+@pytest.fixture(scope="module")
+def outputs(tmp_path_factory):
+    """Run every script once with --quick; return {name: (out dir, parsed JSON, stdout)}."""
+    out = {}
+    for name in SCRIPTS:
+        d = tmp_path_factory.mktemp(name)
+        proc = subprocess.run([sys.executable, str(ANALYSES / f"{name}.py"), "--quick", "--out", str(d)],
+                              capture_output=True, text=True, timeout=300, cwd=ANALYSES.parent)
+        assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+        out[name] = (d, json.loads((d / f"{name}.json").read_text()), proc.stdout)
+    return out
+
+
+def check_rate(r):
+    assert 0 <= r["k"] <= r["n"]
+    if r["n"]:
+        assert r["rate"] == pytest.approx(r["k"] / r["n"])
+        assert 0.0 <= r["low"] <= r["rate"] <= r["high"] <= 1.0
+    else:
+        assert r["rate"] is None
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_script_writes_its_figures_and_json(outputs, name):
+    d, data, stdout = outputs[name]
+    assert data["script"] == name and data["quick"] is True
+    assert data["figures"], "every script draws something"
+    for fig in data["figures"]:
+        path = d / fig
+        assert path.exists() and path.stat().st_size > 10_000, fig
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"wrote {path}" in stdout
+    assert math.isfinite(data["wall_time_s"]) and data["wall_time_s"] > 0
+    for key in data["numbers"]:
+        assert f"{key}:" in stdout, f"{key} is in the JSON but was not printed"
+
+
+def test_paper_section4_numbers_are_consistent(outputs):
+    _, data, _ = outputs["paper_section4"]
+    nums = data["numbers"]
+    rows = nums["cases"]
+    assert [(r["p"], r["d"]) for r in rows] == [(5, d) for d in range(6)] + [(10, d) for d in range(5, 11)]
+    for r in rows:
+        # A looser tolerance is met no later than a tighter one.
+        assert r["settle_0.1"] <= r["settle_0.001"] <= r["settle_1e-08"] or r["settle_1e-08"] == -1
+        assert r["peak_abs_x"] >= 2.0 and r["final_abs_x"] <= r["peak_abs_x"]
+        assert 0 <= r["n_V_rises"] <= nums["n_steps"] and r["V_rises_off_projected"] <= r["n_V_rises"]
+    assert nums["all_converge_1e-8"] == all(r["settle_1e-08"] >= 0 for r in rows)
+    assert nums["max_final_abs_x"] == max(r["final_abs_x"] for r in rows)
+    assert nums["cases_with_V_rises"] == sum(r["n_V_rises"] > 0 for r in rows)
+    for p in (5, 10):
+        claim = nums[f"p{p}_peak_vs_d"]
+        assert claim["peak_abs_x"] == [r["peak_abs_x"] for r in rows if r["p"] == p]
+        s = nums[f"p{p}_settle_vs_mismatch_tol0.1"]
+        assert s["nondecreasing"] == all(a <= b for a, b in zip(s["settle"], s["settle"][1:]))
+        assert s["spearman"] is None or -1.0 <= s["spearman"] <= 1.0
+
+
+def test_mismatch_heatmap_numbers_are_consistent(outputs):
+    _, data, _ = outputs["mismatch_heatmap"]
+    nums = data["numbers"]
+    setup, cells = nums["setup"], nums["cells"]
+    assert len(cells) == len(setup["p"]) * len(setup["d"])
+    assert all(c["n"] == setup["replicates"] for c in cells)
+    assert sum(c["n"] for c in cells) == setup["n_draws"]
+    for c in cells:
+        assert c["converged"] + c["diverged"] + c["not_settled"] == c["n"]
+        assert c["failure_low"] <= c["failure_rate"] <= c["failure_high"]
+        if c["settle_median"] is not None:
+            assert 0 <= c["settle_median"] <= c["settle_p90"] < setup["n_steps"]
+    inside = [c for c in cells if c["d"] <= c["p"]]
+    agg = nums["converged_d_le_p"]
+    check_rate(agg)
+    assert agg["k"] == sum(c["converged"] for c in inside) and agg["n"] == sum(c["n"] for c in inside)
+    for key in ("converged_d_eq_p_plus_1", "converged_d_ge_p_plus_2"):
+        check_rate(nums[key])
+    worst = nums["worst_cell_d_le_p"]
+    assert worst["failure_rate"] == max(c["failure_rate"] for c in inside)
+
+
+def test_failure_regions_numbers_are_consistent(outputs):
+    _, data, _ = outputs["failure_regions"]
+    nums = data["numbers"]
+    for key in ("A_regions", "B_regions", "D2_regions", "D3_regions"):
+        for region in nums[key].values():
+            check_rate(region)
+            assert sum(region["outcomes"].values()) == region["n"]
+            assert region["outcomes"]["converged"] == region["k"]
+    for region in nums["D1_d_beyond_p"].values():
+        check_rate(region)
+    for region in nums["D4_theta0"].values():
+        check_rate(region)
+    for band in nums["C_by_x0"].values():
+        check_rate(band["converged"])
+        assert sum(band["outcomes"]) == band["converged"]["n"]
+
+
+def test_lyapunov_numbers_are_consistent(outputs):
+    _, data, _ = outputs["lyapunov"]
+    nums = data["numbers"]
+    n = nums["census_setup"]["n_draws"]
+    rise = nums["draws_with_a_rise"]
+    check_rate(rise)
+    assert rise["n"] == n
+    assert nums["rises_off_projected_steps"] <= nums["rise_steps_total"]
+    assert rise["k"] <= nums["rise_steps_total"]
+    with_, without = nums["converged_with_rises"], nums["converged_without_rises"]
+    check_rate(with_), check_rate(without)
+    assert with_["n"] + without["n"] == n
+    assert nums["failed_draws"] == n - with_["k"] - without["k"]
+    assert nums["failed_draws_with_rises"] <= nums["failed_draws"]
+    ce = nums["smallest_counterexample"]
+    # The counterexample is one: V rose across L while (26), the Euclidean inequality, held.
+    assert ce["V_after_L"] > ce["V_prev"]
+    assert ce["euclid_L"] <= ce["euclid_rls"]
+    assert ce["V_rls"] == pytest.approx(ce["eq32_predicted_V"], rel=1e-9)
+    assert ce["kernel_V"][1] == pytest.approx(ce["V_after_L"], rel=1e-9)
+    assert ce["V_after_metric_projection"] <= ce["V_rls"] * (1 + 1e-12)
+    for case in nums["counterfactual"].values():
+        assert case["loop_matches_reference_first_80"]
+        assert case["metric_projection"]["n_V_rises"] == 0, "(27) holds for the metric projection"
