@@ -54,7 +54,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
-DEFAULT_EXTRA_STEPS = 3
+# Steps needed on the benchmark's cases (benchmarks/metric_projection.py): at most 8 of 10 at n = 5,
+# 12 of 16 at n = 8, 19 of 26 at n = 13. Every step adds or drops one constraint.
+STEPS_PER_ENTRY = 2
 # A constraint counts as violated only past this relative slack: below it the violation is rounding
 # in ``x`` itself, and adding such a constraint would only make the working set degenerate.
 VIOLATION_RTOL = 1e-13
@@ -205,11 +207,11 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, max_steps=Non
 
     ``lambda`` (shape ``(n + 1, ...)``, the last entry the sum constraint's) satisfies
     ``th = theta + P A' lambda`` with ``lambda >= 0`` zero outside the working set; ``converged`` is
-    False only if ``max_steps`` (default ``n + 3``) ran out with a constraint still violated. No skip
+    False only if ``max_steps`` (default ``2 n``) ran out with a constraint still violated. No skip
     for feasible ``theta`` here; see ``project_metric``.
     """
     n = theta.shape[0]
-    max_steps = n + DEFAULT_EXTRA_STEPS if max_steps is None else max_steps
+    max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
     cons = constraints(P, phi_min, gamma_min, mask)
     carry = (theta, jnp.zeros_like(cons.c), jnp.zeros(cons.c.shape, bool), jnp.zeros_like(cons.c))
     x, _, working, current = lax.fori_loop(0, max_steps, lambda _, c: _active_set_step(c, cons, n), carry)
