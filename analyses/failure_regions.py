@@ -29,9 +29,10 @@ LN_PHI_MIN = float(np.log(jd.paper.PHI_MIN))
 
 def sizes(quick: bool) -> dict:
     if quick:
-        return dict(draws_A=1500, draws_C_rep=6, draws_D=40, theta_draws=30, n_steps=300, bins=8,
-                    phi0=[1.0, 20.0], psi0=[-1.0, 0.4])
-    return dict(draws_A=40000, draws_C_rep=160, draws_D=600, theta_draws=150, n_steps=800, bins=16,
+        return dict(draws_A=1500, draws_C_rep=8, C_p=[1, 2, 3, 4], draws_D=40, theta_draws=30, n_steps=300,
+                    bins=8, phi0=[1.0, 20.0], psi0=[0.4])
+    return dict(draws_A=40000, draws_C_rep=160, C_p=list(range(1, 13)), draws_D=600, theta_draws=150, n_steps=800,
+                bins=16,
                 phi0=[0.5, 1.0, 2.0, 5.0, 20.0, 100.0], psi0=[-1.0, 0.01, 0.1, 0.4, 3.0, 30.0])
 
 
@@ -55,10 +56,10 @@ def failure_map(run, name, xv, yv, ok, xedges, yedges, *, xlabel, ylabel, title,
             ax.axvline(value, color="#e8175d", lw=2, ls="--", label=label)
         elif kind == "h":
             ax.axhline(value, color="#ff7f00", lw=2, ls="--", label=label)
-        else:  # a curve: (xs, ys)
-            ax.plot(*value, color="white", lw=2, ls="--", label=label)
+        else:  # one mark per category row: (xs, rows)
+            ax.plot(*value, ls="none", marker="|", ms=22, mew=2.5, color="cyan", label=label)
     if lines:
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), fontsize=8, frameon=False, ncol=1)
     if ylog:
         ax.set_yticks(yedges[::2], [f"$10^{{{e:g}}}$" for e in yedges[::2]])
     if xlog:
@@ -90,15 +91,34 @@ def slice_A_B(run, cfg, seed):
                 lines=[("v", P + 1, "tau = (p+1) T: beyond it d > p (Assumption 1 broken)"),
                        ("h", LN_PHI_MIN, "a T = ln phi_min: below it phi < phi_min (Assumption 2 broken)")])
     inside = (c["d"] <= P) & (c["phi"] >= jd.paper.PHI_MIN)
+    gsum = c["gamma1"] + c["gamma2"]
     region_rates(run, "A_regions", r, {
         "inside assumptions (d <= p, phi >= phi_min)": inside,
         "inside, a T in [-0.69, 0.5)": inside & (aT < 0.5),
         "inside, a T in [0.5, 1.5)": inside & (aT >= 0.5) & (aT < 1.5),
         "inside, a T in [1.5, 2.5)": inside & (aT >= 1.5),
+        # b ~ U[5, 25) at every a, so the gain gamma1 + gamma2 = b (e^{aT} - 1) / a grows with a T: split it.
+        "inside, a T in [0.5, 1.5), gamma1 + gamma2 < 2": inside & (aT >= 0.5) & (aT < 1.5) & (gsum < 2),
+        "inside, a T in [0.5, 1.5), gamma1 + gamma2 >= 4": inside & (aT >= 0.5) & (aT < 1.5) & (gsum >= 4),
+        "inside, a T < 0.5, gamma1 + gamma2 >= 2": inside & (aT < 0.5) & (gsum >= 2),
         "d = p + 1": (c["d"] == P + 1),
         "d >= p + 2": (c["d"] >= P + 2),
         "phi < phi_min, d <= p": (c["d"] <= P) & (c["phi"] < jd.paper.PHI_MIN),
     })
+    # The divergences inside the assumptions are the regulator's, not the kernel's: the plain-numpy loop
+    # reference (jd.reference) diverges at the same step.
+    checks = []
+    for j in np.flatnonzero(inside & (c["outcome"] == jd.OUTCOMES.index("diverged")))[:3]:
+        ref = jd.reference.simulate(c["phi"][j], c["gamma1"][j], c["gamma2"][j], int(c["d"][j]), P, c["x0"][j],
+                                    int(c["diverge_step"][j]) + 5, phi_min=jd.paper.PHI_MIN,
+                                    gamma_min=jd.paper.GAMMA_MIN, P0=jd.paper.P0)["x"]
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.abs(ref) <= 1e12)
+        checks.append({"draw": int(j), "a_T": float(aT[j]), "d": int(c["d"][j]), "phi": float(c["phi"][j]),
+                       "gamma1": float(c["gamma1"][j]), "gamma2": float(c["gamma2"][j]), "x0": float(c["x0"][j]),
+                       "kernel_diverge_step": int(c["diverge_step"][j]),
+                       "reference_diverge_step": int(np.argmax(bad)) if bad.any() else -1})
+    run.report("A_diverged_inside_checked_against_reference", checks)
     # B: the sampled zero, from the draws of A that keep Assumptions 1-2.
     ratio = np.log10(np.maximum(c["gamma2"], 1e-300) / c["gamma1"])
     sel = inside & (c["gamma2"] > 0)
@@ -117,16 +137,16 @@ def slice_A_B(run, cfg, seed):
 
 
 def slice_C(run, cfg, seed):
-    ps = list(range(1, 13))
+    ps = cfg["C_p"]
     r = C.study(seed=seed + 1, n_steps=cfg["n_steps"] + 400, plant=C.AROUND_PAPER, regulator={},
                 x0={"log_uniform": [1e-4, 1e4]},
-                grid={"replicates": cfg["draws_C_rep"], "p": ps, "d": list(range(0, 13))})
+                grid={"replicates": cfg["draws_C_rep"], "p": ps, "d": list(range(0, max(ps) + 1))})
     c, ok = r.columns, C.converged(r)
     sel = c["d"] <= c["p"]
     lx = np.log10(np.abs(c["x0"]))
     nb = cfg["bins"]
     failure_map(run, "map_x0_vs_p.png", lx[sel], c["p"][sel], ok[sel], np.linspace(-4, 4, nb + 1),
-                np.arange(0.5, 13.5), xlabel=r"$|x_0|$ (log scale)", ylabel="p (delay bound, steps); d uniform on 0..p",
+                np.arange(0.5, max(ps) + 1.5), xlabel=r"$|x_0|$ (log scale)", ylabel="p (delay bound, steps); d uniform on 0..p",
                 title=f"C. failure rate vs |x0| and p ({int(sel.sum())} draws, {cfg['n_steps'] + 400} steps)", xlog=True)
     settle = c["settle_step"]
     by_x0 = {}
@@ -175,7 +195,7 @@ def slice_D(run, cfg, seed):
                 xlabel=r"true $\phi = e^{aT}$", ylabel=r"$\phi_{min}$ given to L (19)", ycats=phi_mins,
                 title=f"D2. failure rate, phi vs phi_min, d <= p = {P} ({nd * 2} draws per phi_min)",
                 lines=[("curve", (np.clip(phi_mins, 0.2, 1.7), np.arange(len(phi_mins))),
-                        "phi = phi_min: left of it Assumption 2 is broken")])
+                        "phi = phi_min (mark per row): left of it phi < phi_min, Assumption 2 broken")])
     region_rates(run, "D2_regions", r, {
         "phi >= phi_min, phi_min = 0.5 (paper default)": (c["phi"] >= c["phi_min"]) & (c["phi_min"] == 0.5),
         "phi >= phi_min, phi_min <= 0.05 (far below)": (c["phi"] >= c["phi_min"]) & (c["phi_min"] <= 0.05),
@@ -199,7 +219,7 @@ def slice_D(run, cfg, seed):
                 ycats=gamma_mins, title=f"D3. failure rate, gamma1 + gamma2 vs gamma_min, d <= p = {P}",
                 lines=[("v", 0.0, "b = 0: left of it b < 0 (Assumption 3 broken for any gamma_min)"),
                        ("curve", (np.clip(gamma_mins, -3, 3), np.arange(len(gamma_mins))),
-                        "gamma1 + gamma2 = gamma_min")])
+                        "gamma1 + gamma2 = gamma_min (mark per row): left of it Assumption 3 broken")])
     region_rates(run, "D3_regions", r, {
         "b > 0, gamma1 + gamma2 >= gamma_min": (gsum > 0) & (gsum >= c["gamma_min"]),
         "b > 0, gamma1 + gamma2 >= gamma_min, gamma_min <= 1e-2": (gsum >= c["gamma_min"]) & (c["gamma_min"] <= 1e-2) & (gsum > 0),
@@ -226,9 +246,10 @@ def slice_D(run, cfg, seed):
                         title=f"D4. theta0 far from the truth, d <= p = {P} ({cfg['theta_draws']} draws per cell; same plants in every cell)",
                         xticks=(range(len(phi0s)), [f"{v:g}" for v in phi0s]),
                         yticks=(range(len(psi0s)), [f"{v:g}" for v in psi0s]))
-    ax.plot([phi0s.index(1.0) if 1.0 in phi0s else 0], [psi0s.index(0.4) if 0.4 in psi0s else 0], "s", ms=18,
-            mfc="none", mec="#e8175d", mew=2, label="close to the paper's [0.1 (-> 0.5), 0.4, ...]")
-    ax.legend(loc="upper left", fontsize=7)
+    if 0.5 in phi0s and 0.4 in psi0s:
+        ax.plot([phi0s.index(0.5)], [psi0s.index(0.4)], "s", ms=22, mfc="none", mec="#e8175d", mew=2.5, ls="none",
+                label="the paper's theta0 [0.1, 0.4, ..., 0.4] after L: [0.5, 0.4, ..., 0.4]")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), fontsize=8, frameon=False)
     run.figure(fig, "map_theta0.png")
 
 

@@ -63,7 +63,7 @@ def random_draws(rng, n: int) -> dict:
 def census(run, rng, n_draws: int, n_steps: int, batch: int):
     """Part 1: per-draw rise statistics over random draws with d <= p."""
     draws = random_draws(rng, n_draws)
-    keys = ("any", "n_rises", "n_proj", "off_proj", "max_rel", "max_over_V0", "ok", "first_rise")
+    keys = ("any", "n_rises", "n_proj", "off_proj", "max_rel", "max_over_V0", "ok", "first_rise", "blew_up")
     acc = {k: [] for k in keys}
     for start in range(0, n_draws, batch):
         idx = np.arange(start, start + batch) % n_draws  # a full batch every time: one compiled kernel
@@ -85,6 +85,8 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
         acc["max_rel"].append(rel.max(axis=-1))
         acc["max_over_V0"].append(over)
         acc["ok"].append(outcome_ok(tr.x[keep]))
+        with np.errstate(invalid="ignore"):
+            acc["blew_up"].append(~np.all(np.abs(tr.x[keep]) <= 1e12, axis=-1))
         acc["first_rise"].append(np.where(up.any(axis=-1), np.argmax(up, axis=-1) + 1, -1))
     r = {k: np.concatenate(v) for k, v in acc.items()}
     run.report("census_setup", {"n_draws": n_draws, "n_steps": n_steps, "p": "1..10", "d": "0..p",
@@ -104,6 +106,7 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
     failed = ~r["ok"]
     run.report("failed_draws", int(failed.sum()))
     run.report("failed_draws_with_rises", int((failed & r["any"]).sum()))
+    run.report("failed_draws_diverged", int((failed & r["blew_up"]).sum()))
     return r, draws
 
 
@@ -120,12 +123,13 @@ def census_figure(r):
     left.set_title(f"{rel.size} of {r['any'].size} draws have a rise; all on steps where L acted"
                    if r["off_proj"].sum() == 0 else f"{rel.size} draws with a rise", fontsize=9)
     over = r["max_over_V0"]
-    right.hist(np.log10(np.clip(over[np.isfinite(over)], 1e-3, None)), bins=30, color="C1")
-    right.axvline(0.0, color="k", lw=1, ls="--", label=r"$\max_k V_k = V_0$")
-    right.set_xlabel(r"$\log_{10}(\max_k V_k / V_0)$")
-    right.set_ylabel("draws")
-    right.set_title(r"Does V ever exceed $V_0$ (Lemma 1's bound)?", fontsize=9)
-    right.legend(fontsize=8)
+    above = over[np.isfinite(over) & (over > 1 + REL)]
+    if above.size:
+        right.hist(np.log10(above), bins=30, color="C1")
+        right.set_yscale("log")
+    right.set_xlabel(r"$\log_{10}(\max_k V_k / V_0)$ of the draws where it is > 0")
+    right.set_ylabel("draws (log scale)")
+    right.set_title(f"V exceeds $V_0$ (the bound Lemma 1 uses) in {above.size} of {over.size} draws", fontsize=9)
     fig.suptitle("Lemma 1: V (24) along random draws, d <= p (paper settings)", fontsize=10)
     return fig
 
@@ -270,7 +274,7 @@ def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     run = C.Run("lyapunov", args)
     rng = np.random.default_rng(args.seed)
-    n_draws, n_steps, batch = (300, 300, 300) if args.quick else (8000, 600, 1000)
+    n_draws, n_steps, batch = (300, 300, 300) if args.quick else (20000, 600, 1000)
     r, draws = census(run, rng, n_draws, n_steps, batch)
     run.figure(census_figure(r), "lyapunov_rises.png")
     smallest_counterexample(run, 60 if args.quick else 200)

@@ -80,9 +80,8 @@ def mismatch_map(rows: list[dict], value: str, kind: str, label: str, title: str
                         ylabel="p (regulator's delay bound, steps)", cbar_label=label, title=title, kind=kind,
                         xticks=(range(len(mms)), mms), yticks=(range(len(ps)), ps),
                         fmt=(lambda v: f"{v:.2f}") if kind == "rate" else (lambda v: f"{v:.0f}"))
-    ax.axvline(mms.index(0) - 0.5, color="#e8175d", lw=2.0)
-    ax.text(mms.index(0) - 0.6, len(ps) - 0.6, "d > p  |  d <= p", color="#e8175d", ha="center", va="top",
-            fontsize=8, bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1))
+    ax.axvline(mms.index(0) - 0.5, color="#e8175d", lw=2.0, label="p - d = 0: left of the line d > p (beyond the bound)")
+    ax.legend(loc="lower right", fontsize=8, framealpha=0.9)
     return fig
 
 
@@ -99,6 +98,7 @@ def main(argv=None) -> int:
     for name, m in (("d_le_p", within), ("d_eq_p_plus_1", over1), ("d_ge_p_plus_2", over2)):
         r = C.rate_of(ok[m])
         run.report(f"converged_{name}", r, C.fmt_rate(r, 2))
+    run.report("outcomes_d_le_p", C.outcome_counts(c["outcome"][within]))
     rows = cell_rows(results)
     run.report("cells", rows, text=f"{len(rows)} cells")
     inside = [r for r in rows if r["d"] <= r["p"]]
