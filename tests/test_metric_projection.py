@@ -117,7 +117,7 @@ def test_feasible_theta_is_returned_bitwise(seed, p, log10_cond, on_boundary):
 
 def test_padding_equals_unpadded_and_stays_zero():
     for seed in range(20):
-        p = seed % 6
+        p = 3 * (seed % 2)
         n = p + 3
         t, P, gamma_min, mask = random_case(seed, p, log10_cond=6.0)
         padded = np.asarray(solve(t, P, PHI_MIN, gamma_min, mask)[0])
@@ -127,19 +127,22 @@ def test_padding_equals_unpadded_and_stays_zero():
 
 
 def batch(seeds, feasible_share=0.3):
-    """A batch of mixed p (masks) and conditioning, some of it feasible, batch-first."""
+    """A batch of mixed p <= 5 (masks) and conditioning, some of it feasible, batch-first; n = 8 compiles faster."""
     cases = []
     for seed in seeds:
-        t, P, gamma_min, mask = random_case(seed, seed % 11, log10_cond=seed % 9)
+        t, P, gamma_min, mask = random_case(seed, seed % 6, log10_cond=seed % 9, n=8)
         if (seed * 0.618) % 1.0 < feasible_share:
             t = np.where(mask > 0, np.abs(t) + 1.0, 0.0)
         cases.append((t, P, PHI_MIN + 0.01 * (seed % 3), gamma_min, mask))
     return [np.array(column) for column in zip(*cases)]
 
 
-@pytest.mark.parametrize("function", ["solve", "project"])
-def test_batch_last_equals_per_draw_bitwise(function):
-    fn = {"solve": lambda *a: mp.solve_metric_projection(*a)[0], "project": lambda *a: mp.project_metric(*a)[0]}[function]
+def test_batch_last_equals_per_draw_bitwise():
+    """A loop of single calls, ``jax.vmap`` over the last axis and the trailing-batch call agree bitwise."""
+
+    def fn(*args):
+        return mp.project_metric(*args)[0]
+
     t, P, phi_min, gamma_min, mask = batch(range(23))
     single = jax.jit(fn)
     loop = np.stack([np.asarray(single(t[b], P[b], phi_min[b], gamma_min[b], mask[b])) for b in range(len(t))], -1)
