@@ -29,14 +29,17 @@ exactly to their values, so the primal equality constraints hold to the last bit
 
 Chosen over dual coordinate descent (Hildreth's method, whose sweeps cost only ``m^2`` each) because
 its accuracy does not depend on the conditioning of P. Measured by ``benchmarks/metric_projection.py``
-on 2000 random infeasible cases per p (half of them with cond(P) log-uniform up to 1e8, some produced
-by RLS runs), against a brute-force active-set enumeration, on this 2-core machine (median of 5):
+(table in ``benchmarks/metric_projection.md``) on 2000 random infeasible cases per p, half with
+cond(P) up to 1e8 and half RLS covariances, against brute-force enumeration; error in the ``P^-1``
+norm relative to the projection distance; microseconds per projection batch-last, B = 2000:
 
-    p   method                 max rel. error   wrong/2000   us per projection (batch-last, B=2000)
-    (table in benchmarks/metric_projection.md)
+    p    active-set 2n steps            dual-CD 300 sweeps       dual-CD 3000 sweeps
+    2    max err 2e-10, 0 wrong, 2 us   166 wrong (>1e-6), 7 us   68 wrong, 63 us
+    5    max err 2e-10, 0 wrong, 15 us  243 wrong, 10 us          115 wrong, 99 us
+    10   max err 4e-11, 0 wrong, 64 us  339 wrong, 37 us          153 wrong, 656 us
 
-Dual coordinate descent needs thousands of sweeps at cond(P) = 1e8 and still misses; the active-set
-method with ``max_steps = n + 3`` steps was exact to rounding in every case.
+Recomputing ``Q_WW^-1`` by rank-one updates instead of a fresh elimination per step was as accurate
+but slower batch-last (173 vs 76 us at p = 10): it carries an ``(m, m, B)`` matrix through the loop.
 
 Array conventions (those of ``regulator``): every function acts on one draw, ``theta (n,)``,
 ``P (n, n)``, scalars ``()``, and runs unchanged with extra trailing batch axes, ``theta (n, B)``,
