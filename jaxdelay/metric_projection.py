@@ -44,7 +44,9 @@ but slower batch-last (173 vs 76 us at p = 10): it carries an ``(m, m, B)`` matr
 Array conventions (those of ``regulator``): every function acts on one draw, ``theta (n,)``,
 ``P (n, n)``, scalars ``()``, and runs unchanged with extra trailing batch axes, ``theta (n, B)``,
 ``P (n, n, B)``, ``phi_min (B,)``, ``mask (n, B)``. Only leading axes are indexed, sums are unrolled
-left-to-right chains of ``+`` (so a draw's result is bitwise independent of the batch it is in), no
+left-to-right chains of ``+`` (fixed association; but XLA's CPU backend contracts ``a * b + c`` into
+FMAs in vectorised loops and not in scalar code, so a draw can still differ in the last bits between
+a single call and a batch lane: see ``tests/test_rls_factored.py::test_batch_layouts_agree``), no
 LAPACK (it deadlocks OpenBLAS under two XLA CPU devices), and every loop has a fixed trip count.
 """
 
