@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -192,9 +193,8 @@ def _add_sweep(subparsers) -> None:
     cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
     cmd.add_argument("--chunk-size", type=_whole_number_at_least(1), default=None,
-                     help="draws per device per kernel call (default: jaxdelay.sweep.DEFAULT_CHUNK_SIZE)")
-    cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None,
-                     help="CPU devices, one core each (default: every core)")
+                     help="draws per device per kernel call (default: from p, jaxdelay.sweep.default_chunk_size)")
+    _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
     cmd.add_argument("--resume", action="store_true", help="continue the sweep already in --out")
     cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
     cmd.add_argument("--keep-trajectories", type=_index_list, default=(), metavar="I,J,...",
@@ -204,6 +204,14 @@ def _add_sweep(subparsers) -> None:
     group.add_argument("--num-processes", type=_whole_number_at_least(1), help="processes in the run")
     group.add_argument("--process-id", type=_whole_number_at_least(0), help="this process's index")
     cmd.set_defaults(run=_run_sweep)
+
+
+def _add_jax_arguments(cmd, devices_help: str) -> None:
+    """The process-wide JAX settings the computing subcommands share (applied by ``_start_jax``)."""
+    cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None, help=devices_help)
+    cmd.add_argument("--no-compile-cache", action="store_true",
+                     help="do not keep compiled kernels on disk (default: keep them in $JAXDELAY_CACHE_DIR, "
+                          "else ~/.cache/jaxdelay/xla, so the next run with the same shapes skips compiling)")
 
 
 def _index_list(text: str) -> tuple[int, ...]:
@@ -216,19 +224,21 @@ def _index_list(text: str) -> tuple[int, ...]:
     return values
 
 
-def _start_jax(args) -> None:
-    """Process-wide JAX setup, before JAX computes anything: CPU devices, then the distributed runtime."""
-    import os
-
+def _start_jax(args, default_devices: int | None) -> None:
+    """Process-wide JAX setup, before JAX computes anything: compile cache, CPU devices, distributed runtime."""
     import jax
 
     from jaxdelay import sweep
 
-    distributed = (args.coordinator, args.num_processes, args.process_id)
+    distributed = tuple(getattr(args, name, None) for name in ("coordinator", "num_processes", "process_id"))
     if any(v is not None for v in distributed) and not all(v is not None for v in distributed):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
-    sweep.use_cpu_devices(args.devices or os.cpu_count() or 1)
-    if args.coordinator is not None:
+    if not args.no_compile_cache:
+        sweep.enable_compilation_cache()
+    devices = args.devices or default_devices
+    if devices is not None:  # None: JAX's own default (one CPU device)
+        sweep.use_cpu_devices(devices)
+    if getattr(args, "coordinator", None) is not None:
         if args.process_id >= args.num_processes:
             raise ValueError(f"--process-id must be in [0, {args.num_processes - 1}], got {args.process_id}")
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
@@ -260,11 +270,10 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay import spec as spec_module
     from jaxdelay import sweep
 
-    _start_jax(args)
+    _start_jax(args, default_devices=os.cpu_count() or 1)
     spec = spec_module.default_spec() if args.config is None else spec_module.SweepSpec.from_toml(args.config)
-    chunk_size = sweep.DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
     results = sweep.run_sweep(
-        spec, args.out, chunk_size=chunk_size, resume=args.resume, progress=not args.no_progress,
+        spec, args.out, chunk_size=args.chunk_size, resume=args.resume, progress=not args.no_progress,
         keep_trajectories=args.keep_trajectories,
     )
     if results.metadata["process_count"] > 1:
@@ -335,8 +344,7 @@ def _add_falsify(subparsers) -> None:
     cmd.add_argument("--no-shrink", action="store_true", help="report the first violating draw as it is")
     cmd.add_argument("--max-shrink-runs", type=_whole_number_at_least(0), default=8,
                      help="engine runs to spend shrinking")
-    cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None,
-                     help="CPU devices to shard each run over, one core each (None: a single device)")
+    _add_jax_arguments(cmd, devices_help="CPU devices to shard each run over, one core each (default: one)")
     cmd.set_defaults(run=_run_falsify)
 
 
@@ -344,8 +352,7 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay import sweep, testing
     from jaxdelay.spec import SweepSpec
 
-    if args.devices is not None:
-        sweep.use_cpu_devices(args.devices)
+    _start_jax(args, default_devices=None)
     try:
         text = args.config.read_bytes().decode("utf-8")
     except OSError as exc:

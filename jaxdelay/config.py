@@ -101,7 +101,8 @@ class RegulatorConfig:
             P0 = scale[:, :, None] * np.eye(n)[None]
         else:
             block = np.eye(n)
-            block[: P0.shape[0], : P0.shape[0]] = P0
+            # Symmetric to rounding was checked; the kernel needs it exactly (it reads P along either axis).
+            block[: P0.shape[0], : P0.shape[0]] = (P0 + P0.T) / 2
             P0 = np.broadcast_to(block, (n_draws, n, n))
         return {
             "p": p,

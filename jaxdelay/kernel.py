@@ -1,8 +1,14 @@
 """The closed loop as a pure ``jax.lax.scan`` kernel: one step of plant and regulator, rolled out in time.
 
-Data layout: one draw per call of ``step``; ``jax.vmap`` maps it over a batch. Everything that varies
-per draw is an array leaf of ``DrawParams`` (so it can be mapped); the only static quantities are the
-padded length ``n = p_max + 3``, the plant's input-history length and the horizon, all read from shapes.
+Data layout. ``step`` is written for one draw, and the same code runs a whole batch laid out
+*batch-last*: every leaf gains a trailing draw axis (``x`` of shape ``(B,)``, ``P`` of ``(n, n, B)``;
+see ``regulator``). ``batched`` moves a batch-first pytree's leading draw axis to the end, runs, and
+moves it back. This is not ``jax.vmap``: under vmap the draw axis of the scan carry comes first, so
+the innermost, contiguous axis of every array is an equation index of length ``n = p_max + 3`` (8 at
+p = 5) and XLA's loops run over a handful of elements; batch-last, the innermost axis holds the draws
+and every operation of the step is one long vector operation (``benchmarks/throughput.py`` measures the
+difference). The only static quantities are ``n``, the plant's input-history length and the horizon,
+all read from shapes.
 """
 
 from __future__ import annotations
@@ -80,50 +86,70 @@ class StepInfo(NamedTuple):
 def initial_state(params: DrawParams, start: Start, history_length: int) -> LoopState:
     """The state before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too), zero input history."""
     theta_hat, _ = reg.project(start.theta0, params.phi_min, params.gamma_min, params.mask)
-    dtype = start.theta0.dtype
+    x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
     regulator = RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),
         P=start.P0,
         P_inv=start.P0_inv,
-        zeta=jnp.zeros(start.theta0.shape[0], dtype=dtype),
+        zeta=jnp.zeros_like(start.theta0),
     )
-    plant = PlantState(x=jnp.asarray(start.x0, dtype=dtype), u_history=jnp.zeros(history_length, dtype=dtype))
+    plant = PlantState(x=x0, u_history=jnp.zeros((history_length, *x0.shape), dtype=x0.dtype))
+    # k is the same for every draw of a batch: one scalar, not one per draw.
     return LoopState(k=jnp.zeros((), dtype=jnp.int64), regulator=regulator, plant=plant)
 
 
 def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
     """The plant (5): ``x_{k+1} = phi x_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``."""
     history = jnp.concatenate([u[None], plant.u_history[:-1]])  # [u_k, u_{k-1}, ...]
-    x_next = params.phi * plant.x + params.gamma1 * history[params.d] + params.gamma2 * history[params.d + 1]
+    x_next = params.phi * plant.x + params.gamma1 * _at(history, params.d) + params.gamma2 * _at(history, params.d + 1)
     return PlantState(x=x_next, u_history=history)
 
 
+def _at(history, index):
+    """``history[index]`` with a per-draw index (a gather along the first axis, batch axes trailing)."""
+    return jnp.take_along_axis(history, index[None], axis=0)[0]
+
+
+def _once(value, one):
+    """``value / one`` for ``one == 1`` known only at run time: exactly ``value``, computed once.
+
+    XLA fuses a cheap-looking producer into each of its consumers and recomputes it there; the scan's
+    metrics read V (24) in three places, and each recomputed its n^2 quadratic form. A division is not
+    duplicated that way (``jax.lax.optimization_barrier``, as ``regulator.materialize`` uses, did not stop
+    it here). Measured at p = 5, 256 draws: about 15 % more draw-steps per second.
+    """
+    return value / one
+
+
 def regulator_step(params: DrawParams, state: RegulatorState, x, k):
-    """Steps 1-4 of the loop at step k: adapt (17)-(18) with eta (8), then beta (13), eta_hat (9) and u (15)."""
+    """Steps 1-4 of the loop at step k: adapt (17)-(18) with eta (8), then beta (13), eta_hat (9) and u (15).
+
+    Also returns V_k of (24) (NaN where the plant is not representable)."""
     eta = reg.state_substitution(x, state.beta, state.zeta)  # (8), with beta_hat_{k-1}
     theta_rls, P_rls = reg.rls_update(state.theta_hat, state.P, state.zeta, eta)
     theta_projected, projected = reg.project(theta_rls, params.phi_min, params.gamma_min, params.mask)
     adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
     theta_hat = jnp.where(adapt, theta_projected, state.theta_hat)
     P = jnp.where(adapt, P_rls, state.P)
-    P_inv = jnp.where(adapt, state.P_inv + jnp.outer(state.zeta, state.zeta), state.P_inv)  # (18) inverted
+    # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
+    zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
+    P_inv = state.P_inv + reg.outer(zeta_adapt, zeta_adapt)
+    V = _once(reg.lyapunov(params.theta_true, theta_hat, state.P_inv, zeta_adapt), params.mask[0])
+    V = jnp.where(params.representable, V, jnp.nan)
     beta = reg.betas(theta_hat)
     eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k
     u = reg.control(theta_hat, beta, eta_hat)
     zeta = reg.regressor(x, u, state.zeta, params.mask)
     new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta)
-    return new_state, u, eta, eta_hat, projected & adapt
+    return new_state, u, eta, eta_hat, V, projected & adapt
 
 
 def step(params: DrawParams, state: LoopState) -> tuple[LoopState, StepInfo]:
     """One closed-loop step k, the regulator acts on x_k, then the plant moves to x_{k+1}."""
     x = state.plant.x
-    regulator, u, eta, eta_hat, projected = regulator_step(params, state.regulator, x, state.k)
+    regulator, u, eta, eta_hat, V, projected = regulator_step(params, state.regulator, x, state.k)
     plant = plant_step(params, state.plant, u)
-    V = jnp.where(
-        params.representable, reg.lyapunov(params.theta_true, regulator.theta_hat, regulator.P_inv), jnp.nan
-    )
     info = StepInfo(x=x, u=u, eta=eta, eta_hat=eta_hat, theta_hat=regulator.theta_hat, V=V, projected=projected)
     return LoopState(k=state.k + 1, regulator=regulator, plant=plant), info
 
@@ -135,26 +161,37 @@ def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int)
     return info
 
 
-def vmap_draws(fn):
-    """``jax.vmap(fn)`` over a leading draw axis, run with at least two draws.
+#: Batches run in multiples of this many draws (the widest vector of float64s on x86, AVX-512).
+LANES = 8
 
-    XLA compiles a batch of one to scalar code that contracts multiplies and adds into FMAs differently
-    from the vector code of any larger batch; one ulp of difference becomes 1e-9 within 100 steps of
-    this closed loop. A lone draw is therefore run beside a copy of itself, so that a draw's result does
-    not depend on how many draws share its kernel call.
+
+def batched(fn):
+    """Run ``fn``, written for one draw, on batch-first pytrees: draw axis moved last, and back.
+
+    ``fn``'s outputs must each carry the draw axis last (any leaf computed from the draws does). The
+    batch is padded to a multiple of ``LANES`` (copies of its last draw, dropped afterwards): XLA's loops
+    compute whole vectors of draws, and a leftover draw past the last whole vector is computed by scalar
+    code that contracts multiplies and adds into FMAs differently. One ulp of difference becomes 1e-9
+    within 100 steps of this closed loop; padded, a draw's result does not depend on how many draws share
+    its kernel call (tests/test_sweep.py checks chunk sizes 1 to 13).
     """
-    batched = jax.vmap(fn)
 
     def run(*args):
-        if jax.tree.leaves(args)[0].shape[0] != 1:
-            return batched(*args)
-        pair = jax.tree.map(lambda leaf: jnp.concatenate([leaf, leaf]), args)
-        return jax.tree.map(lambda leaf: leaf[:1], batched(*pair))
+        size = jax.tree.leaves(args)[0].shape[0]
+        padding = -size % LANES
+        if padding:
+            args = jax.tree.map(lambda leaf: jnp.concatenate([leaf, jnp.repeat(leaf[-1:], padding, axis=0)]), args)
+        # Batch-last code pairs a draw's scalars (B,) with its vectors (n, B) by broadcasting trailing
+        # axes, which is rank promotion: allowed here whatever the caller's setting.
+        with jax.numpy_rank_promotion("allow"):
+            out = fn(*jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, -1), args))
+        return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0)[:size], out)
 
     return run
 
 
 @partial(jax.jit, static_argnames=("n_steps", "history_length"))
 def rollout_batch(params: DrawParams, start: Start, *, n_steps: int, history_length: int) -> StepInfo:
-    """``rollout`` over a leading draw axis of every argument, compiled once per shape."""
-    return vmap_draws(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)
+    """``rollout`` over a leading draw axis of every argument, compiled once per shape; outputs are
+    ``(draws, steps, ...)``."""
+    return batched(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)

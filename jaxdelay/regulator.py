@@ -1,6 +1,11 @@
 """The paper's regulator, one equation group per function.
 
-Every function acts on one draw; ``jax.vmap`` maps them over a batch. Vectors are padded to a common
+Every function acts on one draw, and the same code acts on a whole batch laid out *batch-last*: a
+vector of shape ``(n,)`` becomes ``(n, B)``, a matrix ``(n, n, B)``, a scalar ``(B,)``. The functions
+therefore only index leading axes (``theta[0]``, ``P[:, None]``) and sum with ``ordered_sum`` / ``ordered_dot``, and
+NumPy broadcasting (which aligns trailing axes) pairs each draw's scalars with its own vectors. In that
+layout every arithmetic operation is one vector operation over the draws, which is what XLA:CPU
+vectorizes well (see ``kernel``). Vectors are padded to a common
 length ``n = p_max + 3`` so that draws with different delay bounds ``p`` share one compiled kernel:
 ``theta = [phi, psi_0 .. psi_{p_max+1}]`` and ``zeta = [x, u_k, u_{k-1} .. u_{k-p_max-1}]``, with the
 entries past a draw's own ``p + 2`` masked to zero. Zero entries stay zero through every function here,
@@ -12,22 +17,49 @@ from __future__ import annotations
 import functools
 import operator
 
+import jax
 import jax.numpy as jnp
 
 
 def ordered_sum(v):
-    """Sum over the last axis strictly left to right.
+    """Sum over the first axis strictly left to right.
 
     ``jnp.sum`` lowers to an XLA reduce whose association depends on how XLA vectorizes it, and that
     depends on the batch size: one ulp of difference at step 3 grows to 1e-9 by step 100 in this closed
     loop. An unrolled chain of adds is evaluated the same way for every batch size, chunk and device,
     which is what makes a draw's result independent of how the sweep was cut up.
     """
-    return functools.reduce(operator.add, [v[..., j] for j in range(v.shape[-1])])
+    return functools.reduce(operator.add, [v[j] for j in range(v.shape[0])])
+
+
+def ordered_dot(a, b):
+    """``sum_j a[j] * b[j]`` over the first axis, left to right as ``ordered_sum``.
+
+    ``b[j]`` broadcasts against ``a[j]``: ``ordered_dot(P, z)`` is ``sum_j P[j] z_j``, a vector. Each
+    product is formed on its own, not as one array ``a * b`` that is then sliced: XLA fuses a product
+    with one consumer into the chain of adds, while the sliced array, with n consumers, is written out
+    to memory (measured: that alone was a large part of a step's time).
+    """
+    return functools.reduce(operator.add, [a[j] * b[j] for j in range(a.shape[0])])
+
+
+def materialize(value):
+    """``value``, computed once and stored (``jax.lax.optimization_barrier``), not recomputed by consumers.
+
+    XLA sees ``ordered_dot`` as cheap elementwise arithmetic and fuses it into every consumer, recomputing
+    it there: the ``(n, n)`` update that reads ``P zeta`` would recompute it for each of its n^2 entries
+    (O(n^3) per step). Measured at p = 5: 3.3e6 draw-steps/s per device without, 6.5e6 with.
+    """
+    return jax.lax.optimization_barrier(value)
+
+
+def outer(a, b):
+    """``a b'`` for vectors of shape ``(n, ...)``: ``(n, n, ...)`` (``jnp.outer`` would flatten a batch)."""
+    return a[:, None] * b[None]
 
 
 def true_theta(phi, gamma1, gamma2, d, n):
-    """The true parameter vector of (6)-(7), padded to length ``n``.
+    """The true parameter vector of (6)-(7), padded to length ``n`` (one draw; built on the host side).
 
     ``theta = [phi, psi_0 .. psi_{n-2}]`` with ``psi_d = gamma1``, ``psi_{d+1} = gamma2`` and every
     other ``psi`` zero. Entries that fall past the end (``d > n - 3``) are dropped: such a plant is not
@@ -57,11 +89,11 @@ def project(theta, phi_min, gamma_min, mask):
     """
     phi = jnp.maximum(theta[0], phi_min)
     psi, psi_mask = theta[1:], mask[1:]
-    all_non_positive = jnp.all((psi <= 0.0) | (psi_mask == 0.0))
-    spread = gamma_min / jnp.sum(psi_mask) * psi_mask
+    all_non_positive = jnp.all((psi <= 0.0) | (psi_mask == 0.0), axis=0)
+    spread = gamma_min / ordered_sum(psi_mask) * psi_mask
     psi = jnp.where(all_non_positive, spread, jnp.maximum(psi, 0.0))
     projected = jnp.concatenate([phi[None], psi])
-    return projected, jnp.any(projected != theta)
+    return projected, jnp.any(projected != theta, axis=0)
 
 
 def betas(theta):
@@ -87,7 +119,7 @@ def state_substitution(x, beta, zeta_prev):
 
     ``zeta_prev = zeta_{k-1} = [x_{k-1}, u_{k-1}, u_{k-2}, ...]`` holds ``u_{k-i}`` at index ``i``.
     """
-    return x + ordered_sum(beta[1:] * zeta_prev[1:-1])
+    return x + ordered_dot(beta[1:], zeta_prev[1:-1])
 
 
 def control(theta, beta, eta_hat):
@@ -102,13 +134,24 @@ def rls_update(theta, P, zeta_prev, eta):
     costs a vector division instead of a second matrix-vector product. ``P_k`` stays exactly symmetric:
     the correction is an outer product of one vector with itself.
     """
-    P_zeta = ordered_sum(P * zeta_prev[None, :])  # elementwise, fuses better than a batched matvec
-    denominator = 1.0 + ordered_sum(zeta_prev * P_zeta)
-    P_next = P - jnp.outer(P_zeta, P_zeta) / denominator
+    # P is symmetric, so (P zeta)_i = sum_j P_ji zeta_j = (sum_j P[j] zeta_j)_i: rows are leading slices.
+    P_zeta = materialize(ordered_dot(P, zeta_prev))
+    denominator = materialize(1.0 + ordered_dot(zeta_prev, P_zeta))
+    # (P zeta)(P zeta)' / d as s s' with s = P zeta / sqrt(d): n divisions instead of n^2, and still
+    # exactly symmetric (a divide per entry of P was a large part of a step's time).
+    scaled = P_zeta / jnp.sqrt(denominator)
+    P_next = P - outer(scaled, scaled)
     return theta + (P_zeta / denominator) * eta, P_next
 
 
-def lyapunov(theta_true, theta_hat, P_inv):
-    """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``."""
+def lyapunov(theta_true, theta_hat, P_inv_prev, zeta_prev):
+    """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``.
+
+    Evaluated from ``P_{k-1}^-1`` as ``e' P_{k-1}^-1 e + (zeta_{k-1}' e)^2``, which is (24) because (18)
+    inverted reads ``P_k^-1 = P_{k-1}^-1 + zeta zeta'``: the step then reads ``P_{k-1}^-1`` once, for V and
+    for its own update together. Pass ``zeta_prev = 0`` on a step that does not adapt.
+    """
     error = theta_true - theta_hat
-    return ordered_sum(error * ordered_sum(P_inv * error[None, :]))
+    projection = ordered_dot(zeta_prev, error)
+    # P_inv is symmetric, so its rows are its columns (as P in rls_update).
+    return ordered_dot(error, ordered_dot(P_inv_prev, error)) + projection * projection

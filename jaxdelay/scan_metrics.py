@@ -2,8 +2,10 @@
 
 The rules are those of ``jaxdelay.metrics`` (the plain-numpy definitions on full trajectories), with
 divergence handling on top. Step ``K``, the divergence step, is the first step whose ``x_K`` passes the
-divergence bound or whose ``x_K``, ``u_K`` or ``theta_hat_K`` is not finite. From step ``K`` on the draw is
-frozen: its loop state stops advancing, so it never feeds NaN or overflow into anything downstream.
+divergence bound or whose ``x_K``, ``u_K`` or ``theta_hat_K`` is not finite. From step ``K`` on the draw's
+accumulators are frozen. Its loop state runs on (towards overflow and NaN), which harms nothing: every
+draw is its own lane of the batch-last arrays, and no metric reads a draw's values past its step ``K``.
+(Freezing the loop state too, a select over every state array each step, cost 10-15 % of a step.)
 
 * Every accumulator runs over the steps ``k < K`` (all steps when the draw never diverges).
 * ``peak_abs_x`` and ``final_abs_x`` also take ``|x_K|`` when it is finite: the over-bound value is the
@@ -23,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdelay import kernel, metrics
+from jaxdelay.regulator import ordered_sum
 
 # V is a quadratic form in P^-1, accumulated over hundreds of steps: a rise smaller than this, relative
 # to V, is rounding, not a failure of (27). Steps where L is inactive satisfy (32) to about 1e-13 here.
@@ -57,26 +60,27 @@ class Accumulator(NamedTuple):
     theta_error: jax.Array  # shape=(), float: |theta - theta_hat_k| at the last step k < K
 
 
-def _start(dtype) -> Accumulator:
-    zero_f, zero_i = jnp.zeros((), dtype), jnp.zeros((), jnp.int64)
+def _start(x0) -> Accumulator:
+    """Accumulators of ``x0``'s shape: one per draw (``()`` for one draw, ``(B,)`` batch-last)."""
+    zero_f, zero_i, false = jnp.zeros_like(x0), jnp.zeros(x0.shape, jnp.int64), jnp.zeros(x0.shape, bool)
     return Accumulator(
-        alive=jnp.ones((), bool), diverge_step=zero_i - 1, non_finite=jnp.zeros((), bool), last_violation=zero_i - 1,
+        alive=~false, diverge_step=zero_i - 1, non_finite=false, last_violation=zero_i - 1,
         peak_abs_x=zero_f, peak_abs_u=zero_f, final_abs_x=zero_f, n_projection=zero_i, n_lyapunov_increase=zero_i,
         max_lyapunov_increase=zero_f, V_prev=zero_f, theta_error=zero_f,
     )
 
 
 def _observe(acc: Accumulator, info: kernel.StepInfo, k, threshold, params, settings) -> Accumulator:
-    """Fold step k's values into the accumulator (a no-op once the draw is frozen)."""
+    """Fold step k's values into the accumulator (a no-op once the draw has diverged)."""
     abs_x = jnp.abs(info.x)
     x_finite = jnp.isfinite(info.x)
-    finite = x_finite & jnp.isfinite(info.u) & jnp.all(jnp.isfinite(info.theta_hat))
+    finite = x_finite & jnp.isfinite(info.u) & jnp.all(jnp.isfinite(info.theta_hat), axis=0)
     diverges_now = acc.alive & (~finite | (abs_x > settings.divergence_bound))
     normal = acc.alive & ~diverges_now  # step k < K: every accumulator takes it
     shows_x = normal | (diverges_now & x_finite)  # peak and final also take a finite x_K
     rise = info.V - acc.V_prev
     rose = normal & params.representable & (k > 0) & (rise > LYAPUNOV_RISE_RTOL * acc.V_prev)
-    theta_error = jnp.sqrt(jnp.sum((params.theta_true - info.theta_hat) ** 2))
+    theta_error = jnp.sqrt(ordered_sum((params.theta_true - info.theta_hat) ** 2))
     return Accumulator(
         alive=acc.alive & ~diverges_now,
         diverge_step=jnp.where(diverges_now, k, acc.diverge_step),
@@ -132,17 +136,14 @@ def rollout_metrics(params: kernel.DrawParams, start: kernel.Start, *, n_steps: 
     def body(carry, _):
         loop, acc = carry
         advanced, info = kernel.step(params, loop)
-        acc = _observe(acc, info, loop.k, threshold, params, settings)
-        # Freeze at the divergence step: the state stays at its last finite, in-bound value.
-        loop = jax.tree.map(lambda new, old: jnp.where(acc.alive, new, old), advanced, loop)
-        return (loop, acc), None
+        return (advanced, _observe(acc, info, loop.k, threshold, params, settings)), None
 
-    (_, acc), _ = jax.lax.scan(body, (init, _start(x0.dtype)), None, length=n_steps)
+    (_, acc), _ = jax.lax.scan(body, (init, _start(x0)), None, length=n_steps)
     return _finish(acc, x0, n_steps, params)
 
 
 def batch_metrics(params, start, *, n_steps: int, history_length: int, settings: MetricSettings):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep jits and shards it)."""
-    return kernel.vmap_draws(
+    return kernel.batched(
         partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
     )(params, start)

@@ -85,9 +85,15 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
     start = kernel.Start(
-        x0=draws["x0"], P0=settings["P0"], P0_inv=np.linalg.inv(settings["P0"]), theta0=settings["theta0"]
+        x0=draws["x0"], P0=settings["P0"], P0_inv=_symmetric_inverse(settings["P0"]), theta0=settings["theta0"]
     )
     return params, start, history_length, batch
+
+
+def _symmetric_inverse(P0: np.ndarray) -> np.ndarray:
+    """``P0^-1``, made exactly symmetric: the kernel reads P and P^-1 along either axis (``regulator``)."""
+    inverse = np.linalg.inv(P0)
+    return (inverse + np.swapaxes(inverse, -1, -2)) / 2
 
 
 def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) -> Trajectory:

@@ -18,6 +18,7 @@ after a SIGKILL each chunk is either complete or absent. ``resume=True`` re-read
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -39,9 +40,16 @@ from jaxdelay.results import Results, load_results
 from jaxdelay.simulation import build_draws
 from jaxdelay.spec import SweepSpec
 
-#: Draws per device per kernel call. The design notes saw 3x lower throughput at 512 than at 256 in
-#: another layout; with this kernel, benchmarks/scaling.py found no difference from 64 to 1024 beyond noise.
-DEFAULT_CHUNK_SIZE = 256
+def default_chunk_size(p_max: int) -> int:
+    """Draws per device per kernel call when none is given: the power of two nearest 2^14 / n^2, in [32, 512].
+
+    A step streams the batch-last ``(n, n, B)`` matrices P and P^-1 (``n = p_max + 3``) through the cache
+    several times; measured on this project's 2-core machine (benchmarks/README.md), throughput per device
+    is best while one matrix stays near 128 KB: 256 draws at p = 5, 128 at p = 10, 32 at p = 20. The
+    chunk size never changes a result, only the speed.
+    """
+    n = p_max + 3
+    return int(min(512, max(32, 2 ** round(math.log2(2**14 / n**2)))))
 
 _MANIFEST = "sweep.json"
 _MANIFEST_WAIT_S = 120  # how long processes 1.. wait for process 0 to create the manifest
@@ -204,7 +212,7 @@ def run_sweep(
     spec: SweepSpec,
     out=None,
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     devices: int | None = None,
     resume: bool = False,
     progress: bool = True,
@@ -217,7 +225,8 @@ def run_sweep(
     Args:
         spec: the study.
         out: directory for crash-safe chunk files and the results (``None``: keep everything in memory).
-        chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles).
+        chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles);
+            default ``default_chunk_size(spec.p_max)``. It changes the speed, never a result.
         devices: how many local JAX devices to shard over (default all). On CPU, one XLA device uses one
             core: see ``use_cpu_devices``.
         resume: continue the sweep already in ``out`` (same spec and chunk size), computing only the
@@ -238,7 +247,7 @@ def run_sweep(
 
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
-    chunk_size = _check_positive_int("chunk_size", chunk_size)
+    chunk_size = default_chunk_size(spec.p_max) if chunk_size is None else _check_positive_int("chunk_size", chunk_size)
     process_index = jax.process_index() if process_index is None else process_index
     process_count = jax.process_count() if process_count is None else _check_positive_int("process_count", process_count)
     if not 0 <= process_index < process_count:
@@ -361,3 +370,26 @@ def use_cpu_devices(n: int) -> None:
     except RuntimeError as err:  # the backend is already up
         if len(jax.local_devices()) != n:
             raise ValueError(f"cannot set {n} CPU devices: JAX has already started with {len(jax.local_devices())}") from err
+
+
+def enable_compilation_cache(path=None) -> Path:
+    """Keep compiled kernels on disk, so a new process with the same shapes does not compile them again.
+
+    ``path`` defaults to ``$JAXDELAY_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxdelay/xla`` (``~/.cache/...``).
+    Every compiled program is kept, however quick its compile (JAX's defaults skip those under 1 s, and a
+    sweep compiles several). The cache is JAX's persistent compilation cache: keyed by the program, the
+    jax/XLA version and the machine, so a stale entry is never used. Like any compiled-code cache it must
+    not be writable by people you do not trust. Call it before the first compilation. Returns the path.
+    """
+    if path is None:
+        path = os.environ.get("JAXDELAY_CACHE_DIR") or (
+            Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxdelay" / "xla")
+    path = Path(path).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"cannot create the compilation cache directory {str(path)!r}: {err.strerror or err}") from None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return path

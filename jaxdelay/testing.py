@@ -406,7 +406,7 @@ def _trace_batch(params, start, *, n_steps, history_length):
         _, out = jax.lax.scan(body, kernel.initial_state(params, start, history_length), None, length=n_steps)
         return out
 
-    return kernel.vmap_draws(one)(params, start)
+    return kernel.batched(one)(params, start)
 
 
 def kernel_trace(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int, *, n: int | None = None,
@@ -635,9 +635,9 @@ def _column_types(spec: SweepSpec) -> dict[str, np.dtype]:
 
 
 def _run(spec: SweepSpec, devices: int) -> Results:
-    from jaxdelay.sweep import DEFAULT_CHUNK_SIZE, run_sweep
+    from jaxdelay.sweep import default_chunk_size, run_sweep
 
-    chunk_size = max(1, min(DEFAULT_CHUNK_SIZE, -(-spec.n_draws // devices)))
+    chunk_size = max(1, min(default_chunk_size(spec.p_max), -(-spec.n_draws // devices)))
     return run_sweep(spec, None, chunk_size=chunk_size, devices=devices, progress=False)
 
 

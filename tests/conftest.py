@@ -1,13 +1,17 @@
 """Tests run strict: x64 (jaxdelay's own setting, asserted here), no implicit rank promotion, two CPU devices."""
 
 import os
+import tempfile
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
 
-import jaxdelay  # noqa: F401  (switches on x64)
-from jaxdelay import sweep
+# The CLI keeps compiled kernels on disk; tests (and their subprocesses) use a throwaway directory, never ~/.cache.
+os.environ.setdefault("JAXDELAY_CACHE_DIR", tempfile.mkdtemp(prefix="jaxdelay-test-xla-"))
+
+import jaxdelay  # noqa: E402,F401  (switches on x64)
+from jaxdelay import sweep  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # Two XLA CPU devices, so sweep tests can compare one device with two in this process.

@@ -29,7 +29,11 @@ def compare_with_reference(traj, ref, x0, n_max=None):
         np.testing.assert_allclose(
             value[:n_compare], ref[name][:n_compare], rtol=RTOL, atol=RTOL * scale, err_msg=name
         )
-    assert np.all(traj.theta_hat[:, p3:] == 0.0), "padding of theta_hat must stay zero"
+    # Padding stays exactly zero while the run is finite; once a value overflows, 0 * inf is NaN there too.
+    finite = np.isfinite(traj.x) & np.isfinite(traj.u) & np.all(np.isfinite(traj.theta_hat[:, :p3]), axis=1)
+    finite_steps = finite.size if finite.all() else int(np.argmin(finite))
+    assert finite_steps >= n_compare
+    assert np.all(traj.theta_hat[:finite_steps, p3:] == 0.0), "padding of theta_hat must stay zero"
     np.testing.assert_array_equal(traj.projected[:n_compare], ref["projected"][:n_compare])
     return n_compare
 

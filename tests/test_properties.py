@@ -579,9 +579,9 @@ def betas_13_with_a_sign_flipped(theta):
 
 def rls_18_with_a_sign_flipped(theta, P, zeta_prev, eta):
     """(17)-(18) with ``P_{k-1} + ...`` for ``P_{k-1} - ...``."""
-    P_zeta = reg.ordered_sum(P * zeta_prev[None, :])
-    denominator = 1.0 + reg.ordered_sum(zeta_prev * P_zeta)
-    return theta + (P_zeta / denominator) * eta, P + jnp.outer(P_zeta, P_zeta) / denominator
+    P_zeta = reg.ordered_dot(P, zeta_prev)
+    denominator = 1.0 + reg.ordered_dot(zeta_prev, P_zeta)
+    return theta + (P_zeta / denominator) * eta, P + reg.outer(P_zeta, P_zeta) / denominator
 
 
 #: A small fixed batch: the paper's plant with d = 0..3 under p = 3, 20 steps.

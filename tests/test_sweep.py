@@ -70,7 +70,7 @@ def test_columns_cover_every_draw_once_with_parameters_and_metrics(baseline):
     assert set(np.unique(cols["outcome"])) >= {metrics.OUTCOMES.index("converged"), metrics.OUTCOMES.index("diverged")}
 
 
-@pytest.mark.parametrize("chunk_size", [1, 256])
+@pytest.mark.parametrize("chunk_size", [1, 3, 13, 256])
 def test_chunk_size_does_not_change_any_draw(baseline, chunk_size):
     assert_same_columns(sweep.run_sweep(small_spec(), chunk_size=chunk_size, devices=1, progress=False), baseline)
 
@@ -247,3 +247,30 @@ def test_a_second_sweep_with_the_same_shapes_does_not_compile_again(baseline):
     sweep.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
     again = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
     assert again == compiled
+
+
+def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
+    """The CLI's persistent compilation cache: the second process finds every kernel on disk."""
+    config = tmp_path / "spec.toml"
+    config.write_text(SPEC)
+    cache = tmp_path / "xla"
+    env = {**os.environ, "JAXDELAY_CACHE_DIR": str(cache)}
+
+    def entries():
+        return sorted(path.name for path in cache.rglob("*") if path.is_file())
+
+    for run_index, out in enumerate((tmp_path / "first", tmp_path / "second")):
+        before = entries()
+        run = cli("sweep", config, "--out", out, "--devices", 1, "--no-progress", env=env)
+        _, stderr = run.communicate(timeout=300)
+        assert run.returncode == 0, stderr
+        if run_index == 0:
+            assert len(entries()) > len(before), "the first run stores its compiled kernels"
+        else:
+            assert entries() == before, "the second run reuses them and stores nothing new"
+    assert_same_columns(load_results(tmp_path / "first" / "results.npz"), load_results(tmp_path / "second" / "results.npz"))
+    disabled = cli("sweep", config, "--out", tmp_path / "third", "--devices", 1, "--no-progress", "--no-compile-cache",
+                   env={**env, "JAXDELAY_CACHE_DIR": str(tmp_path / "unused")})
+    _, stderr = disabled.communicate(timeout=300)
+    assert disabled.returncode == 0, stderr
+    assert not (tmp_path / "unused").exists()
