@@ -4,7 +4,7 @@ Every measurement runs in a fresh subprocess, so each peak RSS (``getrusage(RUSA
 that process: interpreter, JAX, XLA compile and the sweep's buffers and results) belongs to one size only.
 The child calls ``run_sweep(spec, None, progress=False)`` (metrics only, default chunk size, every core as an
 XLA device) one or more times and reports each call's wall time and the part of it JAX spent compiling
-(``run_sweep`` recompiles on every call in jaxdelay 0.1.0). The study is that of ``throughput.py``
+(none after the first: the compiled kernel is cached in the process). The study is that of ``throughput.py``
 (``_baselines.make_spec``) at one p.
 
     python benchmarks/scaling.py                          # draws 1e3 .. 1e6, steps 100 .. 3000, p = 5
@@ -12,7 +12,8 @@ XLA device) one or more times and reports each call's wall time and the part of 
     python benchmarks/scaling.py --no-cli                 # skip timing `jaxdelay sweep` (default study)
 
 Also times the CLI on its embedded default study twice (``jaxdelay sweep --out NEW_DIR --no-progress``, a
-new directory each time, each a fresh process: first and second run), with each process's peak RSS.
+new directory each time, each a fresh process: first and second run, sharing a new persistent compilation
+cache), with each process's peak RSS and the time JAX logs for tracing, lowering and compiling.
 
 Writes ``benchmarks/scaling.json`` and ``benchmarks/scaling.png``.
 """
@@ -23,6 +24,7 @@ import argparse
 import datetime
 import json
 import os
+import re
 import shutil
 import statistics
 import subprocess
@@ -135,16 +137,22 @@ def summarise(r: dict) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+_COMPILE_LOG = re.compile(r"Finished (?:tracing|jaxpr to MLIR module conversion|XLA compilation) .* in ([0-9.eE+-]+) sec")
+
+
 def time_cli(runs: int = 2) -> list[dict]:
     exe = shutil.which("jaxdelay") or str(Path(sys.executable).with_name("jaxdelay"))
     base = [exe] if Path(exe).exists() else [sys.executable, "-m", "jaxdelay"]
     out = []
     with tempfile.TemporaryDirectory(prefix="jaxdelay-bench-cli-") as tmp:
+        # A fresh persistent compilation cache: run 1 compiles and fills it, run 2 should only read it.
+        # JAX logs every trace, lowering and XLA compile (a cache hit logs its load as the compile).
+        env = {**os.environ, "JAXDELAY_CACHE_DIR": str(Path(tmp) / "xla"), "JAX_LOG_COMPILES": "1"}
         for i in range(runs):
             target = Path(tmp) / f"run{i}"  # a new directory every time
             cmd = [*base, "sweep", "--out", str(target), "--no-progress"]
             t = time.perf_counter()
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
             _, status, usage = os.wait4(proc.pid, 0)
             wall = time.perf_counter() - t
             stdout, stderr = proc.stdout.read().decode(), proc.stderr.read().decode()
@@ -158,11 +166,15 @@ def time_cli(runs: int = 2) -> list[dict]:
                 sweep_s = load_results(target / "results.npz").metadata.get("wall_time_s")
             except (OSError, ValueError):
                 sweep_s = None
+            compile_s = sum(float(m.group(1)) for m in _COMPILE_LOG.finditer(stderr))
+            cache_hits = stderr.count("Persistent compilation cache hit")
             out.append({"run": i + 1, "command": " ".join(cmd[-4:]), "wall_s": wall,
                         "peak_rss_mb": usage.ru_maxrss / 1024, "sweep_wall_time_s": sweep_s,
+                        "compile_s": compile_s, "persistent_cache_hits": cache_hits,
                         "stdout_tail": stdout.strip().splitlines()[-3:]})
             print(f"  jaxdelay sweep, run {i + 1}: {wall:.2f} s wall ({sweep_s} s inside run_sweep, as the CLI "
-                  f"reports it), peak RSS {usage.ru_maxrss / 1024:.0f} MB")
+                  f"reports it), {compile_s:.2f} s tracing + lowering + compiling ({cache_hits} persistent-cache "
+                  f"hits), peak RSS {usage.ru_maxrss / 1024:.0f} MB")
             sys.stdout.flush()
     return out
 
@@ -190,7 +202,10 @@ def main(argv=None) -> int:
             "machine": C.machine(), "versions": C.versions(), "precision": "float64", "p": args.p}
     C.print_header(info)
 
-    def measure(kind, n_draws, n_steps, chunk_size=256):
+    from jaxdelay.sweep import default_chunk_size
+
+    def measure(kind, n_draws, n_steps, chunk_size=None):
+        chunk_size = default_chunk_size(args.p) if chunk_size is None else chunk_size
         config = {"p": args.p, "n_draws": n_draws, "n_steps": n_steps, "chunk_size": chunk_size,
                   "repeats": repeats_for(n_draws * n_steps, args.repeats)}
         r = summarise(run_child(config))
@@ -199,7 +214,8 @@ def main(argv=None) -> int:
         return r
 
     rows = []
-    print(f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk 256); one process per size")
+    print(f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk "
+          f"{default_chunk_size(args.p)}); one process per size")
     print_head()
     for n in args.draws:
         rows.append(measure("draws", n, args.steps))
