@@ -28,6 +28,13 @@ Grid
     Cell ``c`` is the row-major cell of the cartesian product of the axes (the last axis varies
     fastest); draw ``i`` belongs to cell ``i // replicates``, so ``n_draws = n_cells * replicates``.
 
+Controllers and stresses (issue 8; ``harness``, ``controllers``)
+    Top-level ``controller = "paper" | "oracle" | "fixed_delay_rls"`` (default ``"paper"``) and, for
+    ``fixed_delay_rls`` only, ``d_hat = "p"`` (default: each draw's p) or a whole number in ``[0, smallest
+    p]``. ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt,
+    continuous form only), ``delay_change_step`` and ``d_after`` (whole, together). A stress that is
+    absent is off and not compiled in. Like the other quantities they may be grid axes.
+
 Reproducibility
     Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
     ``fold_in(draw_key, QUANTITY_ID[name])``. A draw's value of one quantity therefore does not
@@ -52,7 +59,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdelay import paper
+from jaxdelay import harness, paper
+from jaxdelay.controllers import CONTROLLERS
 from jaxdelay.plant import delay_bound_steps, zoh
 
 _MAX_WHOLE = 2**53  # whole numbers beyond this are not exact in float64
@@ -111,13 +119,26 @@ QUANTITIES = {
         Quantity("gamma_min", "regulator", False, POSITIVE, 12),
         Quantity("P0", "regulator", False, POSITIVE, 13),
         Quantity("k0", "regulator", True, NON_NEGATIVE, 14),
+        # [stress] (issue 8; see "Stresses" above)
+        Quantity("noise_std", "stress", False, NON_NEGATIVE, 15),
+        Quantity("u_max", "stress", False, POSITIVE, 16),
+        Quantity("drift", "stress", False, REAL, 17),
+        Quantity("delay_change_step", "stress", True, NON_NEGATIVE, 18),
+        Quantity("d_after", "stress", True, NON_NEGATIVE, 19),
     )
 }
 #: The documented subkey id of each quantity (see "Reproducibility" above).
 QUANTITY_ID = {name: q.id for name, q in QUANTITIES.items()}
+#: The measurement-noise stream of a draw, fold_in(draw_key, 20), then fold_in(step) (``harness``).
+QUANTITY_ID["noise_stream"] = 20
+#: The [stress] quantities, and the controllers the top-level ``controller`` selects (the first the default).
+_STRESS = tuple(n for n, q in QUANTITIES.items() if q.section == "stress")
+_CONTROLLERS = tuple(CONTROLLERS)
 
 _SECTION_KEYS = {
-    "": ("seed", "n_steps", "T", "n_draws", "x0", "plant", "regulator", "metrics", "grid"),
+    "": ("seed", "n_steps", "T", "n_draws", "x0", "plant", "regulator", "metrics", "grid",
+         "controller", "d_hat", "stress"),
+    "stress": _STRESS,
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
     "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0"),
     "metrics": ("settle_tol", "divergence_bound"),
@@ -284,10 +305,10 @@ class _Draws:
         return (self.axes[name] if name in self.axes else self.dists[name]).bounds()[0]
 
 
-def _collect(plant: Mapping, regulator: Mapping, x0, grid: Mapping) -> _Draws:
+def _collect(plant: Mapping, regulator: Mapping, x0, grid: Mapping, stress: Mapping = MappingProxyType({})) -> _Draws:
     """Parse the grid axes and every quantity set in its own section."""
     axes = {name: _parse_axis(name, v) for name, v in grid.items() if name != "replicates"}
-    given = {n: v for section in (plant, regulator) for n, v in section.items() if n in QUANTITIES}
+    given = {n: v for section in (plant, regulator, stress) for n, v in section.items() if n in QUANTITIES}
     if x0 is not None:
         given["x0"] = x0
     for name in given:
@@ -371,6 +392,29 @@ def _theta0(draws: _Draws, regulator: Mapping) -> list[float] | None:
     return theta0
 
 
+def _controller(controller, d_hat, draws: _Draws, form: str):
+    """Check ``controller``, ``d_hat`` and the [stress] combinations; ``(controller, canonical d_hat)``."""
+    controller = _CONTROLLERS[0] if controller is None else controller
+    if not isinstance(controller, str) or controller not in _CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(map(repr, _CONTROLLERS))}, got {controller!r}")
+    if controller != "fixed_delay_rls":
+        if d_hat is not None:
+            raise ValueError(f"d_hat applies to controller = 'fixed_delay_rls' only, got controller = {controller!r}")
+    elif d_hat is None or d_hat == "p":
+        d_hat = "p"
+    else:
+        d_hat = _whole("d_hat", d_hat, 0) if not isinstance(d_hat, str) else d_hat
+        if isinstance(d_hat, str) or d_hat > draws.smallest("p"):
+            raise ValueError(f"d_hat must be \"p\" or a whole number in [0, smallest p = {draws.smallest('p')}], "
+                             f"got {d_hat!r}")
+    if ("delay_change_step" in draws) != ("d_after" in draws):
+        given, missing = ("delay_change_step", "d_after") if "delay_change_step" in draws else ("d_after", "delay_change_step")
+        raise ValueError(f"{draws.where(given)} needs stress.{missing}: the delay becomes d_after at step delay_change_step")
+    if "drift" in draws and form != "continuous":
+        raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
+    return controller, d_hat
+
+
 def _metrics(metrics: Mapping) -> dict[str, float]:
     metrics = {**_METRIC_DEFAULTS, **metrics}
     settle_tol = _number("metrics.settle_tol", metrics["settle_tol"], "in (0, 1)")
@@ -446,6 +490,9 @@ class SweepSpec:
     regulator: object = None
     metrics: object = None
     grid: object = None
+    controller: object = None
+    d_hat: object = None
+    stress: object = None
 
     def __post_init__(self):
         seed = _whole("seed", 0 if self.seed is None else self.seed, 0, 2**63 - 1)
@@ -458,8 +505,10 @@ class SweepSpec:
         plant, regulator = _table("plant", self.plant), _table("regulator", self.regulator)
         metrics, grid = _table("metrics", self.metrics), _table("grid", self.grid)
 
-        draws = _collect(plant, regulator, self.x0, grid)
+        stress = _table("stress", self.stress)
+        draws = _collect(plant, regulator, self.x0, grid, stress)
         form = _plant_form(draws)
+        controller, d_hat = _controller(self.controller, self.d_hat, draws, form)
         if "x0" not in draws:
             raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
         if form == "continuous" and draws.largest("a") * T >= 709.0:
@@ -499,6 +548,9 @@ class SweepSpec:
         }
         if self.grid is not None:
             canonical["grid"] = {"replicates": replicates, **{n: axis.params for n, axis in draws.axes.items()}}
+        # issue 8: present only when not the defaults, so older specs keep their fingerprints
+        canonical.update(controller=None if controller == _CONTROLLERS[0] else controller, d_hat=d_hat,
+                         stress=section("stress") or None)
         for name, value in canonical.items():
             object.__setattr__(self, name, _freeze(value))
         object.__setattr__(self, "_draws", draws)
@@ -609,6 +661,20 @@ class SweepSpec:
         return self.regulator.get("theta0")
 
     @property
+    def scenario(self):
+        """The static ``harness.Scenario`` (controller, which stresses), or None for the paper's regulator
+        without stresses, which runs on ``kernel`` as before issue 8."""
+        has = self._draws.__contains__
+        scenario = harness.Scenario(controller=self.controller or _CONTROLLERS[0], noise=has("noise_std"),
+                                    saturation=has("u_max"), drift=has("drift"), delay_change=has("d_after"))
+        return None if scenario == harness.Scenario() else scenario
+
+    @property
+    def history_length(self) -> int:
+        """Past inputs the plant keeps: the largest delay before and after a change, plus 2."""
+        return max(self.d_max, int(self._draws.largest("d_after")) if "d_after" in self._draws else 0) + 2
+
+    @property
     def settle_tol(self) -> float:
         return self.metrics["settle_tol"]
 
@@ -642,6 +708,7 @@ class SweepSpec:
         for name, dist in self._draws.dists.items():
             v[name] = dist.sample(jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
         names = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0", "cell")
+        names += tuple(n for n in _STRESS if n in v)  # [stress] columns (issue 8)
         if self._form == "continuous":
             if "delay_fraction" in v:
                 v["tau"] = (v["d"].astype(jnp.float64) + v["delay_fraction"]) * self.T

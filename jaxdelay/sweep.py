@@ -33,12 +33,12 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from jaxdelay import __version__, kernel, scan_metrics
+from jaxdelay import __version__, harness, kernel, scan_metrics
 from jaxdelay.config import RegulatorConfig
 from jaxdelay.plant import DiscretePlant
 from jaxdelay.results import Results, load_results
 from jaxdelay.simulation import build_draws
-from jaxdelay.spec import SweepSpec
+from jaxdelay.spec import QUANTITY_ID, SweepSpec
 
 def default_chunk_size(p_max: int) -> int:
     """Draws per device per kernel call when none is given: the power of two nearest 2^14 / n^2, in [32, 512].
@@ -86,6 +86,11 @@ class _Engine:
         self.sample = spec.sample  # jitted and cached by spec.py
         settings = scan_metrics.MetricSettings(spec.settle_tol, spec.divergence_bound)
         self.metrics = _sharded_metrics(spec.n_steps, self.history_length, settings, tuple(self.devices))
+        self.scenario = spec.scenario  # issue 8: another controller or stresses; None: the kernel above
+        if self.scenario is not None:
+            self.history_length = spec.history_length
+            self.metrics = _sharded_metrics(spec.n_steps, self.history_length, settings, tuple(self.devices),
+                                            self.scenario)
 
     def draws(self, indices: np.ndarray):
         """Sampled columns (numpy) and the kernel's padded inputs for these draw indices."""
@@ -106,23 +111,50 @@ class _Engine:
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``len(indices) == self.group`` draws."""
         columns, inputs = self.draws(indices)
+        if self.scenario is not None:
+            inputs = (*inputs, self.scenario_params(columns, indices))
         metric_columns = jax.device_get(self.metrics(*inputs))
+        if self.scenario is not None:
+            metric_columns["assumption_broken"] = harness.assumption_broken(columns, metric_columns, self.spec.n_steps)
         return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
 
     def trajectories(self, indices) -> dict[str, np.ndarray]:
         """Full trajectories of a few draws, re-run from their keys (the same draws the sweep ran)."""
-        _, (params, start) = self.draws(np.asarray(indices))
-        info = jax.device_get(
-            kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length)
-        )
+        columns, (params, start) = self.draws(np.asarray(indices))
+        if self.scenario is not None:
+            info = jax.device_get(harness.rollout_batch(
+                params, start, self.scenario_params(columns, np.asarray(indices)), n_steps=self.spec.n_steps,
+                history_length=self.history_length, scenario=self.scenario))
+        else:
+            info = jax.device_get(
+                kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length)
+            )
         return {"draw": np.asarray(indices, dtype=np.int64), **{name: getattr(info, name) for name in _TRAJECTORY_FIELDS}}
 
 
+    def scenario_params(self, columns: dict, indices) -> harness.ScenarioParams:
+        """The per-draw ``harness.ScenarioParams`` of these draws (stress columns absent: off)."""
+        spec, c = self.spec, columns
+        d_hat = self.spec.d_hat
+        values = {"d_hat": c["p"] if d_hat in (None, "p") else d_hat, "T": spec.T}
+        values.update({name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c})
+        if "delay_change_step" in c:
+            values["change_step"] = c["delay_change_step"]
+        if "noise_std" in c:
+            values["noise_key"] = harness.noise_keys(spec.seed, QUANTITY_ID["noise_stream"], indices)
+        return harness.scenario_params(len(indices), **values)
+
+
 @functools.lru_cache(maxsize=32)
-def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.MetricSettings, devices: tuple):
-    """The metrics kernel, jitted and sharded over ``devices``; one per static configuration, so repeated
-    sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats) do not trace again."""
+def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.MetricSettings, devices: tuple,
+                     scenario: harness.Scenario | None = None):
+    """The metrics kernel, jitted and sharded over ``devices``; one per static configuration (``scenario``,
+    issue 8, included), so repeated sweeps with the same shapes (a falsifier's shrinking, a benchmark's
+    repeats) do not trace again."""
     per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
+    if scenario is not None:
+        per_device = partial(harness.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
+                             scenario=scenario)
     mesh = Mesh(np.array(devices), ("draws",))
     # Draws are independent: each device runs its slice with no communication. No collectives, so
     # the varying-across-devices type check (which trips over the scan's constant initial carry) is off.
