@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
-SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov")
+SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov", "baselines", "stresses")
 
 
 @pytest.fixture(scope="module")
