@@ -298,16 +298,19 @@ def run_sweep(
         _open_manifest(out, spec, chunk_size, resume, process_index)
 
     start = time.perf_counter()
-    parts: dict[int, Results] = {}
-    if out is not None and resume:
-        for chunk in mine:
+    columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0],
+                           sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine))
+    todo = []
+    for chunk in mine:
+        part = None
+        if out is not None and resume:
             part = _read_chunk(_chunk_path(out, chunk), chunk, _chunk_draws(chunk, chunk_size, spec.n_draws), fingerprint)
-            if part is not None:
-                parts[chunk] = part
-    todo = [chunk for chunk in mine if chunk not in parts]
-    n_mine = sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine)
-    bar = tqdm(total=n_mine, unit="draw", disable=not progress, smoothing=0.1, dynamic_ncols=True,
-               initial=n_mine - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo))
+        if part is None:
+            todo.append(chunk)
+        else:
+            columns.place(part.columns)
+    bar = tqdm(total=columns.size, unit="draw", disable=not progress, smoothing=0.1, dynamic_ncols=True,
+               initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo))
     per_call = len(engine.devices)
     for first in range(0, len(todo), per_call):
         group = todo[first : first + per_call]
@@ -315,24 +318,21 @@ def run_sweep(
         indices = np.concatenate(wanted)
         # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
         padded = np.concatenate([indices, np.full(engine.group - indices.size, indices[-1])])
-        columns = engine.run(padded)
+        computed = engine.run(padded)
         offset = 0
         for chunk, draws in zip(group, wanted, strict=True):
-            part = Results(
-                {name: col[offset : offset + draws.size] for name, col in columns.items()},
-                spec=spec.to_dict(),
-                metadata={"fingerprint": fingerprint, "chunk": chunk, "chunk_size": chunk_size},
-                grid_axes=spec.grid_axes,
-            )
+            part = {name: col[offset : offset + draws.size] for name, col in computed.items()}
             offset += draws.size
             if out is not None:
-                part.save(_chunk_path(out, chunk))
-            parts[chunk] = part
+                Results(part, spec=spec.to_dict(), grid_axes=spec.grid_axes,
+                        metadata={"fingerprint": fingerprint, "chunk": chunk, "chunk_size": chunk_size},
+                        ).save(_chunk_path(out, chunk))
+            columns.place(part)
             bar.update(draws.size)
     bar.close()
 
     metadata = _metadata(spec, engine, chunk_size, process_count, time.perf_counter() - start)
-    results = Results.concat([parts[c] for c in mine], metadata=metadata)
+    results = Results(columns.columns, spec=spec.to_dict(), metadata=metadata, grid_axes=spec.grid_axes)
     if keep.size:
         mine_keep = keep[np.isin(keep, results.columns["draw"])]
         if mine_keep.size:
@@ -341,6 +341,27 @@ def run_sweep(
     if out is not None:
         results.save(out / "results.npz" if process_count == 1 else shard_path(out, process_index))
     return results
+
+
+class _ColumnStore:
+    """This process's result columns, allocated once and filled chunk by chunk in draw order.
+
+    Keeping every chunk's columns and joining them at the end held the results two to three times over
+    (the chunks, the joined copy, and its sort by draw): 0.66 KB per draw at 10^6 draws where the columns
+    themselves take 0.19 KB (benchmarks/scaling.py).
+    """
+
+    def __init__(self, first_draw: int, size: int):
+        self.first_draw, self.size = first_draw, size
+        self.columns: dict[str, np.ndarray] | None = None
+
+    def place(self, part: dict[str, np.ndarray]) -> None:
+        """Copy one chunk's columns (with their ``draw`` column) to where its draws belong."""
+        if self.columns is None:
+            self.columns = {name: np.empty((self.size, *col.shape[1:]), col.dtype) for name, col in part.items()}
+        at = int(part["draw"][0]) - self.first_draw
+        for name, column in self.columns.items():
+            column[at : at + part["draw"].size] = part[name]
 
 
 def _chunk_draws(chunk: int, chunk_size: int, n_draws: int) -> np.ndarray:
