@@ -97,10 +97,13 @@ def scaling_tables(data: dict) -> str:
                        f"{r['rss_before_sweep_mb']:.0f} | {r['results_mb']:.1f} |")
     if data.get("cli_default_study"):
         out.append("\n`jaxdelay sweep --out NEW_DIR --no-progress` (default study), fresh process each\n")
-        out.append("| run | wall s | inside run_sweep s | peak RSS MB |")
-        out.append("| --- | --- | --- | --- |")
+        out.append("| run | wall s | inside run_sweep s | tracing + lowering + compiling s | persistent-cache hits "
+                   "| peak RSS MB |")
+        out.append("| --- | --- | --- | --- | --- | --- |")
         for c in data["cli_default_study"]:
-            out.append(f"| {c['run']} | {c['wall_s']:.2f} | {c['sweep_wall_time_s']} | {c['peak_rss_mb']:.0f} |")
+            compiled = "" if c.get("compile_s") is None else f"{c['compile_s']:.2f}"
+            out.append(f"| {c['run']} | {c['wall_s']:.2f} | {c['sweep_wall_time_s']} | {compiled} | "
+                       f"{c.get('persistent_cache_hits', '')} | {c['peak_rss_mb']:.0f} |")
     return "\n".join(out)
 
 
