@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxdelay import _validate
+from jaxdelay import _validate, kernel
 
 # The paper's initial estimate (Section 4): phi_hat_0 = 0.1 and every psi_hat_0 = 0.4.
 PAPER_THETA0_PHI = 0.1
@@ -30,6 +30,13 @@ class RegulatorConfig:
             (single ``p`` only); ``None`` means the paper's ``[0.1, 0.4, ..., 0.4]``. It passes
             through L before the first step, as every estimate does.
         k0: the step up to which adaptation is held (17)-(18), a whole number ``>= 0``.
+        projection: ``"paper"`` (default): L as the paper writes it, (19), (21), (22), clipping each
+            component; ``"metric"``: the projection onto the same feasible set in the ``P_k^-1`` metric, which
+            makes (27) true so that V (24) cannot rise (beyond the paper; ``jaxdelay.metric_projection``).
+        rls: ``"covariance"`` (default): (18) as written; ``"ud"``: Bierman's U-D factorized form, equal in
+            exact arithmetic and positive definite by construction (``jaxdelay.rls_factored``).
+
+    ``projection`` and ``rls`` are one choice for every draw: each combination compiles its own kernel.
     """
 
     p: object
@@ -38,8 +45,12 @@ class RegulatorConfig:
     P0: object = 5.0
     theta0: object = None
     k0: object = 0
+    projection: str = "paper"
+    rls: str = "covariance"
 
     def __post_init__(self):
+        _check_choice("projection", self.projection, tuple(kernel.PROJECTIONS))
+        _check_choice("rls", self.rls, tuple(kernel.RLS_FORMS))
         p = _validate.non_negative_int("p", self.p)
         fields = {
             "p": p,
@@ -62,6 +73,11 @@ class RegulatorConfig:
                 raise ValueError(f"theta0 must have length p + 3 = {single_p + 3}, got shape {theta0.shape}")
         for name, value in (("p", p), ("k0", fields["k0"])):
             object.__setattr__(self, name, value if value.ndim else int(value))
+
+    @property
+    def options(self) -> kernel.Options:
+        """The static kernel choices of this config."""
+        return kernel.Options(projection=self.projection, rls=self.rls)
 
     def per_draw_fields(self) -> dict[str, np.ndarray]:
         """The settings that may hold one value per draw, by name, as arrays (for batch-size checks)."""
@@ -113,6 +129,11 @@ class RegulatorConfig:
             "theta0": np.ascontiguousarray(theta0),
             "P0": np.ascontiguousarray(P0),
         }
+
+
+def _check_choice(name: str, value, allowed: tuple[str, ...]) -> None:
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
 
 
 def _check_covariance(P0: np.ndarray, single_p: int | None) -> None:

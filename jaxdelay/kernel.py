@@ -7,8 +7,9 @@ moves it back. This is not ``jax.vmap``: under vmap the draw axis of the scan ca
 the innermost, contiguous axis of every array is an equation index of length ``n = p_max + 3`` (8 at
 p = 5) and XLA's loops run over a handful of elements; batch-last, the innermost axis holds the draws
 and every operation of the step is one long vector operation (``benchmarks/throughput.py`` measures the
-difference). The only static quantities are ``n``, the plant's input-history length and the horizon,
-all read from shapes.
+difference). The static quantities are ``n``, the plant's input-history length and the horizon, all
+read from shapes, and ``Options`` (which projection L and which form of RLS (18)): each combination is
+its own compiled kernel.
 """
 
 from __future__ import annotations
@@ -20,6 +21,57 @@ import jax
 import jax.numpy as jnp
 
 from jaxdelay import regulator as reg
+from jaxdelay import rls_factored
+from jaxdelay.metric_projection import project_metric
+
+
+class Options(NamedTuple):
+    """The regulator's static choices (issue 7); they select code at trace time, so each is its own kernel.
+
+    projection: ``"paper"`` is L of (19), (21), (22), which clips component by component (the Euclidean
+        projection, so (26) holds, but not (27)); ``"metric"`` is the projection onto the same feasible set
+        in the ``P_k^-1`` metric (``metric_projection``), for which (27) and so Lemma 1 hold.
+    rls: ``"covariance"`` runs (18) as written; ``"ud"`` carries Bierman's factors ``P = U diag(d) U'``
+        instead (``rls_factored``), equal in exact arithmetic and positive definite by construction.
+    """
+
+    projection: str = "paper"
+    rls: str = "covariance"
+
+
+def _project_paper(theta, P, params):
+    del P  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
+    return reg.project(theta, params.phi_min, params.gamma_min, params.mask)
+
+
+def _project_metric(theta, P, params):
+    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask)
+
+
+#: ``Options.projection`` -> ``(theta, P_k, params) -> (L[theta], whether L changed theta)``.
+PROJECTIONS = {"paper": _project_paper, "metric": _project_metric}
+
+
+class RLSForm(NamedTuple):
+    """One way to carry (18): its state from ``Start``, its update, and ``P_k`` from its state."""
+
+    initial: object  # Start -> state
+    update: object  # (theta_hat_{k-1}, state_{k-1}, zeta_{k-1}, eta_k) -> (theta_hat_{k-1} + P_k zeta eta, state_k)
+    covariance: object  # state_k -> P_k
+
+
+def _ud_update(theta, factors, zeta_prev, eta):
+    theta, U, d = rls_factored.rls_update(theta, *factors, zeta_prev, eta)
+    return theta, (U, d)
+
+
+#: ``Options.rls`` -> its ``RLSForm``. The U-D state is the pair ``(U, d)``; ``P_k`` is reassembled from it
+#: only where something reads it (the metric projection; jit drops it otherwise).
+RLS_FORMS = {
+    "covariance": RLSForm(initial=lambda start: start.P0, update=reg.rls_update, covariance=lambda P: P),
+    "ud": RLSForm(initial=lambda start: start.factors0, update=_ud_update,
+                  covariance=lambda factors: rls_factored.covariance(*factors)),
+}
 
 
 class DrawParams(NamedTuple):
@@ -44,6 +96,7 @@ class Start(NamedTuple):
     P0: jax.Array  # shape=(n, n): initial covariance of (18), padded with an identity block
     P0_inv: jax.Array  # shape=(n, n): its inverse, for V (24); computed on the host, so the kernel calls no LAPACK
     theta0: jax.Array  # shape=(n,): initial estimate before L, padded with zeros
+    factors0: tuple = ()  # (U0 (n, n), d0 (n,)) with P0 = U0 diag(d0) U0' for rls="ud"; () otherwise
 
 
 class RegulatorState(NamedTuple):
@@ -51,7 +104,7 @@ class RegulatorState(NamedTuple):
 
     theta_hat: jax.Array  # shape=(n,): theta_hat_{k-1}
     beta: jax.Array  # shape=(n-1,): beta_hat_{k-1}, from theta_hat_{k-1} by (13)
-    P: jax.Array  # shape=(n, n): P_{k-1} of (18)
+    P: object  # P_{k-1} of (18), shape (n, n); for rls="ud" its factors (U (n, n), d (n,))
     P_inv: jax.Array  # shape=(n, n): P_{k-1}^-1, accumulated for V (24) only
     zeta: jax.Array  # shape=(n,): zeta_{k-1} of (6)
 
@@ -83,14 +136,15 @@ class StepInfo(NamedTuple):
     projected: jax.Array  # shape=(), bool: L changed the RLS estimate at step k
 
 
-def initial_state(params: DrawParams, start: Start, history_length: int) -> LoopState:
-    """The state before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too), zero input history."""
-    theta_hat, _ = reg.project(start.theta0, params.phi_min, params.gamma_min, params.mask)
+def initial_state(params: DrawParams, start: Start, history_length: int, options: Options = Options()) -> LoopState:
+    """The state before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too, in P0's metric
+    for projection="metric"), zero input history."""
+    theta_hat, _ = PROJECTIONS[options.projection](start.theta0, start.P0, params)
     x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
     regulator = RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),
-        P=start.P0,
+        P=RLS_FORMS[options.rls].initial(start),
         P_inv=start.P0_inv,
         zeta=jnp.zeros_like(start.theta0),
     )
@@ -122,16 +176,18 @@ def _once(value, one):
     return value / one
 
 
-def regulator_step(params: DrawParams, state: RegulatorState, x, k):
+def regulator_step(params: DrawParams, state: RegulatorState, x, k, options: Options = Options()):
     """Steps 1-4 of the loop at step k: adapt (17)-(18) with eta (8), then beta (13), eta_hat (9) and u (15).
 
     Also returns V_k of (24) (NaN where the plant is not representable)."""
     eta = reg.state_substitution(x, state.beta, state.zeta)  # (8), with beta_hat_{k-1}
-    theta_rls, P_rls = reg.rls_update(state.theta_hat, state.P, state.zeta, eta)
-    theta_projected, projected = reg.project(theta_rls, params.phi_min, params.gamma_min, params.mask)
+    rls = RLS_FORMS[options.rls]
+    theta_rls, P_rls = rls.update(state.theta_hat, state.P, state.zeta, eta)
+    # L of (17) acts after (18): the metric projection measures distance in P_k^-1, as (27) does.
+    theta_projected, projected = PROJECTIONS[options.projection](theta_rls, rls.covariance(P_rls), params)
     adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
     theta_hat = jnp.where(adapt, theta_projected, state.theta_hat)
-    P = jnp.where(adapt, P_rls, state.P)
+    P = jax.tree.map(lambda new, old: jnp.where(adapt, new, old), P_rls, state.P)
     # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
     zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
     P_inv = state.P_inv + reg.outer(zeta_adapt, zeta_adapt)
@@ -145,19 +201,20 @@ def regulator_step(params: DrawParams, state: RegulatorState, x, k):
     return new_state, u, eta, eta_hat, V, projected & adapt
 
 
-def step(params: DrawParams, state: LoopState) -> tuple[LoopState, StepInfo]:
+def step(params: DrawParams, state: LoopState, options: Options = Options()) -> tuple[LoopState, StepInfo]:
     """One closed-loop step k, the regulator acts on x_k, then the plant moves to x_{k+1}."""
     x = state.plant.x
-    regulator, u, eta, eta_hat, V, projected = regulator_step(params, state.regulator, x, state.k)
+    regulator, u, eta, eta_hat, V, projected = regulator_step(params, state.regulator, x, state.k, options)
     plant = plant_step(params, state.plant, u)
     info = StepInfo(x=x, u=u, eta=eta, eta_hat=eta_hat, theta_hat=regulator.theta_hat, V=V, projected=projected)
     return LoopState(k=state.k + 1, regulator=regulator, plant=plant), info
 
 
-def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int) -> StepInfo:
+def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int,
+            options: Options = Options()) -> StepInfo:
     """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis."""
-    init = initial_state(params, start, history_length)
-    _, info = jax.lax.scan(lambda state, _: step(params, state), init, None, length=n_steps)
+    init = initial_state(params, start, history_length, options)
+    _, info = jax.lax.scan(lambda state, _: step(params, state, options), init, None, length=n_steps)
     return info
 
 
@@ -190,8 +247,9 @@ def batched(fn):
     return run
 
 
-@partial(jax.jit, static_argnames=("n_steps", "history_length"))
-def rollout_batch(params: DrawParams, start: Start, *, n_steps: int, history_length: int) -> StepInfo:
-    """``rollout`` over a leading draw axis of every argument, compiled once per shape; outputs are
-    ``(draws, steps, ...)``."""
-    return batched(partial(rollout, n_steps=n_steps, history_length=history_length))(params, start)
+@partial(jax.jit, static_argnames=("n_steps", "history_length", "options"))
+def rollout_batch(params: DrawParams, start: Start, *, n_steps: int, history_length: int,
+                  options: Options = Options()) -> StepInfo:
+    """``rollout`` over a leading draw axis of every argument, compiled once per shape and ``Options``;
+    outputs are ``(draws, steps, ...)``."""
+    return batched(partial(rollout, n_steps=n_steps, history_length=history_length, options=options))(params, start)

@@ -3,12 +3,15 @@
 Slow and obvious on purpose: it is the oracle the JAX kernel is tested against. It shares no code with
 the kernel: beta comes from the closed form (13) with powers of phi_hat (the kernel uses a recurrence),
 P_k zeta is a second matrix-vector product as (17) writes it, and every vector has exactly p + 3 entries.
+The options of issue 7 are independent of the kernel's too: the ``P^-1``-metric projection is a primal
+active-set method (the kernel runs a dual one) and the U-D form of (18) a textbook loop.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from jaxdelay import rls_factored
 from jaxdelay.config import PAPER_THETA0_PHI, PAPER_THETA0_PSI
 
 
@@ -23,6 +26,72 @@ def project(theta, phi_min, gamma_min):
     else:  # (21)
         psi[psi <= 0.0] = 0.0
     return out
+
+
+def project_metric(theta, P, phi_min, gamma_min):
+    """The ``P^-1``-metric projection of ``theta`` onto ``K = {phi >= phi_min, psi_j >= 0, sum psi >= gamma_min}``.
+
+    A primal active-set method (Nocedal and Wright, Algorithm 16.3): from a feasible point, minimise over
+    the working set W held as equalities (``x = t + P A_W' lambda``, ``A_W P A_W' lambda = c_W - A_W t``, no
+    inverse of P), step as far toward that minimiser as feasibility allows, add the constraint that
+    blocks, drop the one with the most negative multiplier; stop at a KKT point. ``theta`` in K is
+    returned unchanged.
+    """
+    t = np.array(theta, dtype=np.float64)
+    n = t.size
+    A = np.vstack([np.eye(n), np.r_[0.0, np.ones(n - 1)]])
+    c = np.r_[phi_min, np.zeros(n - 1), gamma_min]
+    if np.all(A @ t >= c):
+        return t
+    x = np.r_[max(t[0], phi_min), np.maximum(t[1:], 0.0)]  # feasible start: clip, then lift the sum
+    working = [0] if t[0] <= phi_min else []
+    shortfall = gamma_min - np.sum(x[1:])
+    if shortfall > 0:
+        x[1:] += shortfall / (n - 1)
+        working.append(n)
+    else:
+        working += [j for j in range(1, n) if x[j] == 0.0]
+    for _ in range(50 * n):
+        AW = A[working]
+        lam = np.linalg.solve(AW @ P @ AW.T, c[working] - AW @ t) if working else np.zeros(0)
+        target = t + P @ AW.T @ lam
+        direction = target - x
+        rate = A @ direction
+        room = A @ x - c
+        blocking = [i for i in range(n + 1) if i not in working and rate[i] < 0 and room[i] < -rate[i]]
+        if not blocking:
+            x = target
+            if lam.size and lam.min() < 0:
+                working.pop(int(np.argmin(lam)))
+                continue
+            for i in working:  # the bounds held as equalities, exactly
+                if i < n:
+                    x[i] = c[i]
+            return x
+        ratios = [-room[i] / rate[i] for i in blocking]
+        x = x + min(ratios) * direction
+        working.append(blocking[int(np.argmin(ratios))])
+    raise RuntimeError("the active-set method did not terminate")
+
+
+def ud_update(U, d, z):
+    """Bierman's U-D form of (18) for unit measurement weight: ``(P_k z, U_k, d_k)`` from ``P_{k-1} = U diag(d) U'``."""
+    U, d = U.copy(), d.copy()
+    n = d.size
+    f = U.T @ z
+    v = d * f
+    gain = np.zeros(n)
+    alpha = 1.0
+    for j in range(n):
+        alpha_prev = alpha
+        alpha = alpha_prev + f[j] * v[j]
+        d[j] *= alpha_prev / alpha
+        for i in range(j):
+            u_old = U[i, j]
+            U[i, j] = u_old - gain[i] * f[j] / alpha_prev
+            gain[i] += u_old * v[j]
+        gain[j] = v[j]
+    return gain / alpha, U, d
 
 
 def betas(theta):
@@ -47,8 +116,12 @@ def psis(phi, beta):
     return psi
 
 
-def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5.0, theta0=None, k0=0):
+def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5.0, theta0=None, k0=0,
+             projection="paper", rls="covariance"):
     """Run the closed loop of one draw for ``n_steps`` steps.
+
+    ``projection`` (``"paper"`` or ``"metric"``) and ``rls`` (``"covariance"`` or ``"ud"``) as in
+    ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
     ``theta_hat`` and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
@@ -58,7 +131,13 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     P = P0 * np.eye(n) if np.ndim(P0) == 0 else np.array(P0, dtype=np.float64)
     if theta0 is None:
         theta0 = [PAPER_THETA0_PHI] + [PAPER_THETA0_PSI] * (p + 2)
-    theta_hat = project(theta0, phi_min, gamma_min)
+    if rls == "ud":
+        U, dd = rls_factored.factors_from_covariance(P)
+
+    def L(theta, P):
+        return project(theta, phi_min, gamma_min) if projection == "paper" else project_metric(theta, P, phi_min, gamma_min)
+
+    theta_hat = L(theta0, P)
     beta = betas(theta_hat)
     u_past = {}  # u_past[j] = u_j; inputs before step 0 are zero
     x = float(x0)
@@ -72,11 +151,16 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
         eta = x + sum(beta[i] * u_at(k - i) for i in range(1, p + 2))  # (8), beta_hat_{k-1}
         projected = False
         if k > k0:
-            Pz = P @ zeta_prev
-            P = P - np.outer(Pz, Pz) / (1.0 + zeta_prev @ Pz)  # (18)
-            rls = theta_hat + P @ zeta_prev * eta  # (17), argument of L
-            theta_hat = project(rls, phi_min, gamma_min)
-            projected = bool(np.any(theta_hat != rls))
+            if rls == "ud":
+                gain, U, dd = ud_update(U, dd, zeta_prev)
+                P = U @ np.diag(dd) @ U.T
+            else:
+                Pz = P @ zeta_prev
+                P = P - np.outer(Pz, Pz) / (1.0 + zeta_prev @ Pz)  # (18)
+                gain = P @ zeta_prev
+            estimate = theta_hat + gain * eta  # (17), argument of L
+            theta_hat = L(estimate, P)
+            projected = bool(np.any(theta_hat != estimate))
             beta = betas(theta_hat)
         eta_hat = x + sum(beta[i] * u_at(k - i) for i in range(1, p + 2))  # (9)
         u = -theta_hat[0] * eta_hat / beta[0]  # (15)

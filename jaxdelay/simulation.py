@@ -7,7 +7,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from jaxdelay import _validate, kernel
+from jaxdelay import _validate, kernel, rls_factored
 from jaxdelay import regulator as reg
 from jaxdelay.config import RegulatorConfig
 from jaxdelay.plant import DiscretePlant
@@ -85,9 +85,20 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
     start = kernel.Start(
-        x0=draws["x0"], P0=settings["P0"], P0_inv=_symmetric_inverse(settings["P0"]), theta0=settings["theta0"]
+        x0=draws["x0"], P0=settings["P0"], P0_inv=_symmetric_inverse(settings["P0"]), theta0=settings["theta0"],
+        factors0=_initial_factors(config, settings["P0"]) if config.rls == "ud" else (),
     )
     return params, start, history_length, batch
+
+
+def _initial_factors(config: RegulatorConfig, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(U0, d0)`` of the padded ``P0`` for rls="ud": a scalar P0 is diagonal (``U0 = I``); a matrix P0
+    is the same for every draw (it needs a single p), so it is factorized once."""
+    n_draws, n = P0.shape[:2]
+    if np.ndim(config.P0) <= 1:
+        return np.broadcast_to(np.eye(n), P0.shape), np.ascontiguousarray(np.diagonal(P0, axis1=1, axis2=2))
+    U0, d0 = rls_factored.factors_from_covariance(P0[0])
+    return np.broadcast_to(U0, P0.shape), np.broadcast_to(d0, (n_draws, n))
 
 
 def _symmetric_inverse(P0: np.ndarray) -> np.ndarray:
@@ -102,7 +113,7 @@ def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) ->
     Args:
         plant: the sampled plant (5), from ``discretize`` or given directly. Its ``d`` may exceed
             ``config.p``: the run then shows a plant the regulator's model cannot describe.
-        config: regulator settings.
+        config: regulator settings (its ``projection`` and ``rls`` choose the kernel).
         x0: initial state, finite.
         n_steps: horizon, a whole number ``>= 1``.
 
@@ -121,7 +132,8 @@ def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) ->
     params, start, history_length, batch = build_draws(plant, config, x0)
     with np.errstate(all="ignore"):
         info = jax.device_get(
-            kernel.rollout_batch(params, start, n_steps=int(steps), history_length=history_length)
+            kernel.rollout_batch(params, start, n_steps=int(steps), history_length=history_length,
+                                 options=config.options)
         )
     if batch is None:
         info = jax.tree.map(lambda a: a[0], info)
