@@ -60,6 +60,10 @@ class RLSForm(NamedTuple):
     covariance: object  # state_k -> P_k
 
 
+def _covariance_update(theta, P, zeta_prev, eta):
+    return reg.rls_update(theta, P, zeta_prev, eta)  # looked up per call, so a patched regulator takes effect
+
+
 def _ud_update(theta, factors, zeta_prev, eta):
     theta, U, d = rls_factored.rls_update(theta, *factors, zeta_prev, eta)
     return theta, (U, d)
@@ -68,7 +72,7 @@ def _ud_update(theta, factors, zeta_prev, eta):
 #: ``Options.rls`` -> its ``RLSForm``. The U-D state is the pair ``(U, d)``; ``P_k`` is reassembled from it
 #: only where something reads it (the metric projection; jit drops it otherwise).
 RLS_FORMS = {
-    "covariance": RLSForm(initial=lambda start: start.P0, update=reg.rls_update, covariance=lambda P: P),
+    "covariance": RLSForm(initial=lambda start: start.P0, update=_covariance_update, covariance=lambda P: P),
     "ud": RLSForm(initial=lambda start: start.factors0, update=_ud_update,
                   covariance=lambda factors: rls_factored.covariance(*factors)),
 }

@@ -427,6 +427,12 @@ class Results:
         ratio = self.columns["peak_ratio"][idx] if "peak_ratio" in self.columns else np.zeros(0)
         row["peak_ratio_median"] = quantile(ratio, 0.5)
         row["peak_ratio_p90"] = quantile(ratio, 0.9)
+        if "sensitive" in self.columns:  # a sweep with [sensitivity]: the rate is over all the cell's draws
+            k = int(np.count_nonzero(self.columns["sensitive"][idx]))
+            low, high = wilson_interval(k, n, confidence)
+            row.update(sensitive_count=k, sensitive_rate=float(k / n) if n else None, sensitive_low=low,
+                       sensitive_high=high,
+                       sensitivity_checked_count=int(np.count_nonzero(self.columns["sensitivity_checked"][idx])))
         return row
 
 
@@ -502,7 +508,9 @@ class Summary:
     cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if
     ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
     step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
-    no value to take a quantile of.
+    no value to take a quantile of. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
+    ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``, ``sensitive_high`` (over all of the row's
+    draws) and ``sensitivity_checked_count`` (draws that were re-run).
     """
 
     rows: list
@@ -520,19 +528,19 @@ class Summary:
 
     def __str__(self) -> str:
         axes = [name for name, _ in self.grid_axes]
+        sensitivity = bool(self.rows) and "sensitive_count" in self.rows[0]
         header = ["cell", *axes, "n", *OUTCOMES, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
+        header += ["sensitive (checked)"] if sensitivity else []
         table = [header]
         for row in self.rows:
             cells = ["all" if row["cell"] is None else str(row["cell"])]
             cells += [_fmt(row[name], "{}") for name in axes]
             cells.append(str(row["n"]))
-            for o in OUTCOMES:
-                rate = row[f"{o}_rate"]
-                cells.append(
-                    "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{o}_low']:.1f}, {100 * row[f'{o}_high']:.1f}]"
-                )
+            cells += [_rate(row, o) for o in OUTCOMES]
             cells += [_fmt(row[k], "{:.1f}") for k in ("settle_median", "settle_p90")]
             cells += [_fmt(row[k], "{:.3g}") for k in ("peak_ratio_median", "peak_ratio_p90")]
+            if sensitivity:
+                cells.append(_rate(row, "sensitive") + f" ({row['sensitivity_checked_count']})")
             table.append(cells)
         widths = [max(len(line[j]) for line in table) for j in range(len(header))]
         lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
@@ -541,6 +549,11 @@ class Summary:
             "settle = settling step of the converged draws"
         )
         return "\n".join([title, *lines])
+
+
+def _rate(row: dict, name: str) -> str:
+    rate = row[f"{name}_rate"]
+    return "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{name}_low']:.1f}, {100 * row[f'{name}_high']:.1f}]"
 
 
 def _fmt(value, spec: str) -> str:

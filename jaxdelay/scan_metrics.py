@@ -127,23 +127,24 @@ def _finish(acc: Accumulator, x0, n_steps: int, params) -> dict[str, jax.Array]:
 
 
 def rollout_metrics(params: kernel.DrawParams, start: kernel.Start, *, n_steps: int, history_length: int,
-                    settings: MetricSettings) -> dict[str, jax.Array]:
+                    settings: MetricSettings, options: kernel.Options = kernel.Options()) -> dict[str, jax.Array]:
     """Run one draw for ``n_steps`` steps and return its metrics, keeping no trajectory."""
-    init = kernel.initial_state(params, start, history_length)
+    init = kernel.initial_state(params, start, history_length, options)
     x0 = start.x0
     threshold = jnp.where(x0 != 0, settings.settle_tol * jnp.abs(x0), settings.settle_tol)
 
     def body(carry, _):
         loop, acc = carry
-        advanced, info = kernel.step(params, loop)
+        advanced, info = kernel.step(params, loop, options)
         return (advanced, _observe(acc, info, loop.k, threshold, params, settings)), None
 
     (_, acc), _ = jax.lax.scan(body, (init, _start(x0)), None, length=n_steps)
     return _finish(acc, x0, n_steps, params)
 
 
-def batch_metrics(params, start, *, n_steps: int, history_length: int, settings: MetricSettings):
+def batch_metrics(params, start, *, n_steps: int, history_length: int, settings: MetricSettings,
+                  options: kernel.Options = kernel.Options()):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep jits and shards it)."""
     return kernel.batched(
-        partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
+        partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings, options=options)
     )(params, start)

@@ -23,6 +23,17 @@ Plant forms
     gamma2, d``. The regulator's ``p`` is given directly or as ``tau_p`` (``p = delay_bound_steps(tau_p,
     T)``, Assumption 1), in which case no delay may exceed ``tau_p``.
 
+Regulator options (fixed strings, not sampled; the same for every draw)
+    ``projection = "paper" | "metric"`` and ``rls = "covariance" | "ud"`` in ``[regulator]``, as in
+    ``RegulatorConfig``. Canonical form and fingerprint hold them only when they differ from the
+    defaults ``"paper"`` and ``"covariance"``, so the specs written before they existed keep their
+    fingerprints (and their sweeps stay resumable).
+
+Rounding sensitivity
+    ``[sensitivity]`` with ``peak_ratio_above = r`` (> 0): draws whose ``peak_ratio`` exceeds ``r`` are
+    re-run twice, with ``x0 (1 + 1e-12)`` and with the other ``rls`` form, and marked ``sensitive`` where
+    either re-run ends in another outcome class (see ``jaxdelay.sweep``). Absent: off.
+
 Grid
     ``[grid]`` lists values of any sampled quantities (the axes, in TOML order) and ``replicates``.
     Cell ``c`` is the row-major cell of the cartesian product of the axes (the last axis varies
@@ -52,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdelay import paper
+from jaxdelay import kernel, paper
 from jaxdelay.plant import delay_bound_steps, zoh
 
 _MAX_WHOLE = 2**53  # whole numbers beyond this are not exact in float64
@@ -117,14 +128,17 @@ QUANTITIES = {
 QUANTITY_ID = {name: q.id for name, q in QUANTITIES.items()}
 
 _SECTION_KEYS = {
-    "": ("seed", "n_steps", "T", "n_draws", "x0", "plant", "regulator", "metrics", "grid"),
+    "": ("seed", "n_steps", "T", "n_draws", "x0", "plant", "regulator", "metrics", "sensitivity", "grid"),
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
-    "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0"),
+    "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls"),
     "metrics": ("settle_tol", "divergence_bound"),
+    "sensitivity": ("peak_ratio_above",),
     "grid": ("replicates", *QUANTITIES),
 }
 _REGULATOR_DEFAULTS = {"phi_min": paper.PHI_MIN, "gamma_min": paper.GAMMA_MIN, "P0": paper.P0, "k0": paper.K0}
 _METRIC_DEFAULTS = {"settle_tol": 1e-3, "divergence_bound": 1e12}
+#: The regulator's fixed-string options: allowed values, the first the default (``kernel.Options``).
+_REGULATOR_CHOICES = {"projection": tuple(kernel.PROJECTIONS), "rls": tuple(kernel.RLS_FORMS)}
 _CONTINUOUS = ("a", "b", "tau", "delay_fraction")
 _DISCRETE = ("phi", "gamma1", "gamma2")
 _DISTRIBUTION_KINDS = ("uniform", "log_uniform", "integers", "choice")
@@ -382,6 +396,28 @@ def _metrics(metrics: Mapping) -> dict[str, float]:
     return {"settle_tol": settle_tol, "divergence_bound": bound}
 
 
+def _choices(regulator: Mapping) -> dict[str, str]:
+    """The regulator's string options that differ from their defaults (the defaults are left implicit)."""
+    out = {}
+    for name, allowed in _REGULATOR_CHOICES.items():
+        if name in regulator:
+            value = regulator[name]
+            if not isinstance(value, str) or value not in allowed:
+                raise ValueError(f"regulator.{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+            if value != allowed[0]:
+                out[name] = value
+    return out
+
+
+def _sensitivity(table: Mapping) -> dict[str, float]:
+    if "peak_ratio_above" not in table:
+        raise ValueError("sensitivity.peak_ratio_above is required in a [sensitivity] table: a number > 0")
+    above = _number("sensitivity.peak_ratio_above", table["peak_ratio_above"], "> 0")
+    if above <= 0:
+        raise ValueError(f"sensitivity.peak_ratio_above must be > 0, got {above!r}")
+    return {"peak_ratio_above": above}
+
+
 def _draw_count(n_draws, grid: Mapping | None, n_cells: int) -> tuple[int, int]:
     """``(n_draws, replicates)``: from the grid, or the given ``n_draws`` (all one cell)."""
     if grid is None:
@@ -445,6 +481,7 @@ class SweepSpec:
     plant: object = None
     regulator: object = None
     metrics: object = None
+    sensitivity: object = None
     grid: object = None
 
     def __post_init__(self):
@@ -457,6 +494,8 @@ class SweepSpec:
             raise ValueError("plant is required: a [plant] table with a, b and tau (or d), or phi, gamma1, gamma2, d")
         plant, regulator = _table("plant", self.plant), _table("regulator", self.regulator)
         metrics, grid = _table("metrics", self.metrics), _table("grid", self.grid)
+        choices = _choices(regulator)
+        sensitivity = None if self.sensitivity is None else _sensitivity(_table("sensitivity", self.sensitivity))
 
         draws = _collect(plant, regulator, self.x0, grid)
         form = _plant_form(draws)
@@ -486,6 +525,7 @@ class SweepSpec:
             regulator_out = {"tau_p": tau_p, **{k: v for k, v in regulator_out.items() if k != "p"}}
         if theta0 is not None:
             regulator_out["theta0"] = theta0
+        regulator_out.update(choices)
         canonical = {
             "seed": seed,
             "n_steps": n_steps,
@@ -495,6 +535,7 @@ class SweepSpec:
             "plant": section("plant"),
             "regulator": regulator_out,
             "metrics": _metrics(metrics),
+            "sensitivity": sensitivity,
             "grid": None,
         }
         if self.grid is not None:
@@ -607,6 +648,16 @@ class SweepSpec:
     def theta0(self) -> tuple[float, ...] | None:
         """The fixed initial estimate, or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
         return self.regulator.get("theta0")
+
+    @property
+    def options(self) -> kernel.Options:
+        """The regulator's static kernel choices (``projection``, ``rls``)."""
+        return kernel.Options(**{name: self.regulator.get(name, allowed[0]) for name, allowed in _REGULATOR_CHOICES.items()})
+
+    @property
+    def sensitivity_threshold(self) -> float | None:
+        """``sensitivity.peak_ratio_above``, or None when the rounding-sensitivity re-runs are off."""
+        return None if self.sensitivity is None else self.sensitivity["peak_ratio_above"]
 
     @property
     def settle_tol(self) -> float:

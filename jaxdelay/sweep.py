@@ -85,10 +85,18 @@ class _Engine:
         self.history_length = spec.d_max + 2
         self.sample = spec.sample  # jitted and cached by spec.py
         settings = scan_metrics.MetricSettings(spec.settle_tol, spec.divergence_bound)
-        self.metrics = _sharded_metrics(spec.n_steps, self.history_length, settings, tuple(self.devices))
+        self.options = spec.options
+        self.metrics = _sharded_metrics(spec.n_steps, self.history_length, settings, tuple(self.devices), self.options)
+        if spec.sensitivity_threshold is not None:
+            # The re-run with the other form of (18): an exact-arithmetic twin of the draw.
+            self.other_rls = self.options._replace(rls=_OTHER_RLS[self.options.rls])
+            self.metrics_other_rls = _sharded_metrics(
+                spec.n_steps, self.history_length, settings, tuple(self.devices), self.other_rls)
 
-    def draws(self, indices: np.ndarray):
-        """Sampled columns (numpy) and the kernel's padded inputs for these draw indices."""
+    def draws(self, indices: np.ndarray, options: kernel.Options | None = None):
+        """Sampled columns (numpy) and the kernel's padded inputs for these draw indices (``options``:
+        whose kernel the inputs are for, default the spec's)."""
+        options = self.options if options is None else options
         columns = jax.device_get(self.sample(jnp.asarray(indices, dtype=jnp.int64)))
         plant = DiscretePlant(columns["phi"], columns["gamma1"], columns["gamma2"], columns["d"])
         fixed_p = self.spec.theta0 is not None  # a theta0 vector implies one p for every draw
@@ -99,6 +107,8 @@ class _Engine:
             P0=columns["P0"],
             theta0=self.spec.theta0,
             k0=columns["k0"],
+            projection=options.projection,
+            rls=options.rls,
         )
         params, start, _, _ = build_draws(plant, config, columns["x0"], n=self.n, history_length=self.history_length)
         return columns, (params, start)
@@ -107,22 +117,63 @@ class _Engine:
         """Columns (parameters and metrics) for ``len(indices) == self.group`` draws."""
         columns, inputs = self.draws(indices)
         metric_columns = jax.device_get(self.metrics(*inputs))
+        if self.spec.sensitivity_threshold is not None:
+            metric_columns.update(self.sensitivity(indices, metric_columns))
         return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
+
+    def sensitivity(self, indices: np.ndarray, metric_columns: dict) -> dict[str, np.ndarray]:
+        """``sensitivity_checked`` (peak_ratio above the setting) and ``sensitive`` for these draws.
+
+        A checked draw is re-run twice with a change that should not matter, ``x0 (1 + X0_NUDGE)`` and the
+        other form of (18); it is sensitive when either re-run lands in another outcome class
+        (``outcome_class``). The re-runs use the same ``group``-sized kernel calls as the sweep (checked draws
+        first, padded with copies of the first), so nothing recompiles and a draw's re-runs do not depend
+        on the chunk it is in.
+        """
+        checked = metric_columns["peak_ratio"] > self.spec.sensitivity_threshold
+        sensitive = np.zeros(checked.shape, bool)
+        chosen = np.flatnonzero(checked)
+        if chosen.size:
+            padded = np.concatenate([chosen, np.full(self.group - chosen.size, chosen[0])])
+            original = outcome_class(metric_columns["outcome"][chosen])
+            _, (params, start) = self.draws(indices[padded])
+            nudged = start._replace(x0=start.x0 * (1.0 + X0_NUDGE))
+            _, other_inputs = self.draws(indices[padded], self.other_rls)
+            for rerun in (self.metrics(params, nudged), self.metrics_other_rls(*other_inputs)):
+                outcome = jax.device_get(rerun["outcome"])[: chosen.size]
+                sensitive[chosen] |= outcome_class(outcome) != original
+        return {"sensitivity_checked": checked, "sensitive": sensitive}
 
     def trajectories(self, indices) -> dict[str, np.ndarray]:
         """Full trajectories of a few draws, re-run from their keys (the same draws the sweep ran)."""
         _, (params, start) = self.draws(np.asarray(indices))
         info = jax.device_get(
-            kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length)
+            kernel.rollout_batch(params, start, n_steps=self.spec.n_steps, history_length=self.history_length,
+                                 options=self.options)
         )
         return {"draw": np.asarray(indices, dtype=np.int64), **{name: getattr(info, name) for name in _TRAJECTORY_FIELDS}}
 
 
+#: The relative change of x0 in the rounding-sensitivity re-run: far below any physical meaning.
+X0_NUDGE = 1e-12
+_OTHER_RLS = {"covariance": "ud", "ud": "covariance"}
+
+
+def outcome_class(outcome: np.ndarray) -> np.ndarray:
+    """The coarse outcome a rounding-sensitivity check compares: converged 0, not settled 1, failed 2
+    (diverged and non-finite are one class: which of them a divergence is depends only on how far one
+    step overshoots the bound)."""
+    return np.minimum(np.asarray(outcome), scan_metrics.DIVERGED)
+
+
 @functools.lru_cache(maxsize=32)
-def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.MetricSettings, devices: tuple):
-    """The metrics kernel, jitted and sharded over ``devices``; one per static configuration, so repeated
-    sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats) do not trace again."""
-    per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings)
+def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.MetricSettings, devices: tuple,
+                     options: kernel.Options = kernel.Options()):
+    """The metrics kernel, jitted and sharded over ``devices``; one per static configuration (``options``
+    included), so repeated sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats)
+    do not trace again."""
+    per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length,
+                         settings=settings, options=options)
     mesh = Mesh(np.array(devices), ("draws",))
     # Draws are independent: each device runs its slice with no communication. No collectives, so
     # the varying-across-devices type check (which trips over the scan's constant initial carry) is off.

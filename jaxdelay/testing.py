@@ -374,7 +374,7 @@ class KernelTrace(NamedTuple):
     The ``Trajectory`` fields (``x, u, eta, eta_hat, theta_hat, V, projected``, see ``jaxdelay.Trajectory``)
     and, indexed by step k, the regulator's state after step k: ``beta`` (``beta_hat_k`` of (13), length
     ``n - 1``), ``P`` (``P_k`` of (18), ``n x n``), ``P_inv`` (``P_k^-1`` as the kernel accumulates it for V)
-    and ``zeta`` (``zeta_k`` of (6)). Vectors are padded to ``n`` (default ``p_max + 3``); ``mask`` marks each
+    and ``zeta`` (``zeta_k`` of (6)); for ``rls="ud"`` ``P`` is reassembled from the factors. Vectors are padded to ``n`` (default ``p_max + 3``); ``mask`` marks each
     draw's own ``p + 3`` entries, ``theta_true`` is the true theta of (6)-(7) (meaningful where
     ``representable``) and ``P0`` is the (padded) initial covariance.
     """
@@ -396,14 +396,17 @@ class KernelTrace(NamedTuple):
     P0: np.ndarray
 
 
-@partial(jax.jit, static_argnames=("n_steps", "history_length"))
-def _trace_batch(params, start, *, n_steps, history_length):
+@partial(jax.jit, static_argnames=("n_steps", "history_length", "options"))
+def _trace_batch(params, start, *, n_steps, history_length, options):
+    covariance = kernel.RLS_FORMS[options.rls].covariance
+
     def one(params, start):
         def body(state, _):
-            new, info = kernel.step(params, state)
-            return new, (info, new.regulator)
+            new, info = kernel.step(params, state, options)
+            return new, (info, new.regulator._replace(P=covariance(new.regulator.P)))
 
-        _, out = jax.lax.scan(body, kernel.initial_state(params, start, history_length), None, length=n_steps)
+        init = kernel.initial_state(params, start, history_length, options)
+        _, out = jax.lax.scan(body, init, None, length=n_steps)
         return out
 
     return kernel.batched(one)(params, start)
@@ -423,7 +426,7 @@ def kernel_trace(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int
     params, start, history_length, batch = build_draws(plant, config, x0, n=n, history_length=history_length)
     with np.errstate(all="ignore"):
         info, state = jax.device_get(
-            _trace_batch(params, start, n_steps=int(n_steps), history_length=history_length)
+            _trace_batch(params, start, n_steps=int(n_steps), history_length=history_length, options=config.options)
         )
     out = KernelTrace(
         x=info.x, u=info.u, eta=info.eta, eta_hat=info.eta_hat, theta_hat=info.theta_hat, V=info.V,
