@@ -35,14 +35,20 @@ def project_metric(theta, P, phi_min, gamma_min):
     the working set W held as equalities (``x = t + P A_W' lambda``, ``A_W P A_W' lambda = c_W - A_W t``, no
     inverse of P), step as far toward that minimiser as feasibility allows, add the constraint that
     blocks, drop the one with the most negative multiplier; stop at a KKT point. ``theta`` in K is
-    returned unchanged.
+    returned unchanged, and so is one that violates a constraint by less than 1e-13 relative (the slack
+    of a constraint an earlier step made active is rounding, as in ``jaxdelay.metric_projection``). Where P is not positive definite (the covariance form of (18) loses definiteness
+    past a large transient, see ``rls_factored``) there is no ``P^-1`` metric: the result is NaN.
     """
     t = np.array(theta, dtype=np.float64)
     n = t.size
     A = np.vstack([np.eye(n), np.r_[0.0, np.ones(n - 1)]])
     c = np.r_[phi_min, np.zeros(n - 1), gamma_min]
-    if np.all(A @ t >= c):
+    if np.all(A @ t - c >= -1e-13 * (np.abs(c) + np.abs(A) @ np.abs(t))):
         return t
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return np.full(n, np.nan)
     x = np.r_[max(t[0], phi_min), np.maximum(t[1:], 0.0)]  # feasible start: clip, then lift the sum
     working = [0] if t[0] <= phi_min else []
     shortfall = gamma_min - np.sum(x[1:])
@@ -124,7 +130,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
-    ``theta_hat`` and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
+    ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
     ``projected`` (L changed the RLS estimate at step k).
     """
     n = p + 3
@@ -141,7 +147,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     beta = betas(theta_hat)
     u_past = {}  # u_past[j] = u_j; inputs before step 0 are zero
     x = float(x0)
-    out = {name: [] for name in ("x", "u", "eta", "eta_hat", "theta_hat", "zeta", "P", "projected")}
+    out = {name: [] for name in ("x", "u", "eta", "eta_hat", "theta_hat", "estimate", "zeta", "P", "projected")}
     zeta_prev = np.zeros(n)
 
     def u_at(j):
@@ -150,6 +156,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     for k in range(n_steps):
         eta = x + sum(beta[i] * u_at(k - i) for i in range(1, p + 2))  # (8), beta_hat_{k-1}
         projected = False
+        estimate = theta_hat
         if k > k0:
             if rls == "ud":
                 gain, U, dd = ud_update(U, dd, zeta_prev)
@@ -167,7 +174,7 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
         u_past[k] = u
         zeta_prev = np.array([x] + [u_at(k - i) for i in range(p + 2)])  # zeta_k (6)
         for name, value in (("x", x), ("u", u), ("eta", eta), ("eta_hat", eta_hat),
-                            ("theta_hat", theta_hat.copy()), ("zeta", zeta_prev), ("P", P.copy()),
+                            ("theta_hat", theta_hat.copy()), ("estimate", estimate.copy()), ("zeta", zeta_prev), ("P", P.copy()),
                             ("projected", projected)):
             out[name].append(value)
         x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)

@@ -1,4 +1,8 @@
-"""The JAX kernel against the numpy loop reference, padding, vmap, retracing, and the paper's 12 cases."""
+"""The JAX kernel against the numpy loop reference, padding, vmap, retracing, and the paper's 12 cases.
+
+The comparisons with the reference run for every combination of the regulator's options (issue 7):
+the reference implements the metric projection and the U-D form of (18) independently of the kernel.
+"""
 
 import numpy as np
 import pytest
@@ -13,14 +17,23 @@ TRANSIENT_CUTOFF = 1e6
 RTOL = 1e-10
 
 
-def compare_with_reference(traj, ref, x0, n_max=None):
+def reference_horizon(ref, x0):
+    """Steps before |x| first reaches the cutoff, or the reference's estimate stops being finite (its
+    metric projection is NaN where the covariance form has lost definiteness, see ``reference``)."""
+    small = (np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0)) & np.all(np.isfinite(ref["theta_hat"]), axis=1)
+    return small.size if small.all() else int(np.argmin(small))
+
+
+def compare_with_reference(traj, ref, x0, n_max=None, projection="paper"):
     """Compare at rtol 1e-10 on the first ``n_max`` steps before |x| first reaches the cutoff.
 
-    Each quantity's absolute tolerance is 1e-10 times its largest magnitude before the cutoff.
+    Each quantity's absolute tolerance is 1e-10 times its largest magnitude before the cutoff. Whether L
+    acted must agree exactly, except, for the metric projection, on steps where it moves the estimate by
+    rounding only: once the sum constraint is active, the next estimate sits on the boundary and whether
+    it is 1e-13 inside or outside is rounding, which kernel and reference do differently.
     Returns how many steps were compared.
     """
-    small = np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0)
-    horizon = small.size if small.all() else int(np.argmin(small))
+    horizon = reference_horizon(ref, x0)
     n_compare = horizon if n_max is None else min(horizon, n_max)
     p3 = ref["theta_hat"].shape[1]
     mine = {"x": traj.x, "u": traj.u, "eta_hat": traj.eta_hat, "theta_hat": traj.theta_hat[:, :p3]}
@@ -34,31 +47,53 @@ def compare_with_reference(traj, ref, x0, n_max=None):
     finite_steps = finite.size if finite.all() else int(np.argmin(finite))
     assert finite_steps >= n_compare
     assert np.all(traj.theta_hat[:finite_steps, p3:] == 0.0), "padding of theta_hat must stay zero"
-    np.testing.assert_array_equal(traj.projected[:n_compare], ref["projected"][:n_compare])
+    flags_differ = traj.projected[:n_compare] != ref["projected"][:n_compare]
+    if projection == "metric":
+        moved = np.abs(ref["theta_hat"] - ref["estimate"]).max(axis=1)[:n_compare]
+        flags_differ &= moved > RTOL * np.abs(ref["theta_hat"][:horizon]).max(initial=0.0)
+    assert not flags_differ.any(), f"L acted in one and not the other at steps {np.flatnonzero(flags_differ)[:10]}"
     return n_compare
+
+
+#: Every combination of RegulatorConfig's projection and rls, the default first.
+OPTIONS = [dict(projection=projection, rls=rls) for projection in ("paper", "metric") for rls in ("covariance", "ud")]
+OPTION_IDS = [f"{o['projection']}-{o['rls']}" for o in OPTIONS]
 
 
 @pytest.fixture(scope="module")
 def paper_runs():
-    runs = {}
-    for p, ds in ((5, np.arange(0, 6)), (10, np.arange(5, 11))):
-        traj = jd.simulate(paper.plant(ds), paper.config(p), paper.X0, 400)
-        for i, d in enumerate(ds):
-            runs[(p, int(d))] = jd.Trajectory(*(field[i] for field in traj))
+    """``paper_runs(options)[(p, d)]``: the 12 cases, simulated once per options."""
+    cache = {}
+
+    def runs(options):
+        key = tuple(sorted(options.items()))
+        if key not in cache:
+            cache[key] = {}
+            for p, ds in ((5, np.arange(0, 6)), (10, np.arange(5, 11))):
+                config = jd.RegulatorConfig(p, paper.PHI_MIN, paper.GAMMA_MIN, **options)
+                traj = jd.simulate(paper.plant(ds), config, paper.X0, 400)
+                for i, d in enumerate(ds):
+                    cache[key][(p, int(d))] = jd.Trajectory(*(field[i] for field in traj))
+        return cache[key]
+
     return runs
 
 
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
 @pytest.mark.parametrize("p,d", paper.CASES)
-def test_paper_cases_match_reference(paper_runs, p, d):
+def test_paper_cases_match_reference(paper_runs, p, d, options):
     ref = reference.simulate(
-        paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p, paper.X0, 400, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN
+        paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p, paper.X0, 400, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN,
+        **options,
     )
-    assert compare_with_reference(paper_runs[(p, d)], ref, paper.X0) == 400
+    assert compare_with_reference(paper_runs(options)[(p, d)], ref, paper.X0, projection=options["projection"]) == 400
 
 
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
 @pytest.mark.parametrize("p,d", paper.CASES)
-def test_paper_cases_reach_1e_minus_8_by_step_400(paper_runs, p, d):
-    x, u = paper_runs[(p, d)].x, paper_runs[(p, d)].u
+def test_paper_cases_reach_1e_minus_8_by_step_400(paper_runs, p, d, options):
+    """The paper's own 12 cases converge under every option, the metric projection included."""
+    x, u = paper_runs(options)[(p, d)].x, paper_runs(options)[(p, d)].u
     assert abs(x[-1]) < 1e-8 and abs(u[-1]) < 1e-8
     assert np.all(np.isfinite(x))
 
@@ -73,8 +108,9 @@ def relative_deviation(a, b, horizon):
     return deviation / max(np.abs(b).max(), np.finfo(float).tiny)
 
 
-def random_draws(n, seed):
-    """Random plants and settings over a wide range, including d > p, b < 0 and k0 > 0."""
+def random_draws(n, seed, **options):
+    """Random plants and settings over a wide range, including d > p, b < 0 and k0 > 0; ``options`` are
+    RegulatorConfig's projection and rls."""
     rng = np.random.default_rng(seed)
     T = rng.uniform(0.05, 0.5, n)
     plant = jd.discretize(rng.uniform(-2, 2, n), rng.uniform(-1, 3, n), rng.uniform(0, 12, n) * T, T)
@@ -84,11 +120,13 @@ def random_draws(n, seed):
         gamma_min=rng.uniform(0.001, 0.5, n),
         P0=10 ** rng.uniform(-1, 2, n),
         k0=rng.integers(0, 6, n),
+        **options,
     )
     return plant, config, rng.uniform(-5, 5, n)
 
 
-def test_random_draws_match_reference():
+@pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
+def test_random_draws_match_reference(options):
     """200 wide random draws (d > p, b < 0, k0 > 0 included) against the loop reference.
 
     Some of these draws are ill-conditioned: moving x0 by one ulp moves the reference's own x by 1e-6
@@ -100,28 +138,28 @@ def test_random_draws_match_reference():
     its error is rounding, amplified by the closed loop as the reference's own is, and nothing more.
     """
     n, steps = 200, 150
-    plant, config, x0 = random_draws(n, seed=7)
+    plant, config, x0 = random_draws(n, seed=7, **options)
     traj = jd.simulate(plant, config, x0, steps)
     compared, beyond_p = [], 0
     for i in range(n):
         d, p = int(plant.d[i]), int(config.p[i])
         beyond_p += d > p
         args = (float(plant.phi[i]), float(plant.gamma1[i]), float(plant.gamma2[i]), d, p)
-        settings = dict(phi_min=config.phi_min[i], gamma_min=config.gamma_min[i], P0=config.P0[i], k0=int(config.k0[i]))
+        settings = dict(phi_min=config.phi_min[i], gamma_min=config.gamma_min[i], P0=config.P0[i], k0=int(config.k0[i]),
+                        **options)
         ref = reference.simulate(*args, x0[i], steps, **settings)
         nudged = [  # the reference against itself, with one input one ulp off
             reference.simulate(*args, np.nextafter(x0[i], np.inf), steps, **settings),
             reference.simulate(*args, x0[i], steps, **{**settings, "P0": np.nextafter(settings["P0"], np.inf)}),
             reference.simulate(*args, x0[i], steps, **{**settings, "phi_min": np.nextafter(settings["phi_min"], 1)}),
         ]
-        small = np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0[i])
-        horizon = steps if small.all() else int(np.argmin(small))
+        horizon = reference_horizon(ref, x0[i])
         sensitivity = np.maximum.accumulate(
             np.max([relative_deviation(run[name], ref[name], horizon) for run in nudged for name in NAMES], axis=0)
         )
         well_conditioned = int(np.searchsorted(sensitivity, 1e-12, side="right"))
         mine = jd.Trajectory(*(f[i] for f in traj))
-        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned))
+        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned, options["projection"]))
         own = {"x": mine.x, "u": mine.u, "eta_hat": mine.eta_hat, "theta_hat": mine.theta_hat[:, : p + 3]}
         error = np.max([relative_deviation(own[name], ref[name], horizon) for name in NAMES], axis=0)
         assert np.all(error <= 1e3 * sensitivity + 1e-10), f"draw {i}: kernel error beyond rounding amplification"
