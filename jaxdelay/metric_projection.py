@@ -47,7 +47,9 @@ Array conventions (those of ``regulator``): every function acts on one draw, ``t
 left-to-right chains of ``+`` (fixed association; but XLA's CPU backend contracts ``a * b + c`` into
 FMAs in vectorised loops and not in scalar code, so a draw can still differ in the last bits between
 a single call and a batch lane: see ``tests/test_rls_factored.py::test_batch_layouts_agree``), no
-LAPACK (it deadlocks OpenBLAS under two XLA CPU devices), and every loop has a fixed trip count.
+LAPACK (it deadlocks OpenBLAS under two XLA CPU devices), and every loop has a fixed trip count except
+the active-set loop, which stops once every draw of the batch has finished (a finished draw's steps are
+exact no-ops, so its result does not depend on the batch).
 """
 
 from __future__ import annotations
@@ -219,11 +221,23 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, max_steps=Non
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
     cons = constraints(P, phi_min, gamma_min, mask)
     carry = (theta, jnp.zeros_like(cons.c), jnp.zeros(cons.c.shape, bool), jnp.zeros_like(cons.c))
-    x, _, working, current = lax.fori_loop(0, max_steps, lambda _, c: _active_set_step(c, cons, n), carry)
+
+    def unfinished(carry):
+        x, _, working, current = carry
+        slack = apply_A(x, cons) - cons.c
+        still_violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
+        return (_lsum(current) != 0.0) | jnp.any(still_violated, axis=0)
+
+    # Most projections need one to three steps of the 2 n allowed; a step on a finished draw changes
+    # nothing (no constraint picked, no move), so stopping once every draw of the batch has finished gives
+    # each draw exactly the result of the fixed 2 n steps (issue 7: 10x faster in the closed loop at p = 12).
+    _, (x, _, working, current) = lax.while_loop(
+        lambda state: (state[0] < max_steps) & jnp.any(unfinished(state[1])),
+        lambda state: (state[0] + 1, _active_set_step(state[1], cons, n)),
+        (0, carry),
+    )
     th, lam = polish(theta, cons, working, mask)
-    slack = apply_A(x, cons) - cons.c
-    still_violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
-    converged = (_lsum(current) == 0.0) & ~jnp.any(still_violated, axis=0)
+    converged = ~unfinished((x, None, working, current))
     return th, lam, working, converged
 
 
