@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
-SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov")
+SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov", "projection_fix")
 
 
 @pytest.fixture(scope="module")
@@ -136,3 +136,18 @@ def test_lyapunov_numbers_are_consistent(outputs):
     for case in nums["counterfactual"].values():
         assert case["loop_matches_reference_first_80"]
         assert case["metric_projection"]["n_V_rises"] == 0, "(27) holds for the metric projection"
+
+
+def test_projection_fix_numbers_are_consistent(outputs):
+    _, data, _ = outputs["projection_fix"]
+    nums = data["numbers"]
+    for projection in ("paper", "metric"):
+        for row in nums["per_p"][projection]:
+            for key in ("failed", "diverged", "V_rose", "sensitive"):
+                check_rate(row[key])
+                assert row[key]["n"] == row["n"]
+            assert row["sensitive"]["k"] <= row["checked"] <= row["n"]
+    # Lemma 1 holds with the metric projection: V never rose (beyond rounding) in any draw.
+    assert all(row["V_rose"]["k"] == 0 for row in nums["per_p"]["metric"])
+    assert len(nums["paper_cases"]["metric"]) == 12 and nums["paper_cases_worst_final_abs_x"]["metric"] < 1e-8
+    assert all(v > 0 for v in nums["seconds_per_draw_step"].values())
