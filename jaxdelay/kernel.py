@@ -195,7 +195,9 @@ def regulator_step(params: DrawParams, state: RegulatorState, x, k, options: Opt
     # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
     zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
     P_inv = state.P_inv + reg.outer(zeta_adapt, zeta_adapt)
-    V = _once(reg.lyapunov(params.theta_true, theta_hat, state.P_inv, zeta_adapt), params.mask[0])
+    # V from P_k^-1 just written, so the old P_{k-1}^-1 has one reader and is updated in place (reading
+    # the old one for V made the scan copy it every step: measured 1.13-1.28x at p = 5-20).
+    V = _once(reg.lyapunov(params.theta_true, theta_hat, P_inv), params.mask[0])
     V = jnp.where(params.representable, V, jnp.nan)
     beta = reg.betas(theta_hat)
     eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k

@@ -144,14 +144,7 @@ def rls_update(theta, P, zeta_prev, eta):
     return theta + (P_zeta / denominator) * eta, P_next
 
 
-def lyapunov(theta_true, theta_hat, P_inv_prev, zeta_prev):
-    """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``.
-
-    Evaluated from ``P_{k-1}^-1`` as ``e' P_{k-1}^-1 e + (zeta_{k-1}' e)^2``, which is (24) because (18)
-    inverted reads ``P_k^-1 = P_{k-1}^-1 + zeta zeta'``: the step then reads ``P_{k-1}^-1`` once, for V and
-    for its own update together. Pass ``zeta_prev = 0`` on a step that does not adapt.
-    """
+def lyapunov(theta_true, theta_hat, P_inv):
+    """The Lyapunov function (24): ``V_k = (theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)``."""
     error = theta_true - theta_hat
-    projection = ordered_dot(zeta_prev, error)
-    # P_inv is symmetric, so its rows are its columns (as P in rls_update).
-    return ordered_dot(error, ordered_dot(P_inv_prev, error)) + projection * projection
+    return ordered_dot(error, ordered_dot(P_inv, error))  # P_inv is symmetric: its rows are its columns
