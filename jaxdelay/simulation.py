@@ -69,9 +69,7 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         history_length = needed
     elif history_length < needed:
         raise ValueError(f"history_length = {history_length} cannot hold the inputs of d = {needed - 2}")
-    theta_true = jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None))(
-        draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n
-    )
+    theta_true = _true_thetas(draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n)
     params = kernel.DrawParams(
         phi=draws["phi"],
         gamma1=draws["gamma1"],
@@ -99,6 +97,10 @@ def _initial_factors(config: RegulatorConfig, P0: np.ndarray) -> tuple[np.ndarra
         return np.broadcast_to(np.eye(n), P0.shape), np.ascontiguousarray(np.diagonal(P0, axis1=1, axis2=2))
     U0, d0 = rls_factored.factors_from_covariance(P0[0])
     return np.broadcast_to(U0, P0.shape), np.broadcast_to(d0, (n_draws, n))
+
+
+# Compiled once per shape: un-jitted, the vmap re-traced on every sweep chunk (a tenth of a sweep's time).
+_true_thetas = jax.jit(jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
 
 
 def _symmetric_inverse(P0: np.ndarray) -> np.ndarray:
