@@ -905,6 +905,7 @@ class _Shrinker:
 
             def score(case, names=tuple(names)):
                 return (sum(_simplicity(name, case[name]) for name in names), case["k0"])
+        axes = {name: [c for c in candidates if _in_region(self.spec, name, c)] for name, candidates in axes.items()}
         return {k: v for k, v in axes.items() if len(v) > 1}, score
 
     def shrink(self, values: dict, row: dict) -> tuple[dict, dict]:
@@ -922,6 +923,28 @@ class _Shrinker:
                     values, row = found
                     dirty = set(groups) - {group}
         return values, row
+
+
+def _in_region(spec: SweepSpec, name: str, value) -> bool:
+    """Whether ``value`` of quantity ``name`` is one the spec itself could draw: a counterexample outside the
+    searched region (a smaller p than the spec's fixed one, say) would answer another question."""
+    data = spec.to_dict()
+    grid = data.get("grid") or {}
+    if name in grid:
+        return value in grid[name]
+    regulator = data.get("regulator", {})
+    if name == "p" and "tau_p" in regulator:  # p follows from tau_p (Assumption 1): no other value
+        return value == spec.p_max
+    table = data if name == "x0" else data["plant"] if name in data.get("plant", {}) else regulator
+    if name not in table:  # derived (d from tau): its own source quantity is checked
+        return True
+    setting = table[name]
+    if not isinstance(setting, Mapping):
+        return value == setting
+    (kind, args), = setting.items()
+    if kind == "choice":
+        return value in args
+    return args[0] <= value <= args[1]
 
 
 def _simplicity(name: str, v) -> float:

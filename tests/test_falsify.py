@@ -238,3 +238,30 @@ def test_testing_imports_and_parses_without_hypothesis():
     need none of it), and the strategies say where to get it."""
     done = subprocess.run([sys.executable, "-c", NO_HYPOTHESIS], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+#: A fixed bound p = 3 with delays up to 9 steps: the first draws with d > p fail; every simpler case the
+#: shrinker tries must still be one this spec could draw (p stays 3, tau inside [0, 0.9], x0 inside its range).
+FIXED_BOUND = """
+seed = 0
+n_draws = 32
+n_steps = 300
+x0 = { uniform = [1.0, 5.0] }
+
+[plant]
+a = 0.5
+b = { uniform = [5.0, 20.0] }
+tau = { uniform = [0.0, 0.9] }
+
+[regulator]
+p = 3
+"""
+
+
+def test_shrinking_stays_inside_the_spec_region():
+    result = testing.falsify(SweepSpec.from_toml_text(FIXED_BOUND), "outcome == converged", max_shrink_runs=4)
+    assert result.found and result.shrink_runs >= 1 and result.reproduced
+    small = result.counterexample
+    assert small["p"] == 3, "p is fixed by the spec"
+    assert 0.0 <= small["tau"] <= 0.9 and 5.0 <= small["b"] <= 20.0 and 1.0 <= small["x0"] <= 5.0
+    assert small["a"] == 0.5 and small["d"] > small["p"]
