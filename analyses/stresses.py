@@ -30,6 +30,13 @@ STRESSES = {
     "d_after": [0, 1, 2, 3, 4, 5, 6, 7, 8],
 }
 CONTROLLERS = ("paper", "oracle")
+#: Axis labels with units (x and u are the plant's own units; t in seconds, T = 0.1 s).
+LABELS = {
+    "noise_std": "noise_std\n(std of the noise on x, units of x)",
+    "u_max": "u_max\n(|u| <= u_max, units of u)",
+    "drift": "drift\n(a(t) = a + drift t, 1/s^2)",
+    "d_after": "d_after\n(delay from step 200 on; d = 3 before)",
+}
 
 
 def spec(seed: int, size: dict, name: str, controller: str) -> dict:
@@ -75,11 +82,13 @@ def figure(curves: dict) -> Figure:
             axes[1, j].errorbar(x, med, yerr=np.abs(ci.T - med), fmt="o-", capsize=3, label=controller)
         for ax in axes[:, j]:
             ax.set_xticks(np.arange(len(STRESSES[name])), [f"{v:g}" for v in STRESSES[name]], rotation=45, fontsize=8)
-            ax.set_xlabel(name + (" (d = 3 -> d_after, p = 5)" if name == "d_after" else ""))
+            ax.set_xlabel(LABELS[name], fontsize=9)
         axes[0, j].set_ylabel("failure rate, % (Wilson 95%)")
         axes[1, j].set_ylabel("median settling step (95% CI)")
         axes[1, j].set_yscale("log")
         axes[0, j].legend(fontsize=8)
+    fig.suptitle("Stresses around the paper's example (p = 5, d ~ U{0..5}): the paper's regulator against the oracle, "
+                 "same draws", fontsize=10)
     fig.tight_layout()
     return fig
 
