@@ -10,6 +10,14 @@ from __future__ import annotations
 import numpy as np
 
 
+def choice(name: str, value, allowed) -> str:
+    """``value``, which must be one of the strings ``allowed``."""
+    allowed = tuple(allowed)
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+    return value
+
+
 def as_float_array(name: str, value) -> np.ndarray:
     """``value`` as a float64 array whose every entry is finite."""
     try:

@@ -349,7 +349,7 @@ def _add_falsify(subparsers) -> None:
 
 
 def _run_falsify(args, out: TextIO, err: TextIO) -> int:
-    from jaxdelay import sweep, testing
+    from jaxdelay import testing
     from jaxdelay.spec import SweepSpec
 
     _start_jax(args, default_devices=None)

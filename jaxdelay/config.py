@@ -49,8 +49,8 @@ class RegulatorConfig:
     rls: str = "covariance"
 
     def __post_init__(self):
-        _check_choice("projection", self.projection, tuple(kernel.PROJECTIONS))
-        _check_choice("rls", self.rls, tuple(kernel.RLS_FORMS))
+        _validate.choice("projection", self.projection, kernel.PROJECTIONS)
+        _validate.choice("rls", self.rls, kernel.RLS_FORMS)
         p = _validate.non_negative_int("p", self.p)
         fields = {
             "p": p,
@@ -129,11 +129,6 @@ class RegulatorConfig:
             "theta0": np.ascontiguousarray(theta0),
             "P0": np.ascontiguousarray(P0),
         }
-
-
-def _check_choice(name: str, value, allowed: tuple[str, ...]) -> None:
-    if not isinstance(value, str) or value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
 
 
 def _check_covariance(P0: np.ndarray, single_p: int | None) -> None:

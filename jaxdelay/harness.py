@@ -218,8 +218,7 @@ def simulate(plant, config, x0, n_steps: int, *, controller: str = "paper", d_ha
     ``d_after`` (together). Each is a scalar or one value per draw. A stress is compiled in only when
     given. Raises ``ValueError`` naming the argument before anything is computed.
     """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(map(repr, CONTROLLERS))}, got {controller!r}")
+    _validate.choice("controller", controller, CONTROLLERS)
     steps = _validate.non_negative_int("n_steps", n_steps)
     if steps.ndim != 0 or int(steps) < 1:
         raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")

@@ -70,7 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdelay import harness, kernel, paper
+from jaxdelay import _validate, harness, kernel, paper
 from jaxdelay.controllers import CONTROLLERS
 from jaxdelay.plant import delay_bound_steps, zoh
 
@@ -408,9 +408,7 @@ def _theta0(draws: _Draws, regulator: Mapping) -> list[float] | None:
 
 def _controller(controller, d_hat, draws: _Draws, form: str):
     """Check ``controller``, ``d_hat`` and the [stress] combinations; ``(controller, canonical d_hat)``."""
-    controller = _CONTROLLERS[0] if controller is None else controller
-    if not isinstance(controller, str) or controller not in _CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(map(repr, _CONTROLLERS))}, got {controller!r}")
+    controller = _validate.choice("controller", _CONTROLLERS[0] if controller is None else controller, _CONTROLLERS)
     if controller != "fixed_delay_rls":
         if d_hat is not None:
             raise ValueError(f"d_hat applies to controller = 'fixed_delay_rls' only, got controller = {controller!r}")
@@ -445,9 +443,7 @@ def _choices(regulator: Mapping) -> dict[str, str]:
     out = {}
     for name, allowed in _REGULATOR_CHOICES.items():
         if name in regulator:
-            value = regulator[name]
-            if not isinstance(value, str) or value not in allowed:
-                raise ValueError(f"regulator.{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+            value = _validate.choice(f"regulator.{name}", regulator[name], allowed)
             if value != allowed[0]:
                 out[name] = value
     return out

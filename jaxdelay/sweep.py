@@ -17,13 +17,13 @@ after a SIGKILL each chunk is either complete or absent. ``resume=True`` re-read
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import sys
 import time
 from datetime import datetime, timezone
-import functools
 from functools import partial
 from pathlib import Path
 
@@ -100,11 +100,13 @@ class _Engine:
             self.metrics_other_rls = _sharded_metrics(
                 spec.n_steps, self.history_length, settings, tuple(self.devices), self.other_rls)
 
-    def draws(self, indices: np.ndarray, options: kernel.Options | None = None):
-        """Sampled columns (numpy) and the kernel's padded inputs for these draw indices (``options``:
-        whose kernel the inputs are for, default the spec's)."""
-        options = self.options if options is None else options
+    def draws(self, indices: np.ndarray):
+        """Sampled columns (numpy) and the kernel's padded inputs for these draw indices."""
         columns = jax.device_get(self.sample(jnp.asarray(indices, dtype=jnp.int64)))
+        return columns, self.inputs(columns, self.options)
+
+    def inputs(self, columns: dict, options: kernel.Options):
+        """The kernel's padded inputs ``(params, start)`` for sampled columns, for the kernel of ``options``."""
         plant = DiscretePlant(columns["phi"], columns["gamma1"], columns["gamma2"], columns["d"])
         fixed_p = self.spec.theta0 is not None  # a theta0 vector implies one p for every draw
         config = RegulatorConfig(
@@ -118,7 +120,7 @@ class _Engine:
             rls=options.rls,
         )
         params, start, _, _ = build_draws(plant, config, columns["x0"], n=self.n, history_length=self.history_length)
-        return columns, (params, start)
+        return params, start
 
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``len(indices) == self.group`` draws."""
@@ -147,9 +149,9 @@ class _Engine:
         if chosen.size:
             padded = np.concatenate([chosen, np.full(self.group - chosen.size, chosen[0])])
             original = outcome_class(metric_columns["outcome"][chosen])
-            _, (params, start) = self.draws(indices[padded])
+            columns, (params, start) = self.draws(indices[padded])  # sampled once for both re-runs
             nudged = start._replace(x0=start.x0 * (1.0 + X0_NUDGE))
-            _, other_inputs = self.draws(indices[padded], self.other_rls)
+            other_inputs = self.inputs(columns, self.other_rls)
             for rerun in (self.metrics(params, nudged), self.metrics_other_rls(*other_inputs)):
                 outcome = jax.device_get(rerun["outcome"])[: chosen.size]
                 sensitive[chosen] |= outcome_class(outcome) != original
@@ -169,7 +171,6 @@ class _Engine:
             )
         return {"draw": np.asarray(indices, dtype=np.int64), **{name: getattr(info, name) for name in _TRAJECTORY_FIELDS}}
 
-
     def scenario_params(self, columns: dict, indices) -> harness.ScenarioParams:
         """The per-draw ``harness.ScenarioParams`` of these draws (stress columns absent: off)."""
         spec, c = self.spec, columns
@@ -181,6 +182,7 @@ class _Engine:
         if "noise_std" in c:
             values["noise_key"] = harness.noise_keys(spec.seed, QUANTITY_ID["noise_stream"], indices)
         return harness.scenario_params(len(indices), **values)
+
 
 #: The relative change of x0 in the rounding-sensitivity re-run: far below any physical meaning.
 X0_NUDGE = 1e-12
@@ -200,9 +202,10 @@ def _sharded_metrics(n_steps: int, history_length: int, settings: scan_metrics.M
     """The metrics kernel, jitted and sharded over ``devices``; one per static configuration (``options``
     and the issue-8 ``scenario`` included), so repeated sweeps with the same shapes (a falsifier's
     shrinking, a benchmark's repeats) do not trace again."""
-    per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length,
-                         settings=settings, options=options)
-    if scenario is not None:
+    if scenario is None:
+        per_device = partial(scan_metrics.batch_metrics, n_steps=n_steps, history_length=history_length,
+                             settings=settings, options=options)
+    else:
         per_device = partial(harness.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
                              scenario=scenario)
     mesh = Mesh(np.array(devices), ("draws",))
