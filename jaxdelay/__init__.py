@@ -6,13 +6,18 @@ Substitution Approach"). Equation numbers in this package are the paper's.
 
 Importing jaxdelay switches JAX to 64-bit floats process-wide (``jax_enable_x64``): the regulator
 divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draws reach 1e100 before
-they are classified, so float32 is not offered.
+they are classified, so float32 is not offered. It also adds one XLA:CPU setting to ``XLA_FLAGS``
+(``jaxdelay._xla``: the scan over time compiled into one function), which doubles the kernel's speed
+and takes effect only if jaxdelay is imported before JAX computes anything.
 """
 
 import importlib.metadata
 
 import jax
 
+from jaxdelay import _xla
+
+_xla.configure()  # before anything below could start JAX's backend
 jax.config.update("jax_enable_x64", True)
 
 __version__ = importlib.metadata.version("jaxdelay")  # one place: pyproject.toml

@@ -224,31 +224,45 @@ def rollout(params: DrawParams, start: Start, n_steps: int, history_length: int,
     return info
 
 
-#: Batches run in multiples of this many draws (the widest vector of float64s on x86, AVX-512).
-LANES = 8
+#: Draws per block: a batch runs as consecutive blocks of this many draws (the last one padded).
+BLOCK = 64
 
 
 def batched(fn):
-    """Run ``fn``, written for one draw, on batch-first pytrees: draw axis moved last, and back.
+    """Run ``fn``, written for one draw, on batch-first pytrees, in blocks of ``BLOCK`` draws laid out batch-last.
 
     ``fn``'s outputs must each carry the draw axis last (any leaf computed from the draws does). The
-    batch is padded to a multiple of ``LANES`` (copies of its last draw, dropped afterwards): XLA's loops
-    compute whole vectors of draws, and a leftover draw past the last whole vector is computed by scalar
-    code that contracts multiplies and adds into FMAs differently. One ulp of difference becomes 1e-9
-    within 100 steps of this closed loop; padded, a draw's result does not depend on how many draws share
-    its kernel call (tests/test_sweep.py checks chunk sizes 1 to 13).
+    batch is padded to a whole number of blocks (copies of its last draw, dropped afterwards), and the
+    blocks run one after another (``jax.lax.map``), each with its draw axis moved last.
+
+    Why blocks: with the whole scan compiled into one function (``jaxdelay._xla``), a step's cost is
+    its passes over the ``(n, n, B)`` matrices P and P^-1; 64 draws keep them in this machine's L2 cache
+    at every p up to 20, and 64 lanes are whole AVX-512 vectors with no leftover (measured per device,
+    p = 5: 1.5e7 draw-steps/s at 32 draws, 1.7e7 at 64, 1.5e7 at 256, 1.4e7 at 512; benchmarks/README.md).
+    Why always whole blocks: a draw past the last whole vector is computed by scalar code that
+    contracts multiplies and adds into FMAs differently, and one ulp of difference becomes 1e-9 within
+    100 steps of this closed loop. Every draw running in a block of exactly ``BLOCK`` lanes is what makes
+    its result independent of how many draws share its kernel call (tests/test_sweep.py checks chunk
+    sizes 1 to 256).
     """
 
     def run(*args):
         size = jax.tree.leaves(args)[0].shape[0]
-        padding = -size % LANES
+        padding = -size % BLOCK
         if padding:
             args = jax.tree.map(lambda leaf: jnp.concatenate([leaf, jnp.repeat(leaf[-1:], padding, axis=0)]), args)
-        # Batch-last code pairs a draw's scalars (B,) with its vectors (n, B) by broadcasting trailing
-        # axes, which is rank promotion: allowed here whatever the caller's setting.
-        with jax.numpy_rank_promotion("allow"):
-            out = fn(*jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, -1), args))
-        return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0)[:size], out)
+        n_blocks = (size + padding) // BLOCK
+
+        def one_block(block):
+            # Batch-last code pairs a draw's scalars (B,) with its vectors (n, B) by broadcasting trailing
+            # axes, which is rank promotion: allowed here whatever the caller's setting.
+            with jax.numpy_rank_promotion("allow"):
+                out = fn(*jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, -1), block))
+            return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0), out)
+
+        blocks = jax.tree.map(lambda leaf: leaf.reshape(n_blocks, BLOCK, *leaf.shape[1:]), args)
+        out = jax.lax.map(one_block, blocks)
+        return jax.tree.map(lambda leaf: leaf.reshape(n_blocks * BLOCK, *leaf.shape[2:])[:size], out)
 
     return run
 
