@@ -40,7 +40,7 @@ import _common as C  # noqa: E402
 
 DRAWS = [1_000, 3_000, 10_000, 30_000, 100_000, 300_000, 1_000_000]
 STEPS = [100, 300, 1000, 3000]
-CHUNKS = [64, 128, 256, 512, 1024]
+CHUNKS = [64, 256, 1024, 4096]
 
 
 def parse_args(argv=None):
@@ -202,10 +202,10 @@ def main(argv=None) -> int:
             "machine": C.machine(), "versions": C.versions(), "precision": "float64", "p": args.p}
     C.print_header(info)
 
-    from jaxdelay.sweep import default_chunk_size
+    from jaxdelay.sweep import DEFAULT_CHUNK, default_chunk_size
 
     def measure(kind, n_draws, n_steps, chunk_size=None):
-        chunk_size = default_chunk_size(args.p) if chunk_size is None else chunk_size
+        chunk_size = default_chunk_size(n_draws, os.cpu_count()) if chunk_size is None else chunk_size
         config = {"p": args.p, "n_draws": n_draws, "n_steps": n_steps, "chunk_size": chunk_size,
                   "repeats": repeats_for(n_draws * n_steps, args.repeats)}
         r = summarise(run_child(config))
@@ -214,8 +214,8 @@ def main(argv=None) -> int:
         return r
 
     rows = []
-    print(f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk "
-          f"{default_chunk_size(args.p)}); one process per size")
+    print(f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk size, at most "
+          f"{DEFAULT_CHUNK} per device); one process per size")
     print_head()
     for n in args.draws:
         rows.append(measure("draws", n, args.steps))

@@ -95,7 +95,8 @@ class RegulatorConfig:
         """Per-draw settings as float64/int64 arrays, vectors padded to ``n`` (default ``p_max + 3``).
 
         Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
-        ``(n_draws, n)`` and ``P0`` of shape ``(n_draws, n, n)``. Padded entries of ``mask`` and ``theta0``
+        ``(n_draws, n)``, and ``P0`` and its exactly symmetric inverse ``P0_inv`` (for V (24)) of shape
+        ``(n_draws, n, n)``: a scalar P0 is inverted entry by entry, a matrix once, not once per draw. Padded entries of ``mask`` and ``theta0``
         are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
         regressor is zero there, so that block never changes).
         """
@@ -115,11 +116,14 @@ class RegulatorConfig:
         if P0.ndim <= 1:
             scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
             P0 = scale[:, :, None] * np.eye(n)[None]
+            P0_inv = (1.0 / scale)[:, :, None] * np.eye(n)[None]
         else:
             block = np.eye(n)
             # Symmetric to rounding was checked; the kernel needs it exactly (it reads P along either axis).
             block[: P0.shape[0], : P0.shape[0]] = (P0 + P0.T) / 2
+            inverse = np.linalg.inv(block)  # one matrix for every draw (a matrix P0 needs a single p)
             P0 = np.broadcast_to(block, (n_draws, n, n))
+            P0_inv = np.broadcast_to((inverse + inverse.T) / 2, (n_draws, n, n))
         return {
             "p": p,
             "phi_min": np.broadcast_to(np.asarray(self.phi_min, dtype=np.float64), (n_draws,)),
@@ -128,6 +132,7 @@ class RegulatorConfig:
             "mask": mask,
             "theta0": np.ascontiguousarray(theta0),
             "P0": np.ascontiguousarray(P0),
+            "P0_inv": np.ascontiguousarray(P0_inv),
         }
 
 

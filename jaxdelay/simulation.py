@@ -83,7 +83,7 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
     start = kernel.Start(
-        x0=draws["x0"], P0=settings["P0"], P0_inv=_symmetric_inverse(settings["P0"]), theta0=settings["theta0"],
+        x0=draws["x0"], P0=settings["P0"], P0_inv=settings["P0_inv"], theta0=settings["theta0"],
         factors0=_initial_factors(config, settings["P0"]) if config.rls == "ud" else (),
     )
     return params, start, history_length, batch
@@ -101,12 +101,6 @@ def _initial_factors(config: RegulatorConfig, P0: np.ndarray) -> tuple[np.ndarra
 
 # Compiled once per shape: un-jitted, the vmap re-traced on every sweep chunk (a tenth of a sweep's time).
 _true_thetas = jax.jit(jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None)), static_argnums=4)
-
-
-def _symmetric_inverse(P0: np.ndarray) -> np.ndarray:
-    """``P0^-1``, made exactly symmetric: the kernel reads P and P^-1 along either axis (``regulator``)."""
-    inverse = np.linalg.inv(P0)
-    return (inverse + np.swapaxes(inverse, -1, -2)) / 2
 
 
 def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int) -> Trajectory:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import os
 import sys
 import time
@@ -40,16 +39,23 @@ from jaxdelay.results import Results, load_results
 from jaxdelay.simulation import build_draws
 from jaxdelay.spec import QUANTITY_ID, SweepSpec
 
-def default_chunk_size(p_max: int) -> int:
-    """Draws per device per kernel call when none is given: the power of two nearest 2^14 / n^2, in [32, 512].
+#: Draws per device per kernel call by default (``default_chunk_size``).
+DEFAULT_CHUNK = 1024
 
-    A step streams the batch-last ``(n, n, B)`` matrices P and P^-1 (``n = p_max + 3``) through the cache
-    several times; measured on this project's 2-core machine (benchmarks/README.md), throughput per device
-    is best while one matrix stays near 128 KB: 256 draws at p = 5, 128 at p = 10, 32 at p = 20. The
-    chunk size never changes a result, only the speed.
+
+def default_chunk_size(n_draws: int, n_devices: int = 1) -> int:
+    """Draws per device per kernel call when none is given: ``DEFAULT_CHUNK``, fewer for a small sweep.
+
+    The kernel runs a call's draws in blocks of ``kernel.BLOCK``, so the chunk only sets how often the
+    host steps in (sampling, results, the chunk file, the progress bar). Measured on this project's
+    2-core machine (benchmarks/README.md): at 1024 draws per device the host's share of a sweep is about
+    15 % at p = 5, and a call takes 0.03 s (p = 5) to 0.2 s (p = 20). A sweep smaller than one call per
+    device gets just enough whole blocks, not a mostly padded call. The chunk size never changes a
+    result, only the speed.
     """
-    n = p_max + 3
-    return int(min(512, max(32, 2 ** round(math.log2(2**14 / n**2)))))
+    per_device = -(-_check_positive_int("n_draws", n_draws) // _check_positive_int("n_devices", n_devices))
+    return int(min(DEFAULT_CHUNK, -(-per_device // kernel.BLOCK) * kernel.BLOCK))
+
 
 _MANIFEST = "sweep.json"
 _MANIFEST_WAIT_S = 120  # how long processes 1.. wait for process 0 to create the manifest
@@ -255,6 +261,15 @@ def _open_manifest(out: Path, spec: SweepSpec, chunk_size: int, resume: bool, pr
     os.replace(tmp, path)
 
 
+def _manifest_chunk_size(out: Path) -> int | None:
+    """The chunk size of the sweep already in ``out`` (``None`` if there is none or it is unreadable)."""
+    try:
+        chunk_size = json.loads((out / _MANIFEST).read_text()).get("chunk_size")
+    except (OSError, ValueError, AttributeError):
+        return None  # _check_manifest reports what is wrong with it
+    return chunk_size if isinstance(chunk_size, int) and chunk_size >= 1 else None
+
+
 def _check_manifest(path: Path, manifest: dict) -> None:
     try:
         existing = json.loads(path.read_text())
@@ -311,7 +326,7 @@ def run_sweep(
         spec: the study.
         out: directory for crash-safe chunk files and the results (``None``: keep everything in memory).
         chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles);
-            default ``default_chunk_size(spec.p_max)``. It changes the speed, never a result.
+            default: the resumed sweep's, else ``default_chunk_size``. It changes the speed, never a result.
         devices: how many local JAX devices to shard over (default all). On CPU, one XLA device uses one
             core: see ``use_cpu_devices``.
         resume: continue the sweep already in ``out`` (same spec and chunk size), computing only the
@@ -332,9 +347,13 @@ def run_sweep(
 
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
-    chunk_size = default_chunk_size(spec.p_max) if chunk_size is None else _check_positive_int("chunk_size", chunk_size)
     process_index = jax.process_index() if process_index is None else process_index
     process_count = jax.process_count() if process_count is None else _check_positive_int("process_count", process_count)
+    local_devices = _local_devices(devices)
+    if chunk_size is None:
+        chunk_size = (_manifest_chunk_size(Path(out)) if out is not None and resume else None) or default_chunk_size(
+            spec.n_draws, len(local_devices) * process_count)
+    chunk_size = _check_positive_int("chunk_size", chunk_size)
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
     keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
@@ -344,7 +363,7 @@ def run_sweep(
     mine = _my_chunks(n_chunks, process_index, process_count)
     if not mine:
         raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
-    engine = _Engine(spec, chunk_size, _local_devices(devices))
+    engine = _Engine(spec, chunk_size, local_devices)
     fingerprint = spec.fingerprint()
     if out is not None:
         out = Path(out)

@@ -638,10 +638,9 @@ def _column_types(spec: SweepSpec) -> dict[str, np.dtype]:
 
 
 def _run(spec: SweepSpec, devices: int) -> Results:
-    from jaxdelay.sweep import default_chunk_size, run_sweep
+    from jaxdelay.sweep import run_sweep
 
-    chunk_size = max(1, min(default_chunk_size(spec.p_max), -(-spec.n_draws // devices)))
-    return run_sweep(spec, None, chunk_size=chunk_size, devices=devices, progress=False)
+    return run_sweep(spec, None, devices=devices, progress=False)
 
 
 def _row(columns: Mapping[str, np.ndarray], i: int) -> dict:

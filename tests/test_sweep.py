@@ -127,8 +127,20 @@ def test_corrupt_or_foreign_chunk_is_recomputed(tmp_path, baseline):
     chunks[1].write_bytes(chunks[1].read_bytes()[:200])  # truncated
     chunks[2].unlink()  # lost
     os.replace(chunks[4], chunks[3])  # the wrong chunk under this name
-    resumed = sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False, resume=True)
+    # No chunk_size: a resume takes the one the sweep was started with (7; the default would be 64).
+    resumed = sweep.run_sweep(small_spec(), out, devices=1, progress=False, resume=True)
     assert_same_columns(resumed, baseline)
+    assert resumed.metadata["chunk_size"] == 7
+
+
+@pytest.mark.parametrize("n_draws, n_devices, expected", [
+    (1, 1, 64), (64, 1, 64), (65, 1, 128), (40, 2, 64), (300, 2, 192), (10**4, 2, sweep.DEFAULT_CHUNK),
+    (10**6, 1, sweep.DEFAULT_CHUNK),
+])
+def test_default_chunk_is_whole_blocks_and_no_larger_than_the_sweep_needs(n_draws, n_devices, expected):
+    chunk = sweep.default_chunk_size(n_draws, n_devices)
+    assert chunk == expected and chunk % jd.kernel.BLOCK == 0
+    assert chunk * n_devices >= min(n_draws, sweep.DEFAULT_CHUNK * n_devices)
 
 
 @pytest.mark.parametrize(
