@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import kernel, paper, reference
+from jaxdelay import harness, kernel, paper, reference
 
 # Past a large transient this regulator's outcome can hinge on rounding (issue 2: one float64 draw
 # converged in one evaluation order and diverged in another). Kernel and reference are therefore
@@ -167,6 +167,33 @@ def test_random_draws_match_reference(options):
     # The strict comparison is not vacuous: most draws are well conditioned over the whole horizon.
     compared = np.array(compared)
     assert np.median(compared) >= 100 and np.mean(compared >= 10) > 0.9, np.percentile(compared, [10, 50])
+
+
+# Each of 8 draws at BLOCK / 8 lanes of one block: once in every 8-lane vector, at a different position in each.
+LANE_OF = np.array([(lane + lane // 8) % 8 for lane in range(kernel.BLOCK)])
+
+
+@pytest.mark.parametrize("controller, options", [("paper", o) for o in OPTIONS] + [
+    ("oracle", OPTIONS[0]), ("fixed_delay_rls", OPTIONS[0])], ids=[f"paper-{i}" for i in OPTION_IDS] + [
+    "oracle", "fixed_delay_rls"])
+def test_a_draws_result_does_not_depend_on_its_lane(controller, options):
+    """Bitwise: the same draw in different lanes (SIMD vectors, positions in a vector) of one block.
+
+    This is what makes a sweep's results independent of its chunk size (tests/test_sweep.py). It fails
+    with XLA's ``--xla_cpu_prefer_vector_width=512`` (jaxdelay._xla), where some lanes round differently.
+    """
+    plant, config, x0 = random_draws(8, seed=5, **options)
+    lanes = jd.DiscretePlant(*(np.asarray(f)[LANE_OF] for f in plant))
+    lane_config = jd.RegulatorConfig(p=config.p[LANE_OF], phi_min=config.phi_min[LANE_OF],
+                                     gamma_min=config.gamma_min[LANE_OF], P0=config.P0[LANE_OF],
+                                     k0=config.k0[LANE_OF], **options)
+    traj = harness.simulate(lanes, lane_config, x0[LANE_OF], 150, controller=controller)
+    for draw in range(8):
+        same = np.flatnonzero(LANE_OF == draw)
+        for name in ("x", "u", "theta_hat"):
+            runs = getattr(traj, name)[same]
+            for lane, run in zip(same[1:], runs[1:], strict=True):
+                np.testing.assert_array_equal(run, runs[0], err_msg=f"draw {draw}, {name}: lane {lane} vs {same[0]}")
 
 
 def test_padded_run_equals_unpadded():
