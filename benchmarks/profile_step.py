@@ -1,11 +1,16 @@
 """Where one step of the sweep kernel spends its time: XLA:CPU's thunks (fusions, copies) per scan step.
 
-Runs the metrics kernel of ``run_sweep`` on one device for a batch of B draws, records a JAX profiler trace
-of one call and prints, for every thunk that runs once per step, its time per step, with the shape it
-writes. The trace adds a fixed cost to every thunk (about 0.5 us here, visible on a scalar ``wrapped_add``),
-so the small entries are mostly that cost; the large ones are the real work.
+Runs the metrics kernel of ``run_sweep`` on one device for one block of draws (``kernel.BLOCK``), records a
+JAX profiler trace of one call and prints, for every thunk that runs once per step, its time per step,
+with the shape it writes. The trace adds a fixed cost to every thunk (about 0.5 us here, visible on a
+scalar ``wrapped_add``), so the small entries are mostly that cost; the large ones are the real work.
 
-    python benchmarks/profile_step.py --p 5 --batch 256
+With jaxdelay's XLA setting (``jaxdelay._xla``) the whole scan is compiled into one function, which the
+profiler sees as one event; this script therefore runs with XLA's defaults (``JAXDELAY_XLA_DEFAULTS=1``),
+where every fusion of the step is its own thunk. The fusions are the same in both: the one function runs
+them as consecutive loops, without the per-thunk dispatch.
+
+    python benchmarks/profile_step.py --p 5
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import argparse
 import collections
 import gzip
 import json
+import os
 import re
 import sys
 import tempfile
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+os.environ["JAXDELAY_XLA_DEFAULTS"] = "1"  # one thunk per fusion, so the trace shows them (see above)
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
@@ -28,7 +35,8 @@ sys.path.insert(0, str(HERE))
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--p", type=int, default=5)
-    parser.add_argument("--batch", type=int, default=256, help="draws in the kernel call (one device)")
+    parser.add_argument("--batch", type=int, default=64, help="draws in the kernel call (one device); "
+                        "more than one block multiplies every thunk's count")
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--top", type=int, default=25)
     args = parser.parse_args(argv)
@@ -56,7 +64,8 @@ def main(argv=None) -> int:
         if event.get("ph") == "X":
             total[event["name"]] += event["dur"]
             count[event["name"]] += 1
-    per_step = {name: t / args.steps for name, t in total.items() if count[name] == args.steps}
+    calls = args.steps * -(-args.batch // jd.kernel.BLOCK)  # each block runs the scan
+    per_step = {name: t / args.steps for name, t in total.items() if count[name] == calls}
     print(f"p = {args.p} (n = {args.p + 3}), {args.batch} draws, {args.steps} steps, one device: "
           f"{len(per_step)} thunks per step, {sum(per_step.values()):.1f} us per step in them (traced)")
     for name, us in sorted(per_step.items(), key=lambda item: -item[1])[: args.top]:

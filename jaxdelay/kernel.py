@@ -2,14 +2,14 @@
 
 Data layout. ``step`` is written for one draw, and the same code runs a whole batch laid out
 *batch-last*: every leaf gains a trailing draw axis (``x`` of shape ``(B,)``, ``P`` of ``(n, n, B)``;
-see ``regulator``). ``batched`` moves a batch-first pytree's leading draw axis to the end, runs, and
-moves it back. This is not ``jax.vmap``: under vmap the draw axis of the scan carry comes first, so
-the innermost, contiguous axis of every array is an equation index of length ``n = p_max + 3`` (8 at
-p = 5) and XLA's loops run over a handful of elements; batch-last, the innermost axis holds the draws
-and every operation of the step is one long vector operation (``benchmarks/throughput.py`` measures the
-difference). The static quantities are ``n``, the plant's input-history length and the horizon, all
-read from shapes, and ``Options`` (which projection L and which form of RLS (18)): each combination is
-its own compiled kernel.
+see ``regulator``). ``batched`` cuts a batch-first pytree into blocks of ``BLOCK`` draws, moves each
+block's draw axis to the end, runs the blocks one after another and moves the axis back. This is not
+``jax.vmap``: under vmap the draw axis of the scan carry comes first, so the innermost, contiguous axis
+of every array is an equation index of length ``n = p_max + 3`` (8 at p = 5) and XLA's loops run over a
+handful of elements; batch-last, the innermost axis holds the draws and every operation of the step is
+one long vector operation (``benchmarks/throughput.py`` measures the difference). The static quantities
+are ``n``, the plant's input-history length and the horizon, all read from shapes, and ``Options``
+(which projection L and which form of RLS (18)): each combination is its own compiled kernel.
 """
 
 from __future__ import annotations

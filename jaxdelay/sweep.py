@@ -44,17 +44,19 @@ DEFAULT_CHUNK = 1024
 
 
 def default_chunk_size(n_draws: int, n_devices: int = 1) -> int:
-    """Draws per device per kernel call when none is given: ``DEFAULT_CHUNK``, fewer for a small sweep.
+    """Draws per device per kernel call when none is given: at most ``DEFAULT_CHUNK``, whole blocks.
 
     The kernel runs a call's draws in blocks of ``kernel.BLOCK``, so the chunk only sets how often the
     host steps in (sampling, results, the chunk file, the progress bar). Measured on this project's
     2-core machine (benchmarks/README.md): at 1024 draws per device the host's share of a sweep is about
-    15 % at p = 5, and a call takes 0.03 s (p = 5) to 0.2 s (p = 20). A sweep smaller than one call per
-    device gets just enough whole blocks, not a mostly padded call. The chunk size never changes a
-    result, only the speed.
+    15 % at p = 5, and a call takes 0.03 s (p = 5) to 0.2 s (p = 20). The calls a sweep needs at that
+    size share its draws evenly, in whole blocks, so the last call is not mostly padding (3000 draws on
+    two devices: two calls of 768 per device, not 1024). The chunk size never changes a result, only
+    the speed.
     """
     per_device = -(-_check_positive_int("n_draws", n_draws) // _check_positive_int("n_devices", n_devices))
-    return int(min(DEFAULT_CHUNK, -(-per_device // kernel.BLOCK) * kernel.BLOCK))
+    calls = -(-per_device // DEFAULT_CHUNK)
+    return int(-(-per_device // (calls * kernel.BLOCK)) * kernel.BLOCK)
 
 
 _MANIFEST = "sweep.json"

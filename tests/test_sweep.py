@@ -134,13 +134,14 @@ def test_corrupt_or_foreign_chunk_is_recomputed(tmp_path, baseline):
 
 
 @pytest.mark.parametrize("n_draws, n_devices, expected", [
-    (1, 1, 64), (64, 1, 64), (65, 1, 128), (40, 2, 64), (300, 2, 192), (10**4, 2, sweep.DEFAULT_CHUNK),
-    (10**6, 1, sweep.DEFAULT_CHUNK),
+    (1, 1, 64), (64, 1, 64), (65, 1, 128), (40, 2, 64), (300, 2, 192), (3000, 2, 768), (10**4, 2, 1024),
+    (10**6, 1, 1024),
 ])
-def test_default_chunk_is_whole_blocks_and_no_larger_than_the_sweep_needs(n_draws, n_devices, expected):
+def test_default_chunk_is_whole_blocks_and_wastes_less_than_a_block_per_call(n_draws, n_devices, expected):
     chunk = sweep.default_chunk_size(n_draws, n_devices)
-    assert chunk == expected and chunk % jd.kernel.BLOCK == 0
-    assert chunk * n_devices >= min(n_draws, sweep.DEFAULT_CHUNK * n_devices)
+    assert chunk == expected and chunk % jd.kernel.BLOCK == 0 and chunk <= sweep.DEFAULT_CHUNK
+    calls = -(-n_draws // (chunk * n_devices))
+    assert calls * chunk * n_devices - n_draws < calls * n_devices * jd.kernel.BLOCK  # padding: under a block each
 
 
 @pytest.mark.parametrize(
