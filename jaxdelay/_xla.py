@@ -1,19 +1,21 @@
 """The XLA:CPU setting the kernel runs twice as fast with, put into ``XLA_FLAGS`` when jaxdelay is imported.
 
 ``xla_cpu_small_while_loop_byte_threshold`` (a backend option): XLA:CPU runs a while loop as a sequence
-of separately dispatched kernels per iteration ("thunks": 36 fusions and 6 copies per step of this
-scan), unless the loop touches fewer than this many bytes, in which case the whole loop is compiled
-into one function. XLA's threshold is 1 kB; the scan over time touches a few hundred kB. Measured at
-p = 5, one device (benchmarks/README.md, "XLA:CPU settings"): 7.5e6 draw-steps/s at 256 draws with
-XLA's default, 1.2e7 with this setting, 1.5e7 with it in blocks of 64 draws (``kernel.BLOCK``).
+of separately dispatched kernels per iteration ("thunks": 84 per step of this scan at p = 5,
+``benchmarks/profile_step.py``), unless the loop touches fewer than this many bytes, in which case the
+whole loop is compiled into one function. XLA's threshold is 1 kB; the scan over time touches a few
+hundred kB. Measured at p = 5, one device (benchmarks/README.md, "XLA:CPU setting and block size"):
+7.5e6 draw-steps/s at 256 draws with XLA's default, 1.2e7 with this setting, 1.5e7 with it in blocks of
+64 draws (``kernel.BLOCK``).
 
 XLA reads ``XLA_FLAGS`` once, when JAX starts its backend (its first computation), so importing
-jaxdelay first is enough. The setting changes how the loop is scheduled, not what it computes: the
-kernel's tests (against the plain-numpy reference, chunk-size and device invariance) run with it. A
-threshold already in the user's ``XLA_FLAGS`` is left as it is; ``JAXDELAY_XLA_DEFAULTS=1`` leaves
-``XLA_FLAGS`` untouched.
+jaxdelay first is enough. The setting changes how the loop is compiled, not the equations: the
+compiler contracts some multiplies and adds differently, so results move in the last bits (and a
+rounding-sensitive draw can change outcome; analyses/README.md, Notes). The kernel's tests (against the
+plain-numpy reference, lane, chunk-size and device invariance) run with it. A threshold already in the
+user's ``XLA_FLAGS`` is left as it is; ``JAXDELAY_XLA_DEFAULTS=1`` leaves ``XLA_FLAGS`` untouched.
 
-Not set, though faster: ``--xla_cpu_prefer_vector_width=512`` (AVX-512 vectors; 1.25x more draw-steps/s
+Not set, though faster: ``--xla_cpu_prefer_vector_width=512`` (AVX-512 vectors; 1.3x more draw-steps/s
 on top of this setting). With it a draw's rounding depended on its lane in the block (in the
 ``fixed_delay_rls`` controller, lanes 16-23 of 64 differed from the rest in the last bit from step 8),
 so results would depend on how a sweep is chunked.
