@@ -88,7 +88,9 @@ class _Engine:
     def __init__(self, spec: SweepSpec, chunk_size: int, devices):
         self.spec = spec
         self.devices = list(devices)
-        self.group = chunk_size * len(self.devices)  # draws per kernel call
+        # Draws per kernel call: each device's chunk padded on the host to whole blocks (kernel.BLOCK), so
+        # chunk sizes that need the same number of blocks share one compiled kernel (1 to 64 all do).
+        self.call_size = -(-chunk_size // kernel.BLOCK) * kernel.BLOCK * len(self.devices)
         self.n = spec.p_max + 3
         self.history_length = spec.d_max + 2
         self.sample = spec.sample  # jitted and cached by spec.py
@@ -131,7 +133,7 @@ class _Engine:
         return params, start
 
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """Columns (parameters and metrics) for ``len(indices) == self.group`` draws."""
+        """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws."""
         columns, inputs = self.draws(indices)
         if self.scenario is not None:
             inputs = (*inputs, self.scenario_params(columns, indices))
@@ -147,7 +149,7 @@ class _Engine:
 
         A checked draw is re-run twice with a change that should not matter, ``x0 (1 + X0_NUDGE)`` and the
         other form of (18); it is sensitive when either re-run lands in another outcome class
-        (``outcome_class``). The re-runs use the same ``group``-sized kernel calls as the sweep (checked draws
+        (``outcome_class``). The re-runs use the same ``call_size`` kernel calls as the sweep (checked draws
         first, padded with copies of the first), so nothing recompiles and a draw's re-runs do not depend
         on the chunk it is in.
         """
@@ -155,7 +157,7 @@ class _Engine:
         sensitive = np.zeros(checked.shape, bool)
         chosen = np.flatnonzero(checked)
         if chosen.size:
-            padded = np.concatenate([chosen, np.full(self.group - chosen.size, chosen[0])])
+            padded = np.concatenate([chosen, np.full(self.call_size - chosen.size, chosen[0])])
             original = outcome_class(metric_columns["outcome"][chosen])
             columns, (params, start) = self.draws(indices[padded])  # sampled once for both re-runs
             nudged = start._replace(x0=start.x0 * (1.0 + X0_NUDGE))
@@ -391,7 +393,7 @@ def run_sweep(
         wanted = [_chunk_draws(c, chunk_size, spec.n_draws) for c in group]
         indices = np.concatenate(wanted)
         # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
-        padded = np.concatenate([indices, np.full(engine.group - indices.size, indices[-1])])
+        padded = np.concatenate([indices, np.full(engine.call_size - indices.size, indices[-1])])
         computed = engine.run(padded)
         offset = 0
         for chunk, draws in zip(group, wanted, strict=True):

@@ -259,6 +259,9 @@ def test_a_second_sweep_with_the_same_shapes_does_not_compile_again(baseline):
     sweep.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
     again = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
     assert again == compiled
+    # Another chunk size that needs the same number of blocks per call runs the same compiled kernel.
+    sweep.run_sweep(spec, chunk_size=jd.kernel.BLOCK - 1, devices=1, progress=False)
+    assert sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size() == compiled[1]
 
 
 def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
