@@ -193,7 +193,8 @@ def _add_sweep(subparsers) -> None:
     cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
     cmd.add_argument("--chunk-size", type=_whole_number_at_least(1), default=None,
-                     help="draws per device per kernel call (default: the resumed sweep's, else jaxdelay.sweep.default_chunk_size)")
+                     help="draws per device per kernel call (default: the resumed sweep's, else "
+                          "jaxdelay.sweep.default_chunk_size)")
     _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
     cmd.add_argument("--resume", action="store_true", help="continue the sweep already in --out")
     cmd.add_argument("--no-progress", action="store_true", help="no progress bar")

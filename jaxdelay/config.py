@@ -96,8 +96,8 @@ class RegulatorConfig:
 
         Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
         ``(n_draws, n)``, and ``P0`` and its exactly symmetric inverse ``P0_inv`` (for V (24)) of shape
-        ``(n_draws, n, n)``: a scalar P0 is inverted entry by entry, a matrix once, not once per draw. Padded entries of ``mask`` and ``theta0``
-        are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
+        ``(n_draws, n, n)``: a scalar P0 is inverted entry by entry, a matrix once, not once per draw.
+        Padded entries of ``mask`` and ``theta0`` are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
         regressor is zero there, so that block never changes).
         """
         if n is None:

@@ -237,13 +237,14 @@ def batched(fn):
 
     Why blocks: with the whole scan compiled into one function (``jaxdelay._xla``), a step's cost is
     its passes over the ``(n, n, B)`` matrices P and P^-1; 64 draws keep them in this machine's L2 cache
-    at every p up to 20, and 64 lanes are whole AVX-512 vectors with no leftover (measured per device,
-    p = 5: 1.5e7 draw-steps/s at 32 draws, 1.7e7 at 64, 1.5e7 at 256, 1.4e7 at 512; benchmarks/README.md).
-    Why always whole blocks: a draw past the last whole vector is computed by scalar code that
-    contracts multiplies and adds into FMAs differently, and one ulp of difference becomes 1e-9 within
-    100 steps of this closed loop. Every draw running in a block of exactly ``BLOCK`` lanes is what makes
-    its result independent of how many draws share its kernel call (tests/test_sweep.py checks chunk
-    sizes 1 to 256).
+    at every p up to 20 (``python benchmarks/xla_settings.py``, per device, draw-steps/s at p = 5 / 20:
+    1.43e7 / 1.77e6 in blocks of 32, 1.35e7 / 2.27e6 of 64, 1.23e7 / 1.73e6 of 128, 9.9e6 / 1.31e6 of
+    256; below 32 draws XLA's loops stop vectorizing well). Why always whole blocks: a draw past the last
+    whole vector is computed by scalar code that contracts multiplies and adds into FMAs differently, and
+    one ulp of difference becomes 1e-9 within 100 steps of this closed loop. Every draw running in a
+    block of exactly ``BLOCK`` lanes, whose result does not depend on its lane
+    (tests/test_kernel.py), is what makes it independent of how many draws share its kernel call
+    (tests/test_sweep.py checks chunk sizes 1 to 256).
     """
 
     def run(*args):
