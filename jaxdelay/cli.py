@@ -26,8 +26,9 @@ from typing import TextIO
 
 import numpy as np
 
-from jaxdelay import metrics, paper
-from jaxdelay.simulation import simulate
+from jaxdelay.loop import metrics
+from jaxdelay.loop.simulate import simulate
+from jaxdelay.model import paper
 
 __all__ = ["main"]
 
@@ -194,7 +195,7 @@ def _add_sweep(subparsers) -> None:
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
     cmd.add_argument("--chunk-size", type=_whole_number_at_least(1), default=None,
                      help="draws per device per kernel call (default: the resumed sweep's, else "
-                          "jaxdelay.sweep.default_chunk_size)")
+                          "jaxdelay.study.sweep.default_chunk_size)")
     _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
     cmd.add_argument("--resume", action="store_true", help="continue the sweep already in --out")
     cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -229,16 +230,16 @@ def _start_jax(args, default_devices: int | None) -> None:
     """Process-wide JAX setup, before JAX computes anything: compile cache, CPU devices, distributed runtime."""
     import jax
 
-    from jaxdelay import sweep
+    from jaxdelay.study import devices
 
     distributed = tuple(getattr(args, name, None) for name in ("coordinator", "num_processes", "process_id"))
     if any(v is not None for v in distributed) and not all(v is not None for v in distributed):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
     if not args.no_compile_cache:
-        sweep.enable_compilation_cache()
-    devices = args.devices or default_devices
-    if devices is not None:  # None: JAX's own default (one CPU device)
-        sweep.use_cpu_devices(devices)
+        devices.enable_compilation_cache()
+    count = args.devices or default_devices
+    if count is not None:  # None: JAX's own default (one CPU device)
+        devices.use_cpu_devices(count)
     if getattr(args, "coordinator", None) is not None:
         if args.process_id >= args.num_processes:
             raise ValueError(f"--process-id must be in [0, {args.num_processes - 1}], got {args.process_id}")
@@ -268,12 +269,12 @@ def _report(results, out: TextIO) -> None:
 
 
 def _run_sweep(args, out: TextIO, err: TextIO) -> int:
-    from jaxdelay import spec as spec_module
-    from jaxdelay import sweep
+    from jaxdelay.study.spec import SweepSpec, default_spec
+    from jaxdelay.study.sweep import run_sweep
 
     _start_jax(args, default_devices=os.cpu_count() or 1)
-    spec = spec_module.default_spec() if args.config is None else spec_module.SweepSpec.from_toml(args.config)
-    results = sweep.run_sweep(
+    spec = default_spec() if args.config is None else SweepSpec.from_toml(args.config)
+    results = run_sweep(
         spec, args.out, chunk_size=args.chunk_size, resume=args.resume, progress=not args.no_progress,
         keep_trajectories=args.keep_trajectories,
     )
@@ -294,7 +295,7 @@ def _add_show(subparsers) -> None:
 
 
 def _run_show(args, out: TextIO, err: TextIO) -> int:
-    from jaxdelay.results import load_results
+    from jaxdelay.study.results import load_results
 
     path = args.path / "results.npz" if args.path.is_dir() else args.path
     _report(load_results(path), out)
@@ -308,9 +309,9 @@ def _add_merge(subparsers) -> None:
 
 
 def _run_merge(args, out: TextIO, err: TextIO) -> int:
-    from jaxdelay import sweep
+    from jaxdelay.study.store import merge
 
-    results = sweep.merge(args.dir)
+    results = merge(args.dir)
     _report(results, out)
     print(f"wrote {args.dir / 'results.npz'}", file=out)
     _write_sweep_figures(results, args.dir, out)
@@ -350,8 +351,8 @@ def _add_falsify(subparsers) -> None:
 
 
 def _run_falsify(args, out: TextIO, err: TextIO) -> int:
-    from jaxdelay import testing
-    from jaxdelay.spec import SweepSpec
+    from jaxdelay.falsify import falsify
+    from jaxdelay.study.spec import SweepSpec
 
     _start_jax(args, default_devices=None)
     try:
@@ -359,7 +360,7 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
     except OSError as exc:
         raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
     spec = SweepSpec.from_toml_text(text, str(args.config))
-    result = testing.falsify(
+    result = falsify(
         spec, args.require, max_draws=args.max_draws, shrink=not args.no_shrink,
         max_shrink_runs=args.max_shrink_runs, devices=args.devices or 1,
     )
@@ -374,7 +375,7 @@ _COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify)
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``jaxdelay`` parser with one subparser per entry of ``_COMMANDS``."""
-    from jaxdelay import __version__
+    from jaxdelay._version import __version__
 
     parser = _Parser(
         prog="jaxdelay",

@@ -1,18 +1,24 @@
 """A plain-numpy loop reference: one draw, one step at a time, written straight from the paper.
 
 Slow and obvious on purpose: it is the oracle the JAX kernel is tested against. It shares no code with
-the kernel: beta comes from the closed form (13) with powers of phi_hat (the kernel uses a recurrence),
-P_k zeta is a second matrix-vector product as (17) writes it, and every vector has exactly p + 3 entries.
-The options of issue 7 are independent of the kernel's too: the ``P^-1``-metric projection is a primal
-active-set method (the kernel runs a dual one) and the U-D form of (18) a textbook loop.
+the package, and imports nothing of it (tests/test_layout.py checks): beta comes from the closed form (13)
+with powers of phi_hat (the kernel uses a recurrence), P_k zeta is a second matrix-vector product as (17)
+writes it, every vector has exactly p + 3 entries, and the paper's theta_hat_0 and the input checks are
+its own. The options beyond the paper are independent of the kernel's too: the ``P^-1``-metric projection
+is a primal active-set method (the kernel runs a dual one) and the U-D form of (18) a textbook loop with
+its own factorization of P0.
 """
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
-from jaxdelay import rls_factored
-from jaxdelay.config import PAPER_THETA0_PHI, PAPER_THETA0_PSI
+__all__ = ["THETA0_PHI", "THETA0_PSI", "betas", "factorize", "project", "project_metric", "psis", "simulate", "ud_update"]
+
+#: The paper's initial estimate (Section 4): ``theta_hat_0 = [0.1, 0.4, ..., 0.4]``.
+THETA0_PHI, THETA0_PSI = 0.1, 0.4
 
 
 def project(theta, phi_min, gamma_min):
@@ -100,6 +106,24 @@ def ud_update(U, d, z):
     return gain / alpha, U, d
 
 
+def factorize(P):
+    """``(U, d)`` with ``P = U diag(d) U'``, ``U`` unit upper triangular, for a symmetric positive-definite ``P``.
+
+    The textbook recursion from the last column backwards: ``d_j = P_jj - sum_{k>j} d_k U_jk^2`` and
+    ``U_ij = (P_ij - sum_{k>j} d_k U_ik U_jk) / d_j`` for ``i < j``.
+    """
+    P = np.array(P, dtype=np.float64)
+    n = P.shape[0]
+    U, d = np.eye(n), np.zeros(n)
+    for j in range(n - 1, -1, -1):
+        d[j] = P[j, j] - sum(d[k] * U[j, k] ** 2 for k in range(j + 1, n))
+        if not d[j] > 0.0:
+            raise ValueError("P0 must be positive definite")
+        for i in range(j):
+            U[i, j] = (P[i, j] - sum(d[k] * U[i, k] * U[j, k] for k in range(j + 1, n))) / d[j]
+    return U, d
+
+
 def betas(theta):
     """beta_hat_0 .. beta_hat_{p+1} by the closed form (13)."""
     phi, psi = theta[0], theta[1:]
@@ -133,12 +157,13 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
     ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
     ``projected`` (L changed the RLS estimate at step k).
     """
+    _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
     n = p + 3
     P = P0 * np.eye(n) if np.ndim(P0) == 0 else np.array(P0, dtype=np.float64)
     if theta0 is None:
-        theta0 = [PAPER_THETA0_PHI] + [PAPER_THETA0_PSI] * (p + 2)
+        theta0 = [THETA0_PHI] + [THETA0_PSI] * (p + 2)
     if rls == "ud":
-        U, dd = rls_factored.factors_from_covariance(P)
+        U, dd = factorize(P)
 
     def L(theta, P):
         return project(theta, phi_min, gamma_min) if projection == "paper" else project_metric(theta, P, phi_min, gamma_min)
@@ -179,3 +204,27 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
             out[name].append(value)
         x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
     return {name: np.array(values) for name, values in out.items()}
+
+
+def _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls):
+    """The reference's own input checks: ``ValueError`` naming the argument."""
+    for name, value in (("phi", phi), ("gamma1", gamma1), ("gamma2", gamma2), ("x0", x0)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not np.isfinite(value):
+            raise ValueError(f"{name} must be a finite real number, got {value!r}")
+    for name, value, low in (("d", d, 0), ("p", p, 0), ("k0", k0, 0), ("n_steps", n_steps, 1)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+            raise ValueError(f"{name} must be a whole number >= {low}, got {value!r}")
+    for name, value in (("phi_min", phi_min), ("gamma_min", gamma_min)):
+        if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    if np.ndim(P0) == 0:
+        if not (np.isfinite(P0) and P0 > 0):
+            raise ValueError(f"P0 must be > 0 (a scalar, meaning P0 I) or a (p + 3)-square matrix, got {P0!r}")
+    elif np.shape(P0) != (p + 3, p + 3) or not np.array_equal(np.asarray(P0), np.asarray(P0).T):
+        raise ValueError(f"P0 must be a symmetric ({p + 3}, {p + 3}) matrix, got shape {np.shape(P0)}")
+    if theta0 is not None and (np.shape(theta0) != (p + 3,) or not np.all(np.isfinite(theta0))):
+        raise ValueError(f"theta0 must be {p + 3} finite numbers, got {theta0!r}")
+    if projection not in ("paper", "metric"):
+        raise ValueError(f"projection must be 'paper' or 'metric', got {projection!r}")
+    if rls not in ("covariance", "ud"):
+        raise ValueError(f"rls must be 'covariance' or 'ud', got {rls!r}")

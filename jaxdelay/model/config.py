@@ -1,4 +1,4 @@
-"""Regulator settings, checked once when they are made."""
+"""Regulator settings, checked once when they are made, and their padded per-draw arrays."""
 
 from __future__ import annotations
 
@@ -6,7 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxdelay import _validate, kernel
+from jaxdelay import _validate
+from jaxdelay.options import Options
+
+__all__ = ["PAPER_THETA0_PHI", "PAPER_THETA0_PSI", "RegulatorConfig", "padded_settings"]
 
 # The paper's initial estimate (Section 4): phi_hat_0 = 0.1 and every psi_hat_0 = 0.4.
 PAPER_THETA0_PHI = 0.1
@@ -32,9 +35,9 @@ class RegulatorConfig:
         k0: the step up to which adaptation is held (17)-(18), a whole number ``>= 0``.
         projection: ``"paper"`` (default): L as the paper writes it, (19), (21), (22), clipping each
             component; ``"metric"``: the projection onto the same feasible set in the ``P_k^-1`` metric, which
-            makes (27) true so that V (24) cannot rise (beyond the paper; ``jaxdelay.metric_projection``).
+            makes (27) true so that V (24) cannot rise (beyond the paper; ``jaxdelay.model.metric_projection``).
         rls: ``"covariance"`` (default): (18) as written; ``"ud"``: Bierman's U-D factorized form, equal in
-            exact arithmetic and positive definite by construction (``jaxdelay.rls_factored``).
+            exact arithmetic and positive definite by construction (``jaxdelay.model.rls_ud``).
 
     ``projection`` and ``rls`` are one choice for every draw: each combination compiles its own kernel.
     """
@@ -49,8 +52,7 @@ class RegulatorConfig:
     rls: str = "covariance"
 
     def __post_init__(self):
-        _validate.choice("projection", self.projection, kernel.PROJECTIONS)
-        _validate.choice("rls", self.rls, kernel.RLS_FORMS)
+        Options(self.projection, self.rls)  # checks both strings
         p = _validate.non_negative_int("p", self.p)
         fields = {
             "p": p,
@@ -75,9 +77,9 @@ class RegulatorConfig:
             object.__setattr__(self, name, value if value.ndim else int(value))
 
     @property
-    def options(self) -> kernel.Options:
+    def options(self) -> Options:
         """The static kernel choices of this config."""
-        return kernel.Options(projection=self.projection, rls=self.rls)
+        return Options(projection=self.projection, rls=self.rls)
 
     def per_draw_fields(self) -> dict[str, np.ndarray]:
         """The settings that may hold one value per draw, by name, as arrays (for batch-size checks)."""
@@ -92,48 +94,59 @@ class RegulatorConfig:
         return int(np.max(self.p))
 
     def padded_arrays(self, n_draws: int, n: int | None = None) -> dict[str, np.ndarray]:
-        """Per-draw settings as float64/int64 arrays, vectors padded to ``n`` (default ``p_max + 3``).
-
-        Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
-        ``(n_draws, n)``, and ``P0`` and its exactly symmetric inverse ``P0_inv`` (for V (24)) of shape
-        ``(n_draws, n, n)``: a scalar P0 is inverted entry by entry, a matrix once, not once per draw.
-        Padded entries of ``mask`` and ``theta0`` are 0 and the padded block of ``P0`` is the identity (any positive-definite block would do: the
-        regressor is zero there, so that block never changes).
-        """
+        """Per-draw settings as float64/int64 arrays, vectors padded to ``n`` (default ``p_max + 3``);
+        see ``padded_settings``."""
         if n is None:
             n = self.p_max + 3
         elif n < self.p_max + 3:
             raise ValueError(f"padded length n = {n} is shorter than p_max + 3 = {self.p_max + 3}")
-        p = np.broadcast_to(self.p, (n_draws,)).astype(np.int64)
-        index = np.arange(n)
-        mask = (index[None, :] < (p[:, None] + 3)).astype(np.float64)
-        if self.theta0 is None:
-            theta0 = np.where(index == 0, PAPER_THETA0_PHI, PAPER_THETA0_PSI)[None, :] * mask
-        else:
-            theta0 = np.asarray(self.theta0, dtype=np.float64)
-            theta0 = np.broadcast_to(np.pad(theta0, (0, n - theta0.size)), (n_draws, n))
-        P0 = np.asarray(self.P0, dtype=np.float64)
-        if P0.ndim <= 1:
-            scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
-            P0 = scale[:, :, None] * np.eye(n)[None]
-            P0_inv = (1.0 / scale)[:, :, None] * np.eye(n)[None]
-        else:
-            block = np.eye(n)
-            # Symmetric to rounding was checked; the kernel needs it exactly (it reads P along either axis).
-            block[: P0.shape[0], : P0.shape[0]] = (P0 + P0.T) / 2
-            inverse = np.linalg.inv(block)  # one matrix for every draw (a matrix P0 needs a single p)
-            P0 = np.broadcast_to(block, (n_draws, n, n))
-            P0_inv = np.broadcast_to((inverse + inverse.T) / 2, (n_draws, n, n))
-        return {
-            "p": p,
-            "phi_min": np.broadcast_to(np.asarray(self.phi_min, dtype=np.float64), (n_draws,)),
-            "gamma_min": np.broadcast_to(np.asarray(self.gamma_min, dtype=np.float64), (n_draws,)),
-            "k0": np.broadcast_to(np.asarray(self.k0, dtype=np.int64), (n_draws,)),
-            "mask": mask,
-            "theta0": np.ascontiguousarray(theta0),
-            "P0": np.ascontiguousarray(P0),
-            "P0_inv": np.ascontiguousarray(P0_inv),
-        }
+        return padded_settings(n_draws, n, p=self.p, phi_min=self.phi_min, gamma_min=self.gamma_min, P0=self.P0,
+                               k0=self.k0, theta0=self.theta0)
+
+
+def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, theta0=None) -> dict[str, np.ndarray]:
+    """Per-draw regulator settings as float64/int64 arrays, vectors padded to ``n``, from checked values.
+
+    Each scalar setting is one value or one per draw; ``P0`` a scalar, one scalar per draw, or a matrix
+    (one ``p`` for every draw); ``theta0`` ``None`` (the paper's ``[0.1, 0.4, ..., 0.4]``) or one vector.
+    No checks here: ``RegulatorConfig`` and the sweep spec have made them.
+
+    Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
+    ``(n_draws, n)``, and ``P0`` and its exactly symmetric inverse ``P0_inv`` (for V (24)) of shape
+    ``(n_draws, n, n)``: a scalar P0 is inverted entry by entry, a matrix once, not once per draw.
+    Padded entries of ``mask`` and ``theta0`` are 0 and the padded block of ``P0`` is the identity (any
+    positive-definite block would do: the regressor is zero there, so that block never changes).
+    """
+    p = np.broadcast_to(p, (n_draws,)).astype(np.int64)
+    index = np.arange(n)
+    mask = (index[None, :] < (p[:, None] + 3)).astype(np.float64)
+    if theta0 is None:
+        theta0 = np.where(index == 0, PAPER_THETA0_PHI, PAPER_THETA0_PSI)[None, :] * mask
+    else:
+        theta0 = np.asarray(theta0, dtype=np.float64)
+        theta0 = np.broadcast_to(np.pad(theta0, (0, n - theta0.size)), (n_draws, n))
+    P0 = np.asarray(P0, dtype=np.float64)
+    if P0.ndim <= 1:
+        scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
+        P0 = scale[:, :, None] * np.eye(n)[None]
+        P0_inv = (1.0 / scale)[:, :, None] * np.eye(n)[None]
+    else:
+        block = np.eye(n)
+        # Symmetric to rounding was checked; the kernel needs it exactly (it reads P along either axis).
+        block[: P0.shape[0], : P0.shape[0]] = (P0 + P0.T) / 2
+        inverse = np.linalg.inv(block)  # one matrix for every draw (a matrix P0 needs a single p)
+        P0 = np.broadcast_to(block, (n_draws, n, n))
+        P0_inv = np.broadcast_to((inverse + inverse.T) / 2, (n_draws, n, n))
+    return {
+        "p": p,
+        "phi_min": np.broadcast_to(np.asarray(phi_min, dtype=np.float64), (n_draws,)),
+        "gamma_min": np.broadcast_to(np.asarray(gamma_min, dtype=np.float64), (n_draws,)),
+        "k0": np.broadcast_to(np.asarray(k0, dtype=np.int64), (n_draws,)),
+        "mask": mask,
+        "theta0": np.ascontiguousarray(theta0),
+        "P0": np.ascontiguousarray(P0),
+        "P0_inv": np.ascontiguousarray(P0_inv),
+    }
 
 
 def _check_covariance(P0: np.ndarray, single_p: int | None) -> None:

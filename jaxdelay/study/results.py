@@ -15,24 +15,17 @@ import json
 import os
 import secrets
 import zipfile
-from dataclasses import dataclass
-
 import numpy as np
 
-from jaxdelay.metrics import OUTCOMES
-from jaxdelay.stats import quantile, wilson_interval
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.summary import SUMMARY_KEYS, Summary, summarize
 
-__all__ = ["Results", "Summary", "load_results"]
+__all__ = ["Results", "load_results"]
 
 _FORMAT = {"format": "jaxdelay.results", "version": 1}
 _RESERVED = ("__format__", "__spec__", "__metadata__", "__grid__")
 _TRAJ_PREFIX = "traj_"
 _REQUIRED = ("outcome", "settle_step")
-_QUANTILE_KEYS = ("settle_median", "settle_p90", "peak_ratio_median", "peak_ratio_p90")
-# Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
-_SUMMARY_KEYS = frozenset(
-    ("cell", "n", *_QUANTILE_KEYS, *(f"{o}_{s}" for o in OUTCOMES for s in ("count", "rate", "low", "high")))
-)
 
 
 # --- validation helpers ---------------------------------------------------------------------------------
@@ -83,7 +76,7 @@ class Results:
 
     Args:
         columns: name -> 1-D array, all of one length (the number of draws, which may be 0). Required:
-            ``"outcome"`` (integer index into :data:`jaxdelay.metrics.OUTCOMES`) and ``"settle_step"``
+            ``"outcome"`` (integer index into :data:`jaxdelay.loop.metrics.OUTCOMES`) and ``"settle_step"``
             (integer, ``-1`` = not settled; ``>= 0`` wherever the outcome is ``converged``). Checked when
             present: ``"draw"`` (integer, unique), ``"cell"`` (integer index into the row-major grid; 0
             without a grid), ``"peak_ratio"`` (finite).
@@ -159,7 +152,7 @@ class Results:
         for name, values in pairs:
             if not isinstance(name, str) or not name:
                 raise ValueError(f"grid axis names must be non-empty strings, got {name!r}")
-            if name in _SUMMARY_KEYS:
+            if name in SUMMARY_KEYS:
                 raise ValueError(f"grid axis name {name!r} clashes with a summary column; rename the axis")
             if isinstance(values, str) or not hasattr(values, "__iter__"):
                 raise ValueError(f"grid axis {name!r} values must be a sequence, got {values!r}")
@@ -221,7 +214,7 @@ class Results:
         )
 
     def outcome_names(self) -> np.ndarray:
-        """The outcome of each draw as a string from :data:`~jaxdelay.metrics.OUTCOMES`."""
+        """The outcome of each draw as a string from :data:`~jaxdelay.loop.metrics.OUTCOMES`."""
         return np.asarray(OUTCOMES)[self.columns["outcome"]]
 
     def equals(self, other) -> bool:
@@ -390,50 +383,9 @@ class Results:
         return frame
 
     def summary(self, confidence: float = 0.95) -> Summary:
-        """Outcome rates with Wilson intervals and settling / peak-ratio quantiles, overall and per grid cell.
-
-        See :class:`Summary` for the row layout. Per-cell rows are given only when there is a grid, for every
-        cell of it (an empty cell has ``n == 0`` and ``None`` rates).
-        """
-        rows = [self._summary_row(np.arange(len(self)), None, confidence)]
-        if self.grid_axes:
-            shape = _grid_shape(self.grid_axes)
-            cell = self.columns["cell"]
-            order = np.argsort(cell, kind="stable")
-            bounds = np.searchsorted(cell[order], np.arange(int(np.prod(shape)) + 1))
-            for c in range(int(np.prod(shape))):
-                rows.append(self._summary_row(order[bounds[c] : bounds[c + 1]], c, confidence))
-        return Summary(rows=rows, grid_axes=list(self.grid_axes), confidence=float(confidence))
-
-    def _summary_row(self, idx: np.ndarray, cell: int | None, confidence: float) -> dict:
-        row: dict = {"cell": cell}
-        if self.grid_axes:
-            position = np.unravel_index(cell, _grid_shape(self.grid_axes)) if cell is not None else None
-            for a, (name, values) in enumerate(self.grid_axes):
-                row[name] = None if position is None else values[int(position[a])]
-        n = int(idx.size)
-        row["n"] = n
-        outcome = self.columns["outcome"][idx]
-        counts = np.bincount(outcome.astype(np.int64), minlength=len(OUTCOMES))
-        low, high = wilson_interval(counts, n, confidence)
-        for o, name in enumerate(OUTCOMES):
-            row[f"{name}_count"] = int(counts[o])
-            row[f"{name}_rate"] = float(counts[o] / n) if n else None
-            row[f"{name}_low"] = float(low[o])
-            row[f"{name}_high"] = float(high[o])
-        settle = self.columns["settle_step"][idx][outcome == OUTCOMES.index("converged")]
-        row["settle_median"] = quantile(settle, 0.5)
-        row["settle_p90"] = quantile(settle, 0.9)
-        ratio = self.columns["peak_ratio"][idx] if "peak_ratio" in self.columns else np.zeros(0)
-        row["peak_ratio_median"] = quantile(ratio, 0.5)
-        row["peak_ratio_p90"] = quantile(ratio, 0.9)
-        if "sensitive" in self.columns:  # a sweep with [sensitivity]: the rate is over all the cell's draws
-            k = int(np.count_nonzero(self.columns["sensitive"][idx]))
-            low, high = wilson_interval(k, n, confidence)
-            row.update(sensitive_count=k, sensitive_rate=float(k / n) if n else None, sensitive_low=low,
-                       sensitive_high=high,
-                       sensitivity_checked_count=int(np.count_nonzero(self.columns["sensitivity_checked"][idx])))
-        return row
+        """Outcome rates with Wilson intervals and settling / peak-ratio quantiles, overall and per grid cell
+        (``jaxdelay.study.summary.summarize``)."""
+        return summarize(self.columns, self.grid_axes, confidence)
 
 
 def _arrays_equal(a: dict, b: dict) -> bool:
@@ -494,67 +446,3 @@ def load_results(path) -> Results:
 
 class _NotResults(Exception):
     pass
-
-
-# --- Summary ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Summary:
-    """A sweep's summary table. ``rows[0]`` is over all draws (``cell`` and grid values ``None``), then one row
-    per grid cell.
-
-    Each row (a dict of Python scalars / ``None``, never NaN) has ``cell``, one key per grid axis with the
-    cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if
-    ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
-    step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
-    no value to take a quantile of. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
-    ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``, ``sensitive_high`` (over all of the row's
-    draws) and ``sensitivity_checked_count`` (draws that were re-run).
-    """
-
-    rows: list
-    grid_axes: list
-    confidence: float = 0.95
-
-    def to_dict(self) -> dict:
-        """A JSON-able dict: ``outcomes``, ``confidence``, ``grid_axes`` as ``[[name, [values]], ...]``, ``rows``."""
-        return {
-            "outcomes": list(OUTCOMES),
-            "confidence": self.confidence,
-            "grid_axes": [[name, list(values)] for name, values in self.grid_axes],
-            "rows": [dict(row) for row in self.rows],
-        }
-
-    def __str__(self) -> str:
-        axes = [name for name, _ in self.grid_axes]
-        sensitivity = bool(self.rows) and "sensitive_count" in self.rows[0]
-        header = ["cell", *axes, "n", *OUTCOMES, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
-        header += ["sensitive (checked)"] if sensitivity else []
-        table = [header]
-        for row in self.rows:
-            cells = ["all" if row["cell"] is None else str(row["cell"])]
-            cells += [_fmt(row[name], "{}") for name in axes]
-            cells.append(str(row["n"]))
-            cells += [_rate(row, o) for o in OUTCOMES]
-            cells += [_fmt(row[k], "{:.1f}") for k in ("settle_median", "settle_p90")]
-            cells += [_fmt(row[k], "{:.3g}") for k in ("peak_ratio_median", "peak_ratio_p90")]
-            if sensitivity:
-                cells.append(_rate(row, "sensitive") + f" ({row['sensitivity_checked_count']})")
-            table.append(cells)
-        widths = [max(len(line[j]) for line in table) for j in range(len(header))]
-        lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
-        title = (
-            f"Outcome rates in % with Wilson {100 * self.confidence:g}% intervals; "
-            "settle = settling step of the converged draws"
-        )
-        return "\n".join([title, *lines])
-
-
-def _rate(row: dict, name: str) -> str:
-    rate = row[f"{name}_rate"]
-    return "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{name}_low']:.1f}, {100 * row[f'{name}_high']:.1f}]"
-
-
-def _fmt(value, spec: str) -> str:
-    return "-" if value is None else spec.format(value)

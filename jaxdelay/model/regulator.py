@@ -20,6 +20,22 @@ import operator
 import jax
 import jax.numpy as jnp
 
+__all__ = [
+    "betas",
+    "control",
+    "lyapunov",
+    "materialize",
+    "ordered_dot",
+    "ordered_sum",
+    "outer",
+    "project",
+    "regressor",
+    "representable",
+    "rls_update",
+    "state_substitution",
+    "true_theta",
+]
+
 
 def ordered_sum(v):
     """Sum over the first axis strictly left to right.

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-from jaxdelay.config import RegulatorConfig
-from jaxdelay.plant import DiscretePlant
+from jaxdelay.model.config import PAPER_THETA0_PHI, PAPER_THETA0_PSI, RegulatorConfig
+from jaxdelay.model.plant import DiscretePlant
+
+__all__ = ["CASES", "GAMMA1", "GAMMA2", "GAMMA_MIN", "K0", "P0", "PHI", "PHI_MIN", "THETA0_PHI", "THETA0_PSI", "X0",
+           "config", "plant"]
 
 #: Plant (45): ``x[k+1] = 1.05 x[k] + 1.0 u[k-d] + 1.1 u[k-d-1]``: unstable (phi > 1) with a
 #: sampled zero at -1.1, outside the unit circle.
@@ -12,6 +15,8 @@ PHI, GAMMA1, GAMMA2 = 1.05, 1.0, 1.1
 X0 = 2.0
 #: Initial covariance of Section 4: ``P0 = 5 I``.
 P0 = 5.0
+#: Initial estimate of Section 4: ``theta_hat_0 = [0.1, 0.4, ..., 0.4]`` (``RegulatorConfig(theta0=None)``).
+THETA0_PHI, THETA0_PSI = PAPER_THETA0_PHI, PAPER_THETA0_PSI
 #: The paper does not state phi_min (Assumption 2). 0.5 admits every plant with ``a T >= -ln 2`` and
 #: leaves a margin of 2x below the example's phi = 1.05.
 PHI_MIN = 0.5

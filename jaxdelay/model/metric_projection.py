@@ -54,12 +54,27 @@ exact no-ops, so its result does not depend on the batch).
 
 from __future__ import annotations
 
-import functools
-import operator
 from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import lax
+
+from jaxdelay.model.regulator import ordered_sum
+
+__all__ = [
+    "STEPS_PER_ENTRY",
+    "VIOLATION_RTOL",
+    "Constraints",
+    "apply_A",
+    "constraints",
+    "feasible",
+    "matvec",
+    "polish",
+    "project_metric",
+    "solve_metric_projection",
+    "solve_spd",
+    "working_set_matrix",
+]
 
 # Steps needed on the benchmark's cases (benchmarks/metric_projection.py): at most 8 of 10 at n = 5,
 # 12 of 16 at n = 8, 19 of 26 at n = 13. Every step adds or drops one constraint.
@@ -69,14 +84,9 @@ STEPS_PER_ENTRY = 2
 VIOLATION_RTOL = 1e-13
 
 
-def _lsum(terms):
-    """``terms[0] + terms[1] + ...`` left to right over the leading axis (fixed association)."""
-    return functools.reduce(operator.add, [terms[j] for j in range(terms.shape[0])])
-
-
-def _matvec(M, v):
+def matvec(M, v):
     """``M v`` over the leading axes of ``M (r, k, ...)`` and ``v (k, ...)``, summed in fixed order."""
-    return _lsum(jnp.stack([M[:, j] * v[j][None] for j in range(v.shape[0])]))
+    return ordered_sum(jnp.stack([M[:, j] * v[j][None] for j in range(v.shape[0])]))
 
 
 def _eye(m, batch_ndim):
@@ -122,8 +132,8 @@ def constraints(P, phi_min, gamma_min, mask):
     batch_shape = mask.shape[1:]
     P_own = P * mask[:, None] * mask[None, :]
     sum_row = jnp.concatenate([jnp.zeros((1,) + batch_shape), mask[1:]])
-    P_s = _matvec(P_own, sum_row)
-    s_P_s = _lsum(sum_row * P_s)
+    P_s = matvec(P_own, sum_row)
+    s_P_s = ordered_sum(sum_row * P_s)
     Q = jnp.concatenate(
         [jnp.concatenate([P_own, P_s[:, None]], axis=1), jnp.concatenate([P_s, s_P_s[None]])[None]], axis=0
     )
@@ -140,7 +150,7 @@ def constraints(P, phi_min, gamma_min, mask):
 
 def apply_A(x, cons):
     """``A x``: the components themselves, then ``s' x``."""
-    return jnp.concatenate([x, _lsum(cons.sum_row * x)[None]])
+    return jnp.concatenate([x, ordered_sum(cons.sum_row * x)[None]])
 
 
 def working_set_matrix(Q, working):
@@ -158,7 +168,7 @@ def polish(theta, cons, working, mask):
     n = theta.shape[0]
     w = working.astype(theta.dtype)
     lam = solve_spd(working_set_matrix(cons.Q, working), w * (cons.c - apply_A(theta, cons)))
-    x = theta + _matvec(cons.Q[:n], lam)
+    x = theta + matvec(cons.Q[:n], lam)
     x = jnp.where(working[:n], cons.c[:n], x)
     return jnp.where(mask > 0, x, 0.0), lam
 
@@ -174,20 +184,20 @@ def _active_set_step(carry, cons, n):
     batch_ndim = x.ndim - 1
     inf = jnp.inf
     slack = apply_A(x, cons) - cons.c
-    has_current = _lsum(current) > 0.0
+    has_current = ordered_sum(current) > 0.0
     violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
     q_diag = jnp.stack([cons.Q[i, i] for i in range(m)])
     score = jnp.where(violated, slack / jnp.sqrt(jnp.where(cons.enabled, q_diag, 1.0)), inf)
     picked = _one_hot(jnp.argmin(score, axis=0), m, batch_ndim) * jnp.any(violated, axis=0)[None]
     current = jnp.where(has_current[None], current, picked)
-    running = _lsum(current) > 0.0
+    running = ordered_sum(current) > 0.0
 
     w = working.astype(x.dtype)
-    q_p = _matvec(cons.Q, current)  # Q e_p, exact: one non-zero term
+    q_p = matvec(cons.Q, current)  # Q e_p, exact: one non-zero term
     r = solve_spd(working_set_matrix(cons.Q, working), w * q_p)  # N* n_p: the multipliers' rate
-    z = q_p[:n] - _matvec(cons.Q[:n], r)  # H n_p: the primal direction
-    curvature = _lsum(current * apply_A(z, cons))  # n_p' H n_p, the Schur complement of Q_WW
-    slack_p = _lsum(current * slack)
+    z = q_p[:n] - matvec(cons.Q[:n], r)  # H n_p: the primal direction
+    curvature = ordered_sum(current * apply_A(z, cons))  # n_p' H n_p, the Schur complement of Q_WW
+    slack_p = ordered_sum(current * slack)
     with_p = working | (current > 0.0)
     dependent = with_p[n] & jnp.all(with_p[1:n] | ~cons.enabled[1:n], axis=0)
     full_possible = ~dependent & (curvature > 0.0)
@@ -226,7 +236,7 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, max_steps=Non
         x, _, working, current = carry
         slack = apply_A(x, cons) - cons.c
         still_violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
-        return (_lsum(current) != 0.0) | jnp.any(still_violated, axis=0)
+        return (ordered_sum(current) != 0.0) | jnp.any(still_violated, axis=0)
 
     # Most projections need one to three steps of the 2 n allowed; a step on a finished draw changes
     # nothing (no constraint picked, no move), so stopping once every draw of the batch has finished gives
@@ -244,7 +254,7 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, max_steps=Non
 def feasible(theta, phi_min, gamma_min, mask):
     """Whether ``theta`` is in K, tested exactly (the sum in the same order as ``apply_A``)."""
     psi_ok = jnp.all((theta[1:] >= 0.0) | (mask[1:] == 0.0), axis=0)
-    return (theta[0] >= phi_min) & psi_ok & (_lsum(mask[1:] * theta[1:]) >= gamma_min)
+    return (theta[0] >= phi_min) & psi_ok & (ordered_sum(mask[1:] * theta[1:]) >= gamma_min)
 
 
 def project_metric(theta, P, phi_min, gamma_min, mask, *, max_steps=None):

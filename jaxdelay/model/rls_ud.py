@@ -1,4 +1,4 @@
-"""The RLS covariance update (18) in Bierman's U-D factorised form (issue 7).
+"""The RLS covariance update (18) in Bierman's U-D factorised form.
 
 ``P = U diag(d) U'`` with ``U`` unit upper triangular and ``d > 0``. Bierman's measurement update
 (Bierman 1977, "Factorization Methods for Discrete Sequential Estimation", ch. V) with unit
@@ -32,8 +32,10 @@ identity block exactly.
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["covariance", "factors_from_covariance", "factors_from_diagonal", "rls_update", "ud_update"]
 
 
 def factors_from_diagonal(p0_diagonal):

@@ -19,6 +19,8 @@ import numpy as np
 
 from jaxdelay import _validate
 
+__all__ = ["DiscretePlant", "delay_bound_steps", "discretize", "zoh"]
+
 # tau / T computed in floating point misses an integer by a few ulps (0.3 / 0.1 = 2.9999999999999996).
 # A quotient that close to an integer is taken as that integer, so tau = 3 T means d = 3, eps = 0 and not
 # d = 2, eps = T - 1e-17. 8 ulps covers the division plus the rounding of tau and T themselves.

@@ -1,0 +1,418 @@
+"""The falsifier: run a spec's region through the sweep engine, find the draws that break a requirement, and
+shrink the first to a simpler one that still breaks it.
+
+``falsify(spec, predicate)`` evaluates the predicate (a requirement every draw must meet) on the per-draw
+columns (a safe expression such as ``"settle_step >= 0 and peak_ratio < 1e3"``, see
+``jaxdelay.falsify.predicate.parse_predicate``, or a callable), returns the draws that violate it, and shrinks
+the first violation (smaller ``d``, ``p`` and ``|x0|``, parameters with fewer significant digits) by re-running
+small fixed-value specs through the same engine. ``spec_toml`` writes the single-draw spec that reproduces
+the counterexample. ``jaxdelay falsify CONFIG.toml --require EXPR`` is its command line (exit code 1 when a
+counterexample exists, 0 when none does, 2 for a bad spec or requirement).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
+from functools import partial
+
+import jax
+import numpy as np
+
+from jaxdelay.falsify.predicate import parse_predicate
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.model import paper
+from jaxdelay.study.engine import column_dtypes
+from jaxdelay.study.results import Results
+from jaxdelay.study.schema import QUANTITIES
+from jaxdelay.study.spec import SweepSpec
+from jaxdelay.study.sweep import run_sweep
+
+__all__ = ["FalsifyResult", "falsify", "spec_toml"]
+
+
+#: The per-draw settings a fixed-value spec needs, per plant form (``theta0`` travels separately).
+_REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
+
+
+def _plant_names(spec: SweepSpec) -> tuple[str, ...]:
+    if spec.form == "discrete":
+        return ("phi", "gamma1", "gamma2", "d")
+    if "tau" in spec.plant:
+        return ("a", "b", "tau")
+    return ("a", "b", "d", "delay_fraction")
+
+
+def _run(spec: SweepSpec, devices: int) -> Results:
+    return run_sweep(spec, None, devices=devices, progress=False)
+
+
+def _row(columns: Mapping[str, np.ndarray], i: int) -> dict:
+    return {name: col[i].item() for name, col in columns.items()}
+
+
+def _fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | None = None) -> SweepSpec:
+    """A spec with every quantity fixed at ``values``, except ``axes`` (name -> candidate list) as a grid."""
+    axes = dict(axes or {})
+    plant_names = _plant_names(base)
+    plant = {k: values[k] for k in plant_names if k not in axes}
+    regulator = {k: values[k] for k in _REGULATOR_NAMES if k not in axes}
+    if base.theta0 is not None:
+        regulator["theta0"] = list(base.theta0)
+    mapping = {"seed": base.seed, "n_steps": base.n_steps, "T": base.T, "plant": plant, "regulator": regulator,
+               "metrics": dict(base.metrics)}
+    if "x0" not in axes:
+        mapping["x0"] = values["x0"]
+    if axes:
+        mapping["grid"] = {"replicates": 1, **axes}
+    else:
+        mapping["n_draws"] = 1
+    return SweepSpec.from_dict(mapping)
+
+
+def _sig_digits(v: float) -> int:
+    """How many significant decimal digits ``v`` needs to be written exactly (0 for 0)."""
+    if v == 0 or not math.isfinite(v):
+        return 0
+    return next(digits for digits in range(1, 18) if float(f"{v:.{digits - 1}e}") == v)
+
+
+def _rounded(v: float, max_digits: int = 6) -> list[float]:
+    out = []
+    for digits in range(1, max_digits + 1):
+        r = float(f"{v:.{digits - 1}e}")
+        if r != v and r not in out:
+            out.append(r)
+    return out
+
+
+def _admits(name: str, v) -> bool:
+    q = QUANTITIES[name]
+    if not math.isfinite(float(v)):
+        return False
+    return q.support.admits(float(v), float(v), True)
+
+
+#: Settings whose paper default counts as simpler than any other value while shrinking.
+_DEFAULTS = {"phi_min": paper.PHI_MIN, "gamma_min": paper.GAMMA_MIN, "P0": paper.P0, "gamma2": 0.0,
+             "delay_fraction": 0.0}
+
+
+def _float_candidates(name: str, v: float) -> list[float]:
+    """Simpler values for one real parameter, simplest first: its default or zero, then fewer digits."""
+    out = [v]
+    if name in _DEFAULTS and _DEFAULTS[name] != v:
+        out.append(_DEFAULTS[name])
+    out += [r for r in _rounded(v) if r not in out]
+    return [c for c in out if _admits(name, c)]
+
+
+def _int_candidates(v: int, limit: int = 12) -> list[int]:
+    """Whole numbers 0..v, thinned to about ``limit`` (always 0, 1, 2, v - 1 and v)."""
+    if v + 1 <= limit:
+        return list(range(v + 1))
+    keep = {0, 1, 2, 3, v // 4, v // 2, (3 * v) // 4, v - 2, v - 1, v}
+    return sorted(k for k in keep if 0 <= k <= v)
+
+
+def _x0_candidates(v: float) -> list[float]:
+    """Smaller or rounder initial states of the same sign, and v itself."""
+    sign = -1.0 if v < 0 else 1.0
+    magnitude = abs(v)
+    out = {v, 0.0}
+    for m in (1e-3, 1e-2, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 100.0):
+        if m < magnitude:
+            out.add(sign * m)
+    out.update(_rounded(v, 2))
+    return sorted(out, key=lambda c: (abs(c), _sig_digits(c)))
+
+
+@dataclasses.dataclass(frozen=True)
+class FalsifyResult:
+    """What ``falsify`` found.
+
+    Attributes:
+        predicate: the requirement's text (or the callable's name).
+        n_draws: draws run; ``n_failures`` of them violate the requirement.
+        results: every draw run (a ``Results``); ``failures`` is its selection of the violating draws.
+        first_failure: parameters and metrics of the lowest-index violating draw, or ``None``.
+        counterexample: the shrunk, simplest violating case found: a dict of its parameters (the spec's
+            own plant form, ``x0``, ``p``, ``phi_min``, ``gamma_min``, ``P0``, ``k0``) followed by its metrics;
+            ``None`` when nothing fails. Without shrinking it is ``first_failure``.
+        counterexample_spec: a single-draw ``SweepSpec`` with those fixed values, which reproduces it.
+        shrink_runs: engine runs spent shrinking.
+        reproduced: whether the single-draw spec still violates the requirement (a draw past a large
+            transient can hinge on rounding, and the shrink runs pad vectors differently from the region).
+    """
+
+    predicate: str
+    n_draws: int
+    results: Results
+    failures: Results
+    first_failure: dict | None
+    counterexample: dict | None
+    counterexample_spec: SweepSpec | None
+    shrink_runs: int
+    reproduced: bool
+
+    @property
+    def found(self) -> bool:
+        """Whether any draw violates the requirement."""
+        return self.first_failure is not None
+
+    @property
+    def n_failures(self) -> int:
+        return len(self.failures)
+
+    def parameters(self) -> dict | None:
+        """The counterexample's parameters alone (what ``counterexample_spec`` fixes)."""
+        if self.counterexample_spec is None:
+            return None
+        names = (*_plant_names(self.counterexample_spec), "x0", *_REGULATOR_NAMES)
+        return {k: self.counterexample[k] for k in names}
+
+    def report(self) -> str:
+        """A human-readable account: how many draws fail and the minimal counterexample."""
+        if not self.found:
+            return f"no counterexample: all {self.n_draws} draws satisfy {self.predicate!r}"
+        lines = [f"{self.n_failures} of {self.n_draws} draws violate {self.predicate!r}"]
+        params = self.parameters()
+        lines.append(
+            f"minimal counterexample ({self.shrink_runs} shrink runs"
+            f"{'' if self.reproduced else '; NOT reproduced by its single-draw spec: rounding-sensitive'}):"
+        )
+        lines.append("  " + ", ".join(f"{k} = {v!r}" for k, v in params.items()))
+        metrics = {k: v for k, v in self.counterexample.items() if k not in params}
+        lines.append("  " + ", ".join(f"{k} = {_short(v)}" for k, v in metrics.items()))
+        lines.append("reproduce it with this spec:")
+        lines.extend(("  " + line).rstrip() for line in spec_toml(self.counterexample_spec).splitlines())
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.report()
+
+
+def _short(v) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else repr(v)
+
+
+def spec_toml(spec: SweepSpec) -> str:
+    """A spec as TOML text that ``SweepSpec.from_toml_text`` reads back to an equal spec (used to print
+    ``counterexample_spec``)."""
+    data = spec.to_dict()
+    lines = [f"{k} = {_toml_value(data[k])}" for k in ("seed", "n_draws", "n_steps", "T", "x0") if k in data]
+    for table in ("plant", "regulator", "metrics", "grid"):
+        if data.get(table):
+            lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in data[table].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    return repr(v)
+
+
+def _as_predicate(requirement, column_types: Mapping[str, np.dtype]) -> tuple[Callable, str]:
+    if isinstance(requirement, str):
+        predicate = parse_predicate(requirement, column_types)
+        return predicate, predicate.text
+    if callable(requirement):
+        name = getattr(requirement, "__name__", type(requirement).__name__)
+
+        def checked(columns):
+            value = np.asarray(requirement(dict(columns)))
+            n = len(next(iter(columns.values())))
+            if value.shape not in ((n,), ()) or value.dtype != np.bool_:
+                raise ValueError(f"requirement {name} must return a boolean array of shape ({n},), got "
+                                 f"{value.dtype} of shape {value.shape}")
+            return np.broadcast_to(value, (n,))
+
+        # A first check on empty columns of the right names and dtypes, before anything runs; a callable
+        # that cannot take empty columns (np.max, say) is checked on the real ones only.
+        try:
+            with np.errstate(all="ignore"):
+                empty = requirement({k: np.zeros(0, dtype) for k, dtype in column_types.items()})
+        except Exception:  # noqa: BLE001 - any failure here is deferred to the real columns
+            empty = None
+        if empty is not None:
+            checked({k: np.zeros(0, dtype) for k, dtype in column_types.items()})
+        return checked, name
+    raise ValueError(f"requirement must be a string expression or a callable, got {type(requirement).__name__}")
+
+
+def _region(spec: SweepSpec, max_draws: int) -> SweepSpec:
+    """``spec``, or a smaller sample of the same region when it has more than ``max_draws`` draws."""
+    if spec.n_draws <= max_draws:
+        return spec
+    if not spec.grid_axes:
+        return spec.replace(n_draws=max_draws)  # the same first draws: draw i depends only on (seed, i)
+    replicates = max_draws // spec.n_cells
+    if replicates < 1:
+        raise ValueError(f"max_draws = {max_draws} is smaller than the spec's {spec.n_cells} grid cells")
+    mapping = spec.to_dict()
+    mapping.pop("n_draws")
+    mapping["grid"] = {**mapping["grid"], "replicates": replicates}
+    return SweepSpec.from_dict(mapping)
+
+
+class _Shrinker:
+    """Greedy shrinking by grids of fixed-value candidates, one engine run per group of parameters."""
+
+    def __init__(self, spec: SweepSpec, predicate, devices: int, max_runs: int):
+        self.spec, self.predicate, self.devices, self.max_runs = spec, predicate, devices, max_runs
+        self.runs = 0
+        self.plant_names = _plant_names(spec)
+
+    def _try(self, values: dict, axes: dict, score) -> tuple[dict, dict] | None:
+        """Run the grid of ``axes`` around ``values``; the best-scoring violating candidate, or None."""
+        if self.runs >= self.max_runs:
+            return None
+        self.runs += 1
+        results = _run(_fixed_spec(self.spec, values, axes), self.devices)
+        failing = np.flatnonzero(~self.predicate(results.columns))
+        if failing.size == 0:
+            return None
+        rows = [_row(results.columns, int(i)) for i in failing]
+        for row in rows:  # the candidate's own values, as set in the grid
+            row["_values"] = {**values, **{name: row[name] for name in axes}}
+        best = min(rows, key=score)
+        return best.pop("_values"), best
+
+    def _group(self, group: str, values: dict, row: dict):
+        """The candidate axes of one group of parameters, and the score (lower is simpler) of a case."""
+        if group == "delay":  # delay and bound jointly (d + p smallest), with x0 toward zero and round numbers
+            axes = {"x0": _x0_candidates(values["x0"])}
+            if "d" in values:
+                axes["d"] = _int_candidates(int(values["d"]))
+            else:  # tau: the same sub-sample fraction, fewer whole steps
+                steps = _int_candidates(int(row["d"]))
+                axes["tau"] = sorted({max(0.0, values["tau"] - k * self.spec.T) for k in steps})
+            if self.spec.theta0 is None:  # a fixed theta0 vector fixes p
+                axes["p"] = _int_candidates(int(values["p"]))
+
+            def score(case):
+                return (case["d"] + case["p"], case["p"], abs(case["x0"]), _sig_digits(case["x0"]))
+        else:
+            if group == "plant":  # the plant's real parameters (and k0): defaults, zero, fewer digits
+                names = [n for n in self.plant_names if n != "d"]
+            else:  # the regulator's real settings
+                names = ["phi_min", "gamma_min", "P0"]
+            axes = {name: _float_candidates(name, float(values[name])) for name in names}
+            if group == "plant" and int(values["k0"]) > 0:
+                axes["k0"] = sorted({0, 1, int(values["k0"]) // 2, int(values["k0"])})
+
+            def score(case, names=tuple(names)):
+                return (sum(_simplicity(name, case[name]) for name in names), case["k0"])
+        axes = {name: [c for c in candidates if _in_region(self.spec, name, c)] for name, candidates in axes.items()}
+        return {k: v for k, v in axes.items() if len(v) > 1}, score
+
+    def shrink(self, values: dict, row: dict) -> tuple[dict, dict]:
+        """Shrink to a fixed point: a group is retried only after another group changed the case."""
+        groups = ("delay", "plant", "regulator")
+        dirty = set(groups)
+        while dirty and self.runs < self.max_runs:
+            for group in groups:
+                if group not in dirty or self.runs >= self.max_runs:
+                    continue
+                dirty.discard(group)
+                axes, score = self._group(group, values, row)
+                found = self._try(values, axes, score) if axes else None
+                if found is not None and score({**found[1], **found[0]}) < score({**row, **values}):
+                    values, row = found
+                    dirty = set(groups) - {group}
+        return values, row
+
+
+def _in_region(spec: SweepSpec, name: str, value) -> bool:
+    """Whether ``value`` of quantity ``name`` is one the spec itself could draw: a counterexample outside the
+    searched region (a smaller p than the spec's fixed one, say) would answer another question."""
+    data = spec.to_dict()
+    grid = data.get("grid") or {}
+    if name in grid:
+        return value in grid[name]
+    regulator = data.get("regulator", {})
+    if name == "p" and "tau_p" in regulator:  # p follows from tau_p (Assumption 1): no other value
+        return value == spec.p_max
+    table = data if name == "x0" else data["plant"] if name in data.get("plant", {}) else regulator
+    if name not in table:  # derived (d from tau): its own source quantity is checked
+        return True
+    setting = table[name]
+    if not isinstance(setting, Mapping):
+        return value == setting
+    (kind, args), = setting.items()
+    if kind == "choice":
+        return value in args
+    return args[0] <= value <= args[1]
+
+
+def _simplicity(name: str, v) -> float:
+    """Lower is simpler: a default or zero counts 0, otherwise the number of significant digits."""
+    if name in _DEFAULTS and v == _DEFAULTS[name]:
+        return 0.0
+    return float(_sig_digits(float(v)))
+
+
+def falsify(spec: SweepSpec, predicate, *, max_draws: int = 10_000, shrink: bool = True,
+            max_shrink_runs: int = 8, devices: int = 1) -> FalsifyResult:
+    """Search a spec's region for draws that violate ``predicate``, and shrink the first one found.
+
+    Args:
+        spec: the region: every draw of the ``SweepSpec`` (plants, regulators, initial states).
+        predicate: what every draw must satisfy: an expression over the per-draw columns (parameters such
+            as ``d``, ``p``, ``x0``, ``phi`` and metrics such as ``settle_step``, ``outcome``, ``peak_ratio``;
+            see ``parse_predicate``), e.g. ``"outcome == converged and settle_step <= 300"``, or a callable
+            taking the columns dict and returning a boolean array (True where the draw is acceptable).
+        max_draws: at most this many draws are run: without a grid the spec's first ``max_draws`` draws
+            (the same draws, since draw i depends only on the seed and i); with a grid,
+            ``max_draws // n_cells`` replicates of every cell.
+        shrink: shrink the lowest-index violating draw: fixed-value specs with grids of simpler candidates
+            (``d`` and ``p`` down to 0 jointly with ``|x0|`` toward 0 and round numbers, then the plant's
+            and the regulator's real parameters toward the paper's defaults and fewer significant digits)
+            are run through the same engine, keeping the simplest candidate that still violates, until a
+            pass changes nothing or ``max_shrink_runs`` runs are spent. The counterexample's own single-draw
+            spec is then run once more, to confirm it (``reproduced``).
+        devices: local JAX devices for each run.
+
+    Returns:
+        A ``FalsifyResult``; ``result.found`` says whether anything violated the requirement.
+
+    Raises:
+        ValueError: a bad spec, an unsafe or unknown-name expression (before anything runs), or a callable
+            that does not return one boolean per draw.
+    """
+    if not isinstance(spec, SweepSpec):
+        raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    if isinstance(max_draws, bool) or not isinstance(max_draws, (int, np.integer)) or max_draws < 1:
+        raise ValueError(f"max_draws must be a whole number >= 1, got {max_draws!r}")
+    if isinstance(max_shrink_runs, bool) or not isinstance(max_shrink_runs, (int, np.integer)) or max_shrink_runs < 0:
+        raise ValueError(f"max_shrink_runs must be a whole number >= 0, got {max_shrink_runs!r}")
+    predicate, text = _as_predicate(predicate, column_dtypes(spec))
+    region = _region(spec, int(max_draws))
+    results = _run(region, devices)
+    holds = predicate(results.columns)
+    failures = results.select(~holds)
+    if len(failures) == 0:
+        return FalsifyResult(text, len(results), results, failures, None, None, None, 0, True)
+    first = _row(failures.columns, int(np.argmin(failures.columns["draw"])))
+    values = {k: first[k] for k in (*_plant_names(region), "x0", *_REGULATOR_NAMES)}
+    row, runs = first, 0
+    if shrink and max_shrink_runs > 0:
+        shrinker = _Shrinker(region, predicate, devices, int(max_shrink_runs))
+        values, row = shrinker.shrink(values, first)
+        runs = shrinker.runs
+    counterexample_spec = _fixed_spec(region, values)
+    check = _run(counterexample_spec, devices)
+    reproduced = not bool(predicate(check.columns)[0])
+    if reproduced:
+        row = _row(check.columns, 0)
+    metric_names = [k for k in row if k not in values and k not in ("draw", "cell")]
+    counterexample = {**values, **{k: row[k] for k in metric_names}}
+    counterexample["outcome_name"] = OUTCOMES[int(row["outcome"])]
+    return FalsifyResult(text, len(results), results, failures, first, counterexample, counterexample_spec, runs,
+                         reproduced)

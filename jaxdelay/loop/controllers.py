@@ -1,0 +1,279 @@
+"""The controllers that close the loop around the plant (5), each a pure init / step pair the kernel scans.
+
+A controller is a ``Controller(name, init, step)``:
+
+* ``init(params, start, stress, scenario, memory) -> state``: its state before step 0 (a pytree of arrays);
+  ``memory`` is a static length that holds every past input it may need (``>= d_max + 2`` and ``>= n``).
+* ``step(params, stress, scenario, state, x_seen, k) -> (state, u, ControlInfo)``: at step ``k`` it sees
+  ``x_seen`` (the true ``x_k`` plus any measurement noise) and commands ``u_k``. It keeps its own record
+  of what it commanded; an actuator that saturates does not tell it (``jaxdelay.loop.stresses``).
+
+``params`` is ``DrawParams``, ``start`` ``Start``, ``stress`` ``StressParams`` (``None`` when the scenario
+needs none: ``Scenario.needs_stress_params``) and ``scenario`` the static ``jaxdelay.options.Scenario``,
+whose ``options`` choose the projection L and the form of (18). Every function is written for one draw and
+runs batch-last like ``jaxdelay.model.regulator`` (index leading axes only, sum with ``ordered_dot``; no
+``jnp.linalg``). To add a controller, add its name and the options it has to ``jaxdelay.options``, write the
+two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, the sweep engine and
+``simulate`` pick it up by name.
+
+``paper``
+    The paper's regulator ((8), (17)-(18) with L, (13), (9), (15)), ``regulator_step``.
+``oracle``
+    Knows ``phi, gamma1, gamma2, d`` at step 0. Artstein's reduction (1)-(3) for the discrete plant:
+    ``z_k = x_{k+d+1}`` predicted from ``x_k`` and the past inputs with ``u_k = 0``, and
+    ``u_k = -phi z_k / (phi gamma1 + gamma2)``, which is (15) with the true beta_0 of (20): deadbeat on
+    the delay-free state eta of (8), eta_{k+1} = 0. From a zero input history it applies one nonzero
+    input ``u_0`` and ``x_k = 0`` for every ``k >= d + 2`` (exact arithmetic). It does not cancel the
+    sampled zero ``-gamma2 / gamma1`` (a deadbeat law on ``x_{k+d+1}`` alone would, and its input grows
+    like ``(-gamma2/gamma1)^k`` on the paper's plant (45)). It is the lower bound on settling time; it
+    tracks neither drift nor a delay change.
+``fixed_delay_rls``
+    Certainty equivalence with a guessed delay ``d_hat``: RLS (17)-(18) without L on the 3 parameters of
+    ``x_{k+1} = phi x_k + gamma1 u_{k-d_hat} + gamma2 u_{k-d_hat-1}`` (in either form of (18)), and the
+    oracle's law with the estimates. Its guards use only what the paper's regulator is told:
+    ``phi_hat >= phi_min`` ((19), Assumption 2) and a denominator ``phi_hat gamma1_hat + gamma2_hat >=
+    min(phi_min, 1) gamma_min``, the smallest value Assumptions 2-3 allow for nonnegative gains (the sign
+    knowledge L (21) uses). ``projected`` in its output means a guard acted. Its initial estimate is the
+    paper's theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]``, its covariance ``P0 I_3``, and it adapts
+    for ``k > k0``, as the paper's regulator does.
+
+``ControlInfo`` feeds the metrics: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state
+``z_k`` for the others; ``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true
+theta; ``fixed_delay_rls`` places its 3 estimates at ``phi``, ``psi_{d_hat}``, ``psi_{d_hat+1}``), so
+``final_theta_error`` compares like with like; ``V`` (24) is defined for ``paper`` only: the others emit
+0 and their Lyapunov metrics are -1 / 0 (``jaxdelay.loop.accumulate``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxdelay.loop.batching import gather
+from jaxdelay.loop.state import ControlInfo, FixedDelayState, OracleState, RegulatorState
+from jaxdelay.model import regulator as reg
+from jaxdelay.model import rls_ud
+from jaxdelay.model.metric_projection import project_metric
+
+__all__ = ["CONTROLLERS", "Controller", "covariance", "predict", "regulator_init", "regulator_step"]
+
+
+class Controller(NamedTuple):
+    """A controller: its name (a ``jaxdelay.options.CONTROLLERS`` entry), ``init`` and ``step`` (module docstring)."""
+
+    name: str
+    init: Callable
+    step: Callable
+
+
+# --- the projection L and the form of (18), by jaxdelay.options name ----------------------------------
+
+
+def _project_paper(theta, P, params):
+    del P  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
+    return reg.project(theta, params.phi_min, params.gamma_min, params.mask)
+
+
+def _project_metric(theta, P, params):
+    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask)
+
+
+#: ``Options.projection`` -> ``(theta, P_k, params) -> (L[theta], whether L changed theta)``.
+_PROJECTIONS = {"paper": _project_paper, "metric": _project_metric}
+
+
+def _covariance_update(theta, P, zeta_prev, eta):
+    return reg.rls_update(theta, P, zeta_prev, eta)  # looked up per call, so a patched regulator takes effect
+
+
+def _ud_update(theta, factors, zeta_prev, eta):
+    theta, U, d = rls_ud.rls_update(theta, *factors, zeta_prev, eta)
+    return theta, (U, d)
+
+
+#: ``Options.rls`` -> ``(theta_hat_{k-1}, state_{k-1}, zeta_{k-1}, eta_k) -> (theta_hat_{k-1} + P_k zeta eta,
+#: state_k)``. The U-D state is the pair ``(U, d)``; ``P_k`` is reassembled from it only where something reads
+#: it (the metric projection; jit drops it otherwise).
+_RLS_UPDATES = {"covariance": _covariance_update, "ud": _ud_update}
+
+
+def covariance(P, rls: str):
+    """``P_k`` from the state of (18) in form ``rls``: itself, or ``U diag(d) U'`` from the U-D factors."""
+    return rls_ud.covariance(*P) if rls == "ud" else P
+
+
+def _where(condition, new, old):
+    """``new`` where ``condition``, else ``old``, for every leaf of a pytree (P or its U-D factors)."""
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), new, old)
+
+
+# --- paper ---------------------------------------------------------------------------------------------
+
+
+def regulator_init(params, start, scenario) -> RegulatorState:
+    """The paper's regulator before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too, in P0's
+    metric for projection="metric")."""
+    options = scenario.options
+    theta_hat, _ = _PROJECTIONS[options.projection](start.theta0, start.P0, params)
+    return RegulatorState(
+        theta_hat=theta_hat,
+        beta=reg.betas(theta_hat),
+        P=start.factors0 if options.rls == "ud" else start.P0,
+        P_inv=start.P0_inv if scenario.lyapunov else None,
+        zeta=jnp.zeros_like(start.theta0),
+    )
+
+
+def _once(value, one):
+    """``value / one`` for ``one == 1`` known only at run time: exactly ``value``, computed once.
+
+    XLA fuses a cheap-looking producer into each of its consumers and recomputes it there; the scan's
+    metrics read V (24) in three places, and each recomputed its n^2 quadratic form. A division is not
+    duplicated that way (``jax.lax.optimization_barrier``, as ``regulator.materialize`` uses, did not stop
+    it here). Measured at p = 5, 256 draws: about 15 % more draw-steps per second.
+    """
+    return value / one
+
+
+def regulator_step(params, state: RegulatorState, x, k, scenario):
+    """Steps 1-4 of the loop at step k: adapt (17)-(18) with eta (8), then beta (13), eta_hat (9) and u (15).
+
+    Returns ``(state_k, u_k, eta_k, eta_hat_k, V_k, projected)``; V_k of (24) is NaN where the plant is not
+    representable, and 0 without Lyapunov metrics (``scenario.lyapunov``)."""
+    options = scenario.options
+    eta = reg.state_substitution(x, state.beta, state.zeta)  # (8), with beta_hat_{k-1}
+    theta_rls, P_rls = _RLS_UPDATES[options.rls](state.theta_hat, state.P, state.zeta, eta)
+    # L of (17) acts after (18): the metric projection measures distance in P_k^-1, as (27) does.
+    theta_projected, projected = _PROJECTIONS[options.projection](theta_rls, covariance(P_rls, options.rls), params)
+    adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
+    theta_hat = jnp.where(adapt, theta_projected, state.theta_hat)
+    P = _where(adapt, P_rls, state.P)
+    if scenario.lyapunov:
+        # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
+        zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
+        P_inv = state.P_inv + reg.outer(zeta_adapt, zeta_adapt)
+        # V from P_k^-1 just written, so the old P_{k-1}^-1 has one reader and is updated in place (reading
+        # the old one for V made the scan copy it every step: measured 1.13-1.28x at p = 5-20).
+        V = _once(reg.lyapunov(params.theta_true, theta_hat, P_inv), params.mask[0])
+        V = jnp.where(params.representable, V, jnp.nan)
+    else:
+        P_inv, V = None, jnp.zeros_like(x)
+    beta = reg.betas(theta_hat)
+    eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k
+    u = reg.control(theta_hat, beta, eta_hat)
+    zeta = reg.regressor(x, u, state.zeta, params.mask)
+    new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta)
+    return new_state, u, eta, eta_hat, V, projected & adapt
+
+
+def _paper_init(params, start, stress, scenario, memory):
+    del stress, memory  # the regulator's zeta holds its own p + 2 past inputs
+    return regulator_init(params, start, scenario)
+
+
+def _paper_step(params, stress, scenario, state, x_seen, k):
+    del stress
+    state, u, eta, eta_hat, V, projected = regulator_step(params, state, x_seen, k, scenario)
+    return state, u, ControlInfo(eta=eta, eta_hat=eta_hat, theta_hat=state.theta_hat, V=V, projected=projected)
+
+
+# --- the predictor shared by oracle and fixed_delay_rls ------------------------------------------------
+
+
+def predict(phi, gamma1, gamma2, d, x, u_past):
+    """``z_k``: ``x_{k+d+1}`` of (5) with delay ``d`` if ``u_k = 0``, from ``x_k`` and ``u_past = [u_{k-1}, ...]``.
+
+    Unrolling (5) d + 1 steps: ``z_k = phi^{d+1} x_k + sum_{i >= 1} c_i u_{k-i}`` with
+    ``c_i = phi^i gamma1 [i <= d] + phi^{i-1} gamma2 [i <= d + 1]`` (and ``x_{k+d+1} = z_k + gamma1 u_k``).
+    ``z_k = phi^{d+1} eta_k`` of (8) with the true beta of (13); written this way it divides by nothing.
+    """
+    power = jnp.ones_like(x)  # phi^{i-1} in the loop
+    lead = jnp.zeros_like(x)  # phi^{d+1}
+    terms = []
+    for i in range(1, u_past.shape[0] + 1):
+        c = jnp.where(i <= d + 1, power * gamma2, 0.0)
+        power = power * phi
+        terms.append(jnp.where(i <= d, power * gamma1, 0.0) + c)
+        lead = jnp.where(i == d + 1, power, lead)
+    return lead * x + reg.ordered_dot(jnp.stack(terms), u_past)
+
+
+def _shift(u, u_past):
+    """``[u_k, u_{k-1}, ...]`` from ``u_k`` and ``[u_{k-1}, ...]``, keeping the length."""
+    return jnp.concatenate([u[None], u_past[:-1]])
+
+
+def _theta_coordinates(phi, gamma1, gamma2, d, mask):
+    """``[phi, psi_0, ...]`` of (6)-(7) for a model with delay ``d``, batch-last, masked to the draw's p + 3."""
+    index = jnp.arange(mask.shape[0] - 1).reshape(-1, *([1] * jnp.ndim(d)))
+    psi = jnp.where(index == d, gamma1, 0.0) + jnp.where(index == d + 1, gamma2, 0.0)
+    return mask * jnp.concatenate([jnp.asarray(phi)[None], psi])
+
+
+# --- oracle --------------------------------------------------------------------------------------------
+
+
+def _oracle_init(params, start, stress, scenario, memory):
+    del stress, scenario
+    x0 = jnp.asarray(start.x0, start.theta0.dtype)
+    return OracleState(u_past=jnp.zeros((memory, *x0.shape), x0.dtype))
+
+
+def _oracle_step(params, stress, scenario, state, x_seen, k):
+    del stress, scenario, k
+    z = predict(params.phi, params.gamma1, params.gamma2, params.d, x_seen, state.u_past)
+    u = -params.phi * z / (params.phi * params.gamma1 + params.gamma2)  # (15) with the true beta_0 (20)
+    zero = jnp.zeros_like(z)
+    info = ControlInfo(eta=z, eta_hat=z, theta_hat=params.theta_true, V=zero, projected=zero != 0)
+    return OracleState(u_past=_shift(u, state.u_past)), u, info
+
+
+# --- fixed_delay_rls -----------------------------------------------------------------------------------
+
+
+def _fixed_init(params, start, stress, scenario, memory):
+    x0 = jnp.asarray(start.x0, start.theta0.dtype)
+    theta0 = start.theta0
+    guess = jnp.stack([theta0[0], gather(theta0, stress.d_hat + 1), gather(theta0, stress.d_hat + 2)])
+    theta = guess.at[0].set(jnp.maximum(guess[0], params.phi_min))  # (19), as L acts on the paper's theta0
+    # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
+    batch_axes = (1,) * x0.ndim
+    if scenario.options.rls == "ud":
+        P = (jnp.eye(3).reshape(3, 3, *batch_axes) + jnp.zeros_like(x0), start.P0[0, 0] * jnp.ones((3, *x0.shape)))
+    else:
+        P = start.P0[0, 0] * jnp.eye(3).reshape(3, 3, *batch_axes)
+    return FixedDelayState(theta=theta, P=P, regressor=jnp.zeros_like(guess), u_past=jnp.zeros((memory, *x0.shape), x0.dtype))
+
+
+def _fixed_step(params, stress, scenario, state, x_seen, k):
+    error = x_seen - reg.ordered_dot(state.theta, state.regressor)  # prediction error of the 3-parameter model
+    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](state.theta, state.P, state.regressor, error)  # (17) w/o L, (18)
+    adapt = k > params.k0
+    phi_hat = jnp.maximum(theta_rls[0], params.phi_min)
+    guarded_phi = phi_hat != theta_rls[0]
+    theta = jnp.where(adapt, jnp.concatenate([phi_hat[None], theta_rls[1:]]), state.theta)
+    P = _where(adapt, P_rls, state.P)
+    phi_hat, g1_hat, g2_hat = theta[0], theta[1], theta[2]
+    floor = jnp.minimum(params.phi_min, 1.0) * params.gamma_min
+    denominator = phi_hat * g1_hat + g2_hat
+    guarded_den = denominator < floor
+    z = predict(phi_hat, g1_hat, g2_hat, stress.d_hat, x_seen, state.u_past)
+    u = -phi_hat * z / jnp.maximum(denominator, floor)
+    history = _shift(u, state.u_past)
+    regressor = jnp.stack([x_seen, gather(history, stress.d_hat), gather(history, stress.d_hat + 1)])
+    info = ControlInfo(eta=z, eta_hat=z, theta_hat=_theta_coordinates(phi_hat, g1_hat, g2_hat, stress.d_hat, params.mask),
+                       V=jnp.zeros_like(z), projected=(adapt & guarded_phi) | guarded_den)
+    return FixedDelayState(theta=theta, P=P, regressor=regressor, u_past=history), u, info
+
+
+#: Every controller by name, in ``jaxdelay.options.CONTROLLERS`` order (tests/test_layout.py checks they agree).
+CONTROLLERS = {
+    c.name: c
+    for c in (
+        Controller("paper", _paper_init, _paper_step),
+        Controller("oracle", _oracle_init, _oracle_step),
+        Controller("fixed_delay_rls", _fixed_init, _fixed_step),
+    )
+}

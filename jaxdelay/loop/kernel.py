@@ -1,0 +1,105 @@
+"""The closed loop as one pure ``jax.lax.scan`` kernel: one step of controller, stresses and plant, rolled out.
+
+One step k (``step``): the controller (``jaxdelay.loop.controllers``) sees ``x_k`` (plus noise), commands
+``u_k``; the actuator applies it (clipped, with saturation); the plant (5) moves to ``x_{k+1}`` with its
+step-k parameters (drift, a delay change). ``rollout`` scans it and returns every step's ``StepInfo``;
+``rollout_metrics`` folds each step into the per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps
+no trajectory. Both are written for one draw and run on batches through ``jaxdelay.loop.batching``.
+
+Everything static is one ``jaxdelay.options.Scenario`` (controller, projection, form of (18), stresses,
+Lyapunov metrics), plus the shapes: ``n = p_max + 3``, the plant's input-history length and the horizon.
+Each distinct combination is its own compiled kernel, and what a scenario leaves out is not in it.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from jaxdelay.loop import accumulate, stresses
+from jaxdelay.loop.batching import batched, gather
+from jaxdelay.loop.controllers import CONTROLLERS
+from jaxdelay.loop.state import DrawParams, LoopState, PlantState, Start, StepInfo, StressParams
+from jaxdelay.options import Scenario
+
+__all__ = ["batch_metrics", "initial_state", "plant_step", "rollout", "rollout_batch", "rollout_metrics", "step"]
+
+
+def initial_state(params: DrawParams, start: Start, stress: StressParams | None, scenario: Scenario,
+                  history_length: int) -> LoopState:
+    """The state before step 0: the controller's initial state, a plant at ``x0`` with zero input history."""
+    x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
+    memory = max(history_length, params.mask.shape[0])
+    controller = CONTROLLERS[scenario.controller].init(params, start, stress, scenario, memory)
+    plant = PlantState(x=x0, u_history=jnp.zeros((history_length, *x0.shape), dtype=x0.dtype))
+    # k is the same for every draw of a batch: one scalar, not one per draw.
+    return LoopState(k=jnp.zeros((), dtype=jnp.int64), controller=controller, plant=plant)
+
+
+def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
+    """The plant (5): ``x_{k+1} = phi x_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``."""
+    history = jnp.concatenate([u[None], plant.u_history[:-1]])  # [u_k, u_{k-1}, ...]
+    x_next = params.phi * plant.x + params.gamma1 * gather(history, params.d) + params.gamma2 * gather(history, params.d + 1)
+    return PlantState(x=x_next, u_history=history)
+
+
+def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, state: LoopState, w):
+    """One closed-loop step k: ``(state_{k+1}, StepInfo_k, whether the actuator clipped u_k)``.
+
+    ``w`` is this step's standard normal (read only with noise); the clip flag is None without saturation."""
+    x = state.plant.x
+    x_seen = stresses.measured(x, stress, w, scenario)
+    controller, commanded, ci = CONTROLLERS[scenario.controller].step(params, stress, scenario, state.controller,
+                                                                      x_seen, state.k)
+    u, clipped = stresses.actuated(commanded, stress, scenario)
+    plant = plant_step(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
+    info = StepInfo(x=x, u=u, eta=ci.eta, eta_hat=ci.eta_hat, theta_hat=ci.theta_hat, V=ci.V, projected=ci.projected)
+    return LoopState(k=state.k + 1, controller=controller, plant=plant), info, clipped
+
+
+def _noise(stress, scenario: Scenario, n_steps: int):
+    """The scan's per-step input: the draw's standard normals with noise, else nothing."""
+    return stresses.standard_normals(stress.noise_key, n_steps) if scenario.noise else None
+
+
+def rollout(params: DrawParams, start: Start, stress: StressParams | None, *, n_steps: int, history_length: int,
+            scenario: Scenario) -> StepInfo:
+    """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis."""
+    init = initial_state(params, start, stress, scenario, history_length)
+    _, info = jax.lax.scan(lambda state, w: step(params, stress, scenario, state, w)[:2], init,
+                           _noise(stress, scenario, n_steps), length=n_steps)
+    return info
+
+
+def rollout_metrics(params: DrawParams, start: Start, stress: StressParams | None, *, n_steps: int,
+                    history_length: int, settings: accumulate.MetricSettings, scenario: Scenario) -> dict[str, jax.Array]:
+    """Run one draw for ``n_steps`` steps and return its metrics (``jaxdelay.loop.accumulate``), keeping no
+    trajectory."""
+    init = initial_state(params, start, stress, scenario, history_length)
+    x0 = start.x0
+    threshold = accumulate.settle_threshold(x0, settings)
+
+    def body(carry, w):
+        loop, acc = carry
+        advanced, info, clipped = step(params, stress, scenario, loop, w)
+        return (advanced, accumulate.update(acc, info, loop.k, threshold, params, settings, clipped)), None
+
+    (_, acc), _ = jax.lax.scan(body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps),
+                               length=n_steps)
+    return accumulate.finish(acc, x0, n_steps, params, scenario)
+
+
+def batch_metrics(params, start, stress, *, n_steps: int, history_length: int, settings: accumulate.MetricSettings,
+                  scenario: Scenario):
+    """``rollout_metrics`` over a leading draw axis (not jitted: the sweep engine jits and shards it)."""
+    return batched(partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
+                           scenario=scenario))(params, start, stress)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "history_length", "scenario"))
+def rollout_batch(params, start, stress, *, n_steps: int, history_length: int, scenario: Scenario) -> StepInfo:
+    """``rollout`` over a leading draw axis, compiled once per shape and scenario; outputs ``(draws, steps, ...)``."""
+    return batched(partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario))(
+        params, start, stress)

@@ -1,0 +1,136 @@
+"""``simulate``: one plant or a batch of plants in the closed loop, full trajectories returned.
+
+One function for every controller and stress: the controller (``jaxdelay.options.CONTROLLERS``), the
+regulator's options (``config.projection``, ``config.rls``) and the stresses given compose freely, except
+where a combination has no meaning (``jaxdelay.options.Scenario``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdelay import _validate
+from jaxdelay.loop import kernel
+from jaxdelay.loop.inputs import build_draws, check_plant
+from jaxdelay.loop.state import StepInfo
+from jaxdelay.loop.stresses import stress_params
+from jaxdelay.model.config import RegulatorConfig
+from jaxdelay.model.plant import DiscretePlant
+from jaxdelay.options import CONTROLLERS, Scenario
+
+__all__ = ["Trajectory", "simulate"]
+
+
+class Trajectory(StepInfo):
+    """A closed-loop run, every array indexed by step ``k = 0 .. n_steps-1`` (after a draw axis in a batch).
+
+    The fields of the kernel's ``StepInfo``, as numpy arrays:
+
+    Attributes:
+        x: the plant's state ``x_k``; ``x[..., 0]`` is ``x0``.
+        u: input ``u_k`` applied at step k (15) (after saturation, if any).
+        eta: ``eta_k`` of (8) (``eta_0 = x0``: the input history starts at zero); the predicted state
+            ``z_k`` for the oracle and fixed_delay_rls.
+        eta_hat: ``eta_hat_k`` of (9) (``z_k`` for the others).
+        theta_hat: estimate ``theta_hat_k`` of (17) after L, shape ``(..., n_steps, p + 3)``; in a batch with
+            several ``p`` it is padded to ``p_max + 3`` with zeros.
+        V: Lyapunov function (24) from the true theta; NaN for a draw whose plant is not of the form
+            (6) for its ``p`` (``d > p``); 0 for controllers other than the paper's.
+        projected: whether L (or another controller's guard) changed the RLS estimate at step k.
+    """
+
+    __slots__ = ()
+
+
+def _stress_values(n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous,
+                   delay_change_step, d_after):
+    """Checked per-draw stress values and which stresses are on: ``(values, flags)``."""
+    values, flags = {}, {}
+    if (delay_change_step is None) != (d_after is None):
+        raise ValueError("delay_change_step and d_after must be given together")
+    if delay_change_step is not None:
+        values["change_step"] = _validate.non_negative_int("delay_change_step", delay_change_step)
+        values["d_after"] = _validate.non_negative_int("d_after", d_after)
+        flags["delay_change"] = True
+    if np.any(np.asarray(noise_std) != 0):
+        values["noise_std"] = _validate.non_negative("noise_std", noise_std)
+        flags["noise"] = True
+        values["noise_key"] = np.asarray(jax.vmap(lambda j: jax.random.key_data(
+            jax.random.fold_in(jax.random.key(noise_seed), j)))(jnp.arange(n_draws)))
+    if np.any(np.asarray(u_max) != np.inf):
+        u = np.asarray(u_max, np.float64)
+        if np.any(~(u > 0)):
+            raise ValueError(f"u_max must be > 0 (inf: no saturation), got {u_max!r}")
+        values["u_max"] = u
+        flags["saturation"] = True
+    if np.any(np.asarray(drift) != 0):
+        if continuous is None:
+            raise ValueError("drift needs continuous = (a, b, tau, T), the plant (4) sampled to plant")
+        values.update({name: _validate.as_float_array(name, v) for name, v in zip(("a", "b", "tau", "T"), continuous)})
+        values["drift"] = _validate.as_float_array("drift", drift)
+        flags["drift"] = True
+    if controller == "fixed_delay_rls":
+        dh = p if d_hat is None else _validate.non_negative_int("d_hat", d_hat)
+        if np.any(dh > p):
+            raise ValueError(f"d_hat must be in [0, p] (the model must fit theta's p + 3 entries), got {d_hat!r}")
+        values["d_hat"] = dh
+    elif d_hat is not None:
+        raise ValueError("d_hat applies to controller='fixed_delay_rls' only")
+    return values, flags
+
+
+def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int, *, controller: str = "paper",
+             d_hat=None, noise_std=0.0, noise_seed: int = 0, u_max=np.inf, drift=0.0, continuous=None,
+             delay_change_step=None, d_after=None) -> Trajectory:
+    """Run a plant (or a batch of plants) in the closed loop for ``n_steps`` steps.
+
+    Args:
+        plant: the sampled plant (5), from ``discretize`` or given directly. Its ``d`` may exceed
+            ``config.p``: the run then shows a plant the regulator's model cannot describe.
+        config: regulator settings; its ``projection`` and ``rls`` choose the kernel.
+        x0: initial state, finite.
+        n_steps: horizon, a whole number ``>= 1``.
+        controller: one of ``jaxdelay.options.CONTROLLERS`` (``jaxdelay.loop.controllers``): ``"paper"``,
+            ``"oracle"`` or ``"fixed_delay_rls"``.
+        d_hat: the delay ``fixed_delay_rls`` assumes, whole, in ``[0, p]`` (default each draw's ``p``).
+        noise_std: measurement noise ``>= 0``; draw ``j``'s stream is ``fold_in(key(noise_seed), j)``.
+        u_max: actuator limit ``> 0`` (``inf``: none).
+        drift: ``da/dt`` of the plant (4); needs ``continuous = (a, b, tau, T)``, the plant that ``plant``
+            samples.
+        delay_change_step, d_after: from step ``delay_change_step`` on the plant delay is ``d_after``
+            (give both).
+
+    Each stress value is a scalar or one value per draw; a stress is compiled in only when given.
+
+    Returns:
+        A ``Trajectory`` of numpy arrays of shape ``(n_steps,)`` for one draw, or ``(B, n_steps)`` when the
+        plant's fields, ``x0`` or the config's settings are 1-D arrays of ``B`` draws (scalars broadcast).
+        Draws with different ``p`` are padded to the largest and share one compiled kernel. A diverging
+        run is returned as it is (huge, infinite or NaN values), not raised.
+
+    Raises:
+        ValueError: any input out of range, or a controller / option pair without a meaning (projection
+            for the oracle), before anything is computed.
+    """
+    _validate.choice("controller", controller, CONTROLLERS)
+    steps = _validate.non_negative_int("n_steps", n_steps)
+    if steps.ndim != 0 or int(steps) < 1:
+        raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")
+    fields = check_plant(plant)
+    history = int(np.max(fields["d"])) + 2
+    if d_after is not None:
+        history = max(history, int(np.max(_validate.non_negative_int("d_after", d_after))) + 2)
+    params, start, history_length, batch = build_draws(plant, config, x0, history_length=history)
+    n_draws = params.phi.shape[0]
+    values, flags = _stress_values(n_draws, controller, d_hat, np.broadcast_to(config.p, (n_draws,)), noise_std,
+                                   noise_seed, u_max, drift, continuous, delay_change_step, d_after)
+    scenario = Scenario(controller=controller, options=config.options, **flags)
+    stress = stress_params(n_draws, **values) if scenario.needs_stress_params else None
+    with np.errstate(all="ignore"):
+        info = jax.device_get(kernel.rollout_batch(params, start, stress, n_steps=int(steps),
+                                                   history_length=history_length, scenario=scenario))
+    if batch is None:
+        info = jax.tree.map(lambda a: a[0], info)
+    return Trajectory(*info)

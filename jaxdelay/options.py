@@ -1,0 +1,123 @@
+"""The choices that select code, as plain data: option names, ``Options`` and ``Scenario``.
+
+No JAX here: the settings layer (``RegulatorConfig``, the sweep spec, the CLI) learns which strings exist
+from this module, and the kernel (``jaxdelay.loop``) implements them. Every string is checked once, when
+an ``Options`` or ``Scenario`` is made, with a ``ValueError`` that names the key and the allowed values.
+
+Both are frozen and hashable: they are static arguments of the compiled kernel, so each distinct value
+traces and compiles its own kernel, and a choice that is off is not in the compiled code at all.
+
+Combinations without a meaning are errors, not silent no-ops: the metric projection replaces the paper's
+L, which only the paper's regulator has; the U-D form replaces (18), which the paper's regulator and
+``fixed_delay_rls`` run and the ``oracle`` does not (``CONTROLLER_OPTIONS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from jaxdelay import _validate
+
+__all__ = [
+    "CONTROLLERS",
+    "CONTROLLER_OPTIONS",
+    "PROJECTIONS",
+    "RLS_FORMS",
+    "STRESSES",
+    "Options",
+    "Scenario",
+]
+
+#: L of (17): ``"paper"`` is (19), (21), (22), clipping component by component (the Euclidean projection,
+#: so (26) holds but not (27)); ``"metric"`` projects onto the same set in the ``P_k^-1`` metric, which
+#: makes (27), and so Lemma 1, true (``jaxdelay.model.metric_projection``). The first is the default.
+PROJECTIONS = ("paper", "metric")
+#: The form of (18): ``"covariance"`` as written; ``"ud"`` carries Bierman's factors ``P = U diag(d) U'``
+#: (``jaxdelay.model.rls_ud``), equal in exact arithmetic and positive definite by construction.
+RLS_FORMS = ("covariance", "ud")
+#: What closes the loop (``jaxdelay.loop.controllers``); the first is the default.
+CONTROLLERS = ("paper", "oracle", "fixed_delay_rls")
+#: Which of ``Options``' fields each controller has; another field at a non-default value is an error.
+CONTROLLER_OPTIONS = {"paper": ("projection", "rls"), "oracle": (), "fixed_delay_rls": ("rls",)}
+#: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift and
+#: a delay change; each is compiled in only when a scenario has it.
+STRESSES = ("noise", "saturation", "drift", "delay_change")
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """The regulator's static choices: which projection L and which form of RLS (18).
+
+    Attributes:
+        projection: one of ``PROJECTIONS``.
+        rls: one of ``RLS_FORMS``.
+    """
+
+    projection: str = PROJECTIONS[0]
+    rls: str = RLS_FORMS[0]
+
+    def __post_init__(self):
+        _validate.choice("projection", self.projection, PROJECTIONS)
+        _validate.choice("rls", self.rls, RLS_FORMS)
+
+    def changed(self) -> tuple[str, ...]:
+        """The fields that differ from their defaults."""
+        default = Options()
+        return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(default, f.name))
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Everything static about a closed-loop run: the controller, its options, the stresses, the metrics.
+
+    Attributes:
+        controller: one of ``CONTROLLERS``.
+        options: the regulator's ``Options``; a field the controller does not have
+            (``CONTROLLER_OPTIONS``) must stay at its default.
+        noise, saturation, drift, delay_change: which stresses are compiled in (``STRESSES``).
+        lyapunov: whether the paper's regulator carries ``P_k^-1`` and evaluates V (24) for the Lyapunov
+            metrics; without it ``V`` is 0 and the Lyapunov columns read "undefined" (-1 / 0).
+    """
+
+    controller: str = CONTROLLERS[0]
+    options: Options = Options()
+    noise: bool = False
+    saturation: bool = False
+    drift: bool = False
+    delay_change: bool = False
+    lyapunov: bool = True
+
+    def __post_init__(self):
+        _validate.choice("controller", self.controller, CONTROLLERS)
+        if not isinstance(self.options, Options):
+            raise ValueError(f"options must be an Options, got {type(self.options).__name__}")
+        for name in self.options.changed():
+            if name not in CONTROLLER_OPTIONS[self.controller]:
+                has = [c for c in CONTROLLERS if name in CONTROLLER_OPTIONS[c]]
+                raise ValueError(
+                    f"regulator.{name} = {getattr(self.options, name)!r} has no meaning with controller = "
+                    f"{self.controller!r} (only {' and '.join(map(repr, has))} {'has' if len(has) == 1 else 'have'} "
+                    f"{name}); leave it at {getattr(Options(), name)!r}"
+                )
+        for name in (*STRESSES, "lyapunov"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+
+    @property
+    def stresses(self) -> tuple[str, ...]:
+        """The stresses this scenario compiles in, in ``STRESSES`` order."""
+        return tuple(name for name in STRESSES if getattr(self, name))
+
+    @property
+    def uses_rls(self) -> bool:
+        """Whether the controller runs (18), so that ``options.rls`` chooses something."""
+        return "rls" in CONTROLLER_OPTIONS[self.controller]
+
+    @property
+    def needs_stress_params(self) -> bool:
+        """Whether the kernel reads per-draw ``StressParams`` (a stress, or ``fixed_delay_rls``'s ``d_hat``)."""
+        return bool(self.stresses) or self.controller == "fixed_delay_rls"
+
+    def replace(self, **changes) -> Scenario:
+        """A copy with fields replaced, checked anew."""
+        return dataclasses.replace(self, **changes)

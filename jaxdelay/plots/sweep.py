@@ -1,0 +1,277 @@
+"""Figures of a Monte-Carlo sweep (a ``jaxdelay.study.results.Results``), as free functions returning
+``(fig, axes)``; drawing only: the numbers come from ``jaxdelay.study.summary``.
+
+* ``plot_grid_heatmap``: one summary value (settling step, outcome rate, peak ratio) per cell of two grid
+  axes, cells without a value hatched grey, the ``d = p`` bound outlined when the axes are ``p`` and ``d``;
+* ``plot_outcome_rates``: stacked outcome rates per value of ``p - d`` (or a grid axis), with Wilson
+  intervals on the converged rate.
+
+Each builds a fresh ``matplotlib.figure.Figure`` (no pyplot, no global state), like ``jaxdelay.plots.paper``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib
+import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Rectangle
+
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.stats import wilson_interval
+from jaxdelay.study.summary import cell_grid, outcome_counts
+
+__all__ = ["HEATMAP_VALUES", "plot_grid_heatmap", "plot_outcome_rates"]
+
+# --- sweep summaries ------------------------------------------------------------------------------------
+
+_SWEEP_FIGSIZE = (7.5, 6.3)  # 900 px wide at save's 120 dpi
+_RATES_FIGSIZE = (7.5, 5.0)
+_ANNOTATE_MAX = 15  # annotate heatmap cells when neither axis has more values than this
+_MISSING_STYLE = dict(facecolor="0.88", edgecolor="0.62", hatch="///", linewidth=0.0)
+_BOUND_COLOR = "#e8175d"
+_AXIS_LABELS = {
+    "p": "p (regulator's delay bound, steps)",
+    "d": "d (plant delay, steps)",
+    "p - d": "p - d (delay bound minus plant delay, steps)",
+}
+_OUTCOME_COLORS = {"converged": "#1b9e77", "not_settled": "#e6ab02", "diverged": "#b2182b", "non_finite": "#4d4d4d"}
+_RATE_CONFIDENCE = 0.95
+
+# value -> (kind, what it is (axes title), colourbar label, why a cell can lack it). kind: "step" (linear,
+# from 0), "rate" (linear on [0, 1]) or "ratio" (log). "failure_rate" is 1 - converged_rate.
+_HEATMAP = {
+    "settle_median": (
+        "step", "Median settling step", "settling step (median over converged draws)", "no converged draw"
+    ),
+    "settle_p90": (
+        "step", "90th-percentile settling step", "settling step (90th percentile over converged draws)",
+        "no converged draw",
+    ),
+    "converged_rate": ("rate", "Converged rate", "converged (fraction of draws)", "no draws"),
+    "failure_rate": ("rate", "Failure rate (1 - converged rate)", "not converged (fraction of draws)", "no draws"),
+    "not_settled_rate": ("rate", "Not-settled rate", "not settled (fraction of draws)", "no draws"),
+    "diverged_rate": ("rate", "Diverged rate", "diverged (fraction of draws)", "no draws"),
+    "non_finite_rate": ("rate", "Non-finite rate", "non-finite (fraction of draws)", "no draws"),
+    "peak_ratio_median": (
+        "ratio", "Median peak ratio", r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (median, log scale)", "no peak_ratio data"
+    ),
+    "peak_ratio_p90": (
+        "ratio", "90th-percentile peak ratio", r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (90th percentile, log scale)",
+        "no peak_ratio data",
+    ),
+}
+#: The summary values ``plot_grid_heatmap`` can show.
+HEATMAP_VALUES = tuple(_HEATMAP)
+
+
+def _axis_label(name: str) -> str:
+    return _AXIS_LABELS.get(name, name)
+
+
+def _fmt_cell(v: float, kind: str) -> str:
+    if kind == "ratio" and abs(v) >= 1e4:
+        mantissa, exponent = f"{v:.1e}".split("e")
+        return f"{mantissa}e{int(exponent)}"
+    return f"{v:.4g}" if kind == "step" else f"{v:.3g}"
+
+
+def _text_color(rgba) -> str:
+    r, g, b = rgba[:3]
+    return "black" if 0.2126 * r + 0.7152 * g + 0.0722 * b > 0.45 else "white"
+
+
+def _category_ticks(axis, values, max_labels: int = 20) -> None:
+    step = max(1, math.ceil(len(values) / max_labels))
+    ticks = list(range(0, len(values), step))
+    axis.set_ticks(ticks, labels=[str(values[i]) for i in ticks])
+    axis.set_ticks(np.arange(len(values) + 1) - 0.5, minor=True)
+
+
+def _bound_segments(yvals, xvals, x: str, y: str):
+    """Cell edges between ``d <= p`` and ``d > p`` cells, as line segments in image coordinates, and which
+    sides of them hold ``d > p`` (words for the legend)."""
+    try:
+        ys, xs = np.asarray(yvals, dtype=np.float64), np.asarray(xvals, dtype=np.float64)
+    except (TypeError, ValueError):
+        return [], ""
+    yy, xx = np.meshgrid(ys, xs, indexing="ij")
+    p, d = (yy, xx) if y == "p" else (xx, yy)
+    beyond = d > p
+    segments = []
+    for i, j in zip(*np.nonzero(beyond[:, 1:] != beyond[:, :-1])):
+        segments.append([(j + 0.5, i - 0.5), (j + 0.5, i + 0.5)])
+    for i, j in zip(*np.nonzero(beyond[1:, :] != beyond[:-1, :])):
+        segments.append([(j - 0.5, i + 0.5), (j + 0.5, i + 0.5)])
+    sides = ""
+    if np.all(np.diff(ys) > 0) and np.all(np.diff(xs) > 0):
+        sides = "right of and below" if x == "d" else "above and left of"
+    return segments, sides
+
+
+def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, title=None, annotate=None):
+    """One summary value per cell of two grid axes of a sweep, as a heatmap.
+
+    Args:
+        results: a ``jaxdelay.results.Results`` on a grid of at least two axes.
+        value: one of ``HEATMAP_VALUES``: ``"settle_median"``, ``"settle_p90"`` (settling step of the
+            converged draws), ``"converged_rate"``, ``"failure_rate"`` (1 - converged rate),
+            ``"not_settled_rate"``, ``"diverged_rate"``, ``"non_finite_rate"`` (fractions of draws, colour
+            scale fixed to [0, 1]), ``"peak_ratio_median"``, ``"peak_ratio_p90"`` (log colour scale; a
+            non-positive ratio, from ``x0 = 0``, takes the bottom colour).
+        x, y: grid axis names for the columns and rows; by default ``y`` is the first grid axis and ``x``
+            the second (for the default study: rows ``p``, columns ``d``). With more than two grid axes
+            the draws of all values of the others are pooled into each (y, x) cell (the summary is taken
+            over the pooled draws, not averaged over cells), and the title says so.
+        title: figure title (suptitle).
+        annotate: write each cell's value in it; ``None`` = when neither axis has more than 15 values.
+
+    Cells without a value (no converged draw for a settling step, no draws for a rate) are hatched grey,
+    not coloured as 0, and explained in the legend below. When the axes are ``p`` and ``d`` a line runs
+    along the cell edges between ``d <= p`` and ``d > p`` (the plant delay beyond the regulator's bound).
+
+    Returns:
+        ``(fig, axes)`` with ``axes = [heatmap, colourbar]``. The heatmap is ``axes[0].images[0]``, whose
+        array is the value masked where missing (rows = ``y`` values from the bottom up, columns = ``x``
+        values); the cell annotations are the texts of ``axes[0]`` with gid ``"cell-value"``.
+    """
+    if value not in _HEATMAP:
+        raise ValueError(f"value must be one of {list(HEATMAP_VALUES)}, got {value!r}")
+    kind, what, cbar_label, missing_reason = _HEATMAP[value]
+    values, counts, converged, y, x, yvals, xvals, pooled = cell_grid(results, value, x, y)
+    ny, nx = values.shape
+    masked = np.ma.masked_invalid(values)
+    finite = values[np.isfinite(values)]
+
+    if kind == "rate":
+        norm = Normalize(0.0, 1.0)
+        shown = masked
+    elif kind == "step":
+        norm = Normalize(0.0, float(finite.max()) if finite.size and finite.max() > 0 else 1.0)
+        shown = masked
+    else:
+        positive = finite[finite > 0]
+        lo = float(positive.min()) if positive.size else 1.0
+        hi = float(positive.max()) if positive.size else 10.0
+        norm = LogNorm(lo, hi if hi > lo else lo * 10.0)
+        shown = np.ma.masked_invalid(np.where(values > 0, values, lo))
+        shown.mask = masked.mask  # the non-positive ones take the bottom colour, the missing ones stay masked
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
+
+    fig = Figure(figsize=_SWEEP_FIGSIZE, layout="constrained")
+    ax = fig.add_subplot()
+    # The missing cells are transparent in the image and show this hatched background.
+    ax.add_patch(Rectangle((-0.5, -0.5), nx, ny, zorder=0, **_MISSING_STYLE))
+    image = ax.imshow(shown, cmap=cmap, norm=norm, origin="lower", aspect="auto", interpolation="nearest", zorder=1)
+    ax.set_xlim(-0.5, nx - 0.5)
+    ax.set_ylim(-0.5, ny - 0.5)
+    _category_ticks(ax.xaxis, xvals)
+    _category_ticks(ax.yaxis, yvals)
+    ax.grid(True, which="minor", color="white", lw=0.8)
+    ax.tick_params(which="minor", length=0)
+    ax.set_xlabel(_axis_label(x))
+    ax.set_ylabel(_axis_label(y))
+
+    if annotate is None:
+        annotate = nx <= _ANNOTATE_MAX and ny <= _ANNOTATE_MAX
+    partial = kind == "step" and np.any(np.isfinite(values) & (converged < counts))
+    if annotate:
+        size = 9 if max(nx, ny) <= 10 else 7.5 if max(nx, ny) <= 12 else 6.5
+        for i, j in zip(*np.nonzero(np.isfinite(values))):
+            color = _text_color(cmap(norm(float(shown[i, j]))))
+            # A settling quantile of a few converged draws says little: show how many it is taken over.
+            below = kind == "step" and converged[i, j] < counts[i, j]
+            ax.text(j, i + (0.1 if below else 0.0), _fmt_cell(float(values[i, j]), kind), ha="center",
+                    va="center", fontsize=size, zorder=4, color=color, gid="cell-value")
+            if below:
+                ax.text(j, i - 0.22, f"{converged[i, j]}/{counts[i, j]}", ha="center", va="center",
+                        fontsize=size - 2, zorder=4, color=color, gid="cell-count")
+
+    handles = []
+    if annotate and partial:
+        handles.append(Line2D([], [], ls="none", marker="$k/n$", markersize=14, color="0.25",
+                              label="small figures: converged draws / draws in the cell, where not all converged"))
+    if np.any(~np.isfinite(values)):
+        handles.append(Patch(label=f"no value: {missing_reason} in the cell", **_MISSING_STYLE))
+    if {x, y} == {"p", "d"}:
+        segments, sides = _bound_segments(yvals, xvals, x, y)
+        if segments:
+            ax.add_collection(LineCollection(segments, colors=_BOUND_COLOR, linewidths=2.5, zorder=3, capstyle="round"))
+            where = f"cells {sides} the line" if sides else "cells on the far side of the line"
+            handles.append(Line2D([], [], color=_BOUND_COLOR, lw=2.5,
+                                  label=f"d = p, the bound: {where} have d > p (delay beyond the bound)"))
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", fontsize=8, frameon=False, handlelength=2.5)
+
+    cbar = fig.colorbar(image, ax=ax, pad=0.02)
+    cbar.set_label(cbar_label)
+    n_cell = np.unique(counts)
+    n_text = f"{n_cell[0]} draws per cell" if n_cell.size == 1 else f"{n_cell.min()}-{n_cell.max()} draws per cell"
+    pooled_text = f", pooled over {', '.join(pooled)}" if pooled else ""
+    ax.set_title(f"{what} per ({y}, {x}) cell ({n_text}{pooled_text})", fontsize=10)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig, np.array([ax, cbar.ax])
+
+
+def plot_outcome_rates(results, *, by=None, title=None):
+    """The share of each outcome (``jaxdelay.metrics.OUTCOMES``) per value of one grouping, as stacked bars.
+
+    Args:
+        results: a ``jaxdelay.results.Results``.
+        by: ``"p - d"`` (the delay bound minus the plant delay, per draw; offered when there are ``p``
+            and ``d`` columns, and the default then; negative = delay beyond the bound, shaded), a grid
+            axis name, or ``"p"`` / ``"d"``. Default: ``"p - d"`` if available, else the first grid axis.
+        title: figure title (suptitle).
+
+    Counts come from the per-draw columns. The converged share (the bottom of each bar) carries its
+    Wilson 95% interval (``jaxdelay.stats.wilson_interval``) and each bar is labelled with its number of
+    draws.
+
+    Returns:
+        ``(fig, axes)`` with ``axes = [bars]``.
+    """
+    by, groups, counts = outcome_counts(results, by)
+    n = counts.sum(axis=1)
+    rates = counts / np.maximum(n, 1)[:, None]
+    xs = np.arange(groups.size)
+
+    fig = Figure(figsize=_RATES_FIGSIZE, layout="constrained")
+    ax = fig.add_subplot()
+    handles = []
+    if by == "p - d" and np.any(groups < 0):
+        beyond = Patch(facecolor="0.9", label="p - d < 0: delay beyond the bound")
+        ax.axvspan(-0.5, int(np.sum(groups < 0)) - 0.5, zorder=0, facecolor="0.9", edgecolor="none")
+        handles.append(beyond)
+    bottom = np.zeros(groups.size)
+    for o, name in enumerate(OUTCOMES):
+        bars = ax.bar(xs, rates[:, o], 0.78, bottom=bottom, color=_OUTCOME_COLORS[name], label=name, zorder=2)
+        handles.insert(o, bars)
+        bottom += rates[:, o]
+    low, high = wilson_interval(counts[:, 0], n, _RATE_CONFIDENCE)
+    conv = rates[:, 0]
+    interval = ax.errorbar(xs, conv, yerr=np.stack([conv - low, high - conv]), fmt="none", ecolor="black",
+                           elinewidth=1.0, capsize=3, zorder=3,
+                           label=f"converged: Wilson {100 * _RATE_CONFIDENCE:g}% interval")
+    handles.insert(len(OUTCOMES), interval)
+    many = groups.size > 16
+    for xi, ni in zip(xs, n):
+        ax.text(xi, 1.015, f"n={ni}", ha="center", va="bottom", fontsize=7 if many else 8,
+                rotation=90 if many else 0, gid="group-n")
+    ax.set_xlim(-0.6, groups.size - 0.4)
+    ax.set_ylim(0.0, 1.13 if many else 1.08)
+    ax.set_yticks(np.linspace(0.0, 1.0, 6))
+    ax.grid(True, axis="y", alpha=0.3, zorder=0)
+    _category_ticks(ax.xaxis, groups.tolist(), max_labels=40)
+    ax.tick_params(which="minor", length=0)
+    ax.set_xlabel(_axis_label(by))
+    ax.set_ylabel("fraction of draws")
+    ax.set_title(f"Outcome of the draws by {by} ({int(n.sum())} draws)", fontsize=10)
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig, np.array([ax])

@@ -1,0 +1,202 @@
+"""The sweep engine: a spec's draws sampled, turned into the kernel's inputs, and run sharded over devices.
+
+``Engine(spec, chunk_size, devices)`` holds the compiled pieces of one sweep (the sampler, the metrics kernel
+of the spec's ``Scenario`` sharded over the devices, and the kernels of the rounding-sensitivity re-runs) and
+runs one kernel call of ``call_size`` draws at a time: ``run(indices)`` returns the draws' parameter and
+metric columns. ``jaxdelay.study.sweep.run_sweep`` drives it chunk by chunk.
+
+Draws are independent: each device runs its slice with no communication (``jax.shard_map`` over a 1-D mesh).
+"""
+
+from __future__ import annotations
+
+import functools
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from jaxdelay.loop import kernel
+from jaxdelay.loop.accumulate import DIVERGED, MetricSettings
+from jaxdelay.loop.batching import BLOCK
+from jaxdelay.loop.inputs import draw_inputs
+from jaxdelay.loop.stresses import noise_keys, stress_params
+from jaxdelay.options import Options, Scenario
+from jaxdelay.study.schema import QUANTITY_ID
+from jaxdelay.study.spec import SweepSpec
+
+__all__ = ["TRAJECTORY_FIELDS", "X0_NUDGE", "Engine", "assumption_broken", "column_dtypes", "outcome_class",
+           "sharded_metrics"]
+
+#: The relative change of x0 in the rounding-sensitivity re-run: far below any physical meaning.
+X0_NUDGE = 1e-12
+_OTHER_RLS = {"covariance": "ud", "ud": "covariance"}
+#: The trajectory fields kept for ``keep_trajectories``.
+TRAJECTORY_FIELDS = ("x", "u", "eta", "eta_hat", "theta_hat", "V")
+
+
+def outcome_class(outcome: np.ndarray) -> np.ndarray:
+    """The coarse outcome a rounding-sensitivity check compares: converged 0, not settled 1, failed 2
+    (diverged and non-finite are one class: which of them a divergence is depends only on how far one
+    step overshoots the bound)."""
+    return np.minimum(np.asarray(outcome), DIVERGED)
+
+
+def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.ndarray:
+    """Whether a draw leaves the paper's assumptions (documented rule, README "Stresses"):
+
+    ``d > p`` at any step (the initial delay, or ``d_after`` when the change happens within the horizon;
+    Assumption 1), a delay that changes within the horizon (the plant (4) has a constant delay),
+    ``phi < phi_min`` (Assumption 2), ``gamma1 + gamma2 < gamma_min`` (Assumption 3), ``noise_std > 0``
+    (the regulator sees x exactly), ``drift != 0`` (constant a), or a saturated input at some step
+    (``n_saturated > 0``: the plant gets the commanded u).
+    """
+    c = columns
+    broken = (c["d"] > c["p"]) | (c["phi"] < c["phi_min"]) | (c["gamma1"] + c["gamma2"] < c["gamma_min"])
+    if "delay_change_step" in c:
+        changes = (c["delay_change_step"] < n_steps) & (c["d_after"] != c["d"])
+        broken |= changes | ((c["delay_change_step"] < n_steps) & (c["d_after"] > c["p"]))
+    if "noise_std" in c:
+        broken |= c["noise_std"] > 0
+    if "drift" in c:
+        broken |= c["drift"] != 0
+    if "n_saturated" in metric_columns:
+        broken |= metric_columns["n_saturated"] > 0
+    return np.asarray(broken, bool)
+
+
+@functools.lru_cache(maxsize=32)
+def sharded_metrics(n_steps: int, history_length: int, settings: MetricSettings, devices: tuple, scenario: Scenario):
+    """The metrics kernel of ``scenario``, jitted and sharded over ``devices``; one per static configuration,
+    so repeated sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats) do not trace
+    again. Its arguments are ``(DrawParams, Start, StressParams or None)`` with a leading draw axis."""
+    per_device = partial(kernel.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
+                         scenario=scenario)
+    mesh = Mesh(np.array(devices), ("draws",))
+    # No collectives, so the varying-across-devices type check (which trips over the scan's constant initial
+    # carry) is off.
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=P("draws"), out_specs=P("draws"), check_vma=False))
+
+
+class Engine:
+    """The compiled pieces of one sweep: the sampler, the metrics kernel sharded over ``devices``.
+
+    Args:
+        spec: the study.
+        chunk_size: draws per device per kernel call. Each device's share is padded on the host to whole
+            blocks (``jaxdelay.loop.batching.BLOCK``), so chunk sizes that need the same number of blocks
+            share one compiled kernel (1 to 64 all do).
+        devices: the JAX devices to shard each call over.
+    """
+
+    def __init__(self, spec: SweepSpec, chunk_size: int, devices):
+        self.spec = spec
+        self.devices = list(devices)
+        #: Draws per kernel call (every device's chunk padded to whole blocks).
+        self.call_size = -(-chunk_size // BLOCK) * BLOCK * len(self.devices)
+        self.n = spec.p_max + 3
+        self.history_length = spec.history_length
+        self.scenario = spec.scenario
+        self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound)
+        self.metrics = self._compiled(self.scenario)
+        # The sensitivity re-runs: x0 nudged (same kernel) and, for a controller that runs (18), its other form.
+        self.other_scenario = None
+        if spec.sensitivity_threshold is not None and self.scenario.uses_rls:
+            options = self.scenario.options
+            self.other_scenario = self.scenario.replace(options=Options(options.projection, _OTHER_RLS[options.rls]))
+            self.metrics_other_rls = self._compiled(self.other_scenario)
+
+    def _compiled(self, scenario: Scenario):
+        return sharded_metrics(self.spec.n_steps, self.history_length, self.settings, tuple(self.devices), scenario)
+
+    @property
+    def labels_assumptions(self) -> bool:
+        """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress."""
+        return self.scenario.controller != "paper" or bool(self.scenario.stresses)
+
+    def draws(self, indices: np.ndarray):
+        """Sampled columns (numpy) and the kernel's inputs ``(params, start, stress)`` for these draw indices."""
+        columns = jax.device_get(self.spec.sample(jnp.asarray(indices, dtype=jnp.int64)))
+        return columns, self.inputs(columns, indices, self.scenario)
+
+    def inputs(self, columns: dict, indices, scenario: Scenario):
+        """The kernel's padded inputs ``(params, start, stress)`` for sampled columns, for ``scenario``'s kernel
+        (``stress`` is None when it needs none)."""
+        params, start = draw_inputs(columns, n=self.n, rls=scenario.options.rls, theta0=self.spec.theta0)
+        stress = self.stress_params(columns, indices) if scenario.needs_stress_params else None
+        return params, start, stress
+
+    def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws."""
+        columns, inputs = self.draws(indices)
+        metric_columns = jax.device_get(self.metrics(*inputs))
+        if self.labels_assumptions:
+            metric_columns["assumption_broken"] = assumption_broken(columns, metric_columns, self.spec.n_steps)
+        if self.spec.sensitivity_threshold is not None:
+            metric_columns.update(self.sensitivity(indices, metric_columns))
+        return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
+
+    def sensitivity(self, indices: np.ndarray, metric_columns: dict) -> dict[str, np.ndarray]:
+        """``sensitivity_checked`` (peak_ratio above the setting) and ``sensitive`` for these draws.
+
+        A checked draw is re-run with changes that should not matter: ``x0 (1 + X0_NUDGE)`` and, for a
+        controller that runs (18), the other form of (18); it is sensitive when a re-run lands in another
+        outcome class (``outcome_class``). The re-runs use the same ``call_size`` kernel calls as the sweep
+        (checked draws first, padded with copies of the first), so nothing recompiles and a draw's re-runs
+        do not depend on the chunk it is in.
+        """
+        checked = metric_columns["peak_ratio"] > self.spec.sensitivity_threshold
+        sensitive = np.zeros(checked.shape, bool)
+        chosen = np.flatnonzero(checked)
+        if chosen.size:
+            padded = np.concatenate([chosen, np.full(self.call_size - chosen.size, chosen[0])])
+            original = outcome_class(metric_columns["outcome"][chosen])
+            columns, (params, start, stress) = self.draws(indices[padded])  # sampled once for every re-run
+            reruns = [self.metrics(params, start._replace(x0=start.x0 * (1.0 + X0_NUDGE)), stress)]
+            if self.other_scenario is not None:
+                reruns.append(self.metrics_other_rls(*self.inputs(columns, indices[padded], self.other_scenario)))
+            for rerun in reruns:
+                outcome = jax.device_get(rerun["outcome"])[: chosen.size]
+                sensitive[chosen] |= outcome_class(outcome) != original
+        return {"sensitivity_checked": checked, "sensitive": sensitive}
+
+    def trajectories(self, indices) -> dict[str, np.ndarray]:
+        """Full trajectories of a few draws, re-run from their keys (the same draws the sweep ran)."""
+        indices = np.asarray(indices)
+        _, inputs = self.draws(indices)
+        info = jax.device_get(kernel.rollout_batch(*inputs, n_steps=self.spec.n_steps,
+                                                   history_length=self.history_length, scenario=self.scenario))
+        return {"draw": indices.astype(np.int64), **{name: getattr(info, name) for name in TRAJECTORY_FIELDS}}
+
+    def stress_params(self, columns: dict, indices):
+        """The per-draw ``StressParams`` of these draws (stress columns absent: off)."""
+        spec, c = self.spec, columns
+        d_hat = spec.d_hat
+        values = {"d_hat": c["p"] if d_hat in (None, "p") else d_hat, "T": spec.T}
+        values.update({name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c})
+        if "delay_change_step" in c:
+            values["change_step"] = c["delay_change_step"]
+        if "noise_std" in c:
+            values["noise_key"] = noise_keys(spec.seed, QUANTITY_ID["noise_stream"], indices)
+        return stress_params(len(indices), **values)
+
+
+def column_dtypes(spec: SweepSpec) -> dict[str, np.dtype]:
+    """Every column a sweep of ``spec`` produces (``draw``, the sampled parameters, the metrics and the labels)
+    and its dtype, found by tracing (``jax.eval_shape``) without compiling or running anything."""
+    engine = Engine(spec, 1, jax.local_devices()[:1])
+    indices = np.zeros(1, np.int64)
+    columns = jax.eval_shape(spec.sample, jax.ShapeDtypeStruct((1,), np.int64))
+    example = {name: np.ones(1, c.dtype) for name, c in columns.items()}  # values only shape the trace
+    inputs = engine.inputs(example, indices, engine.scenario)
+    metrics = jax.eval_shape(partial(kernel.batch_metrics, n_steps=1, history_length=engine.history_length,
+                                     settings=engine.settings, scenario=engine.scenario), *inputs)
+    dtypes = {"draw": np.dtype(np.int64), **{k: np.dtype(v.dtype) for k, v in {**columns, **metrics}.items()}}
+    if engine.labels_assumptions:
+        dtypes["assumption_broken"] = np.dtype(bool)
+    if spec.sensitivity_threshold is not None:
+        dtypes.update(sensitivity_checked=np.dtype(bool), sensitive=np.dtype(bool))
+    return dtypes

@@ -1,0 +1,401 @@
+"""Parsing a sweep spec: every check against ``jaxdelay.study.schema``, each a ``ValueError`` naming the dotted key.
+
+``parse_spec`` takes the fields of a ``SweepSpec`` (the TOML tables as mappings) and returns their
+canonical, fully-defaulted form with what the engine derives from it (where each quantity comes from, the
+plant form, the replicates per grid cell). Nothing here computes anything: a spec is checked completely
+before a sweep starts.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import NamedTuple
+
+from jaxdelay import _validate
+from jaxdelay.model.plant import delay_bound_steps
+from jaxdelay.options import CONTROLLERS, Options, Scenario
+from jaxdelay.study.schema import (
+    CONTINUOUS,
+    DISCRETE,
+    DISTRIBUTION_KINDS,
+    MAX_DRAWS,
+    MAX_WHOLE,
+    METRIC_DEFAULTS,
+    QUANTITIES,
+    REGULATOR_CHOICES,
+    REGULATOR_DEFAULTS,
+    SECTION_KEYS,
+    Distribution,
+    Quantity,
+)
+
+__all__ = ["Draws", "ParsedSpec", "freeze", "number", "parse_quantity", "parse_spec", "table", "thaw", "whole"]
+
+
+def number(key: str, value, what: str = "a finite real number") -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{key} must be {what}, got {value!r}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise ValueError(f"{key} must be {what}, got {value!r}")
+    return x
+
+
+def whole(key: str, value, lo: int | None = None, hi: int | None = None) -> int:
+    if lo is None:
+        what = "a whole number"
+    else:
+        what = f"a whole number >= {lo}" if hi is None else f"a whole number in [{lo}, {hi}]"
+    x = number(key, value, what)
+    lo_, hi_ = (-MAX_WHOLE if lo is None else lo), (MAX_WHOLE if hi is None else hi)
+    if x != math.floor(x) or not lo_ <= x <= hi_:
+        raise ValueError(f"{key} must be {what}, got {value!r}")
+    return int(x)
+
+
+def table(key: str, value) -> Mapping:
+    """A (possibly absent) table whose keys are all known."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{key or 'the spec'} must be a table (mapping), got {value!r}")
+    allowed = SECTION_KEYS[key]
+    for name in value:
+        if name not in allowed:
+            dotted = f"{key}.{name}" if key else str(name)
+            raise ValueError(f"{dotted} is not a known key; allowed in {key or 'the top level'}: {', '.join(allowed)}")
+    return value
+
+
+def _list(key: str, value) -> Sequence:
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
+        raise ValueError(f"{key} must be a list, got {value!r}")
+    return value
+
+
+def parse_quantity(q: Quantity, key: str, value) -> Distribution:
+    """A fixed value or distribution of quantity ``q`` found at ``key``, inside ``q``'s support."""
+    number_ = whole if q.integer else number
+    if isinstance(value, Mapping):
+        allowed = ("integers", "choice") if q.integer else DISTRIBUTION_KINDS
+        if len(value) != 1 or next(iter(value)) not in allowed:
+            kinds = " or ".join(f"{{ {k} = [...] }}" for k in allowed)
+            raise ValueError(f"{key} must be a {'whole ' * q.integer}number or {kinds}, got {value!r}")
+        kind, params = next(iter(value.items()))
+        params = _list(key, params)
+        if kind == "choice":
+            if not params:
+                raise ValueError(f"{key}: choice needs at least one value, got []")
+            params = tuple(number_(key, v) for v in params)
+        else:
+            if len(params) != 2:
+                raise ValueError(f"{key}: {kind} takes [lo, hi], got {list(params)!r}")
+            bound = whole if kind == "integers" else number
+            lo, hi = bound(key, params[0]), bound(key, params[1])
+            if lo > hi or (lo == hi and kind != "integers"):
+                need = "lo <= hi" if kind == "integers" else "lo < hi"
+                raise ValueError(f"{key}: {kind} range [{lo}, {hi}] is empty (need {need})")
+            if kind == "log_uniform" and lo <= 0:
+                raise ValueError(f"{key}: log_uniform needs 0 < lo < hi, got [{lo}, {hi}]")
+            params = (lo, hi)
+        dist = Distribution(kind, params, q.integer)
+    else:
+        dist = Distribution("fixed", (number_(key, value),), q.integer)
+    lo, hi, reached = dist.bounds()
+    if not q.support.admits(lo, hi, reached):
+        raise ValueError(f"{key} must be {q.support.text}, got {value!r}")
+    return dist
+
+
+def _parse_axis(name: str, values) -> Distribution:
+    key = f"grid.{name}"
+    values = _list(key, values)
+    if not values:
+        raise ValueError(f"{key} must list at least one value, got []")
+    if any(isinstance(v, Mapping) for v in values):
+        raise ValueError(f"{key} must list fixed values (a grid axis takes no distributions), got {values!r}")
+    fixed = [parse_quantity(QUANTITIES[name], key, v) for v in values]
+    return Distribution("choice", tuple(f.params[0] for f in fixed), QUANTITIES[name].integer)
+
+
+@dataclass
+class Draws:
+    """Where each quantity comes from: a grid axis (a choice over the cells) or a distribution."""
+
+    axes: dict[str, Distribution]  # in TOML order
+    dists: dict[str, Distribution]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.axes or name in self.dists
+
+    def where(self, name: str) -> str:
+        """The dotted key the quantity was given at."""
+        return f"grid.{name}" if name in self.axes else QUANTITIES[name].key
+
+    def largest(self, name: str):
+        return (self.axes[name] if name in self.axes else self.dists[name]).bounds()[1]
+
+    def smallest(self, name: str):
+        return (self.axes[name] if name in self.axes else self.dists[name]).bounds()[0]
+
+
+def _collect(plant: Mapping, regulator: Mapping, x0, grid: Mapping, stress: Mapping = MappingProxyType({})) -> Draws:
+    """Parse the grid axes and every quantity set in its own section."""
+    axes = {name: _parse_axis(name, v) for name, v in grid.items() if name != "replicates"}
+    given = {n: v for section in (plant, regulator, stress) for n, v in section.items() if n in QUANTITIES}
+    if x0 is not None:
+        given["x0"] = x0
+    for name in given:
+        if name in axes:
+            raise ValueError(f"grid.{name}: {QUANTITIES[name].key} is also set outside the grid; set it in one place")
+    return Draws(axes, {n: parse_quantity(QUANTITIES[n], QUANTITIES[n].key, v) for n, v in given.items()})
+
+
+def _plant_form(draws: Draws) -> str:
+    """``"continuous"`` or ``"discrete"``, checking that the plant is complete and of one form."""
+    continuous = [n for n in CONTINUOUS if n in draws]
+    discrete = [n for n in DISCRETE if n in draws]
+    if continuous and discrete:
+        raise ValueError(
+            f"{draws.where(continuous[0])} and {draws.where(discrete[0])} mix the plant forms: give either a, b "
+            "and tau (or d [+ delay_fraction]) (continuous), or phi, gamma1, gamma2, d (discrete)"
+        )
+    form = "discrete" if discrete else "continuous"
+    if form == "continuous":
+        if "tau" in draws and "d" in draws:
+            raise ValueError(
+                f"{draws.where('tau')} and {draws.where('d')}: give either tau or d (+ delay_fraction), not both"
+            )
+        if "delay_fraction" in draws and "d" not in draws:
+            raise ValueError(f"{draws.where('delay_fraction')} needs plant.d: tau = (d + delay_fraction) * T")
+        if "tau" not in draws and "d" not in draws:
+            raise ValueError("plant.tau (or plant.d with an optional plant.delay_fraction) is required")
+        if "d" in draws and "delay_fraction" not in draws:
+            draws.dists["delay_fraction"] = Distribution("fixed", (0.0,), False)
+    required = ("a", "b") if form == "continuous" else (*DISCRETE, "d")
+    for name in required:
+        if name not in draws:
+            raise ValueError(f"plant.{name} is required in the {form} form (plant: {', '.join(required)})")
+    return form
+
+
+def _delay_bound(draws: Draws, regulator: Mapping, form: str, T: float) -> float | None:
+    """Check p / tau_p; with tau_p, set p from it (Assumption 1) and check that no delay exceeds it."""
+    if ("p" in draws) == ("tau_p" in regulator):
+        raise ValueError(
+            "regulator.p and regulator.tau_p: give exactly one of them, "
+            f"got {'both' if 'p' in draws else 'neither'} (p = delay bound in steps, or "
+            "tau_p >= 0 with p = floor(tau_p / T) by Assumption 1)"
+        )
+    if "tau_p" not in regulator:
+        return None
+    tau_p = number("regulator.tau_p", regulator["tau_p"], "a fixed number >= 0")
+    if tau_p < 0:
+        raise ValueError(f"regulator.tau_p must be a fixed number >= 0, got {tau_p!r}")
+    p = int(delay_bound_steps(tau_p, T))
+    draws.dists["p"] = Distribution("fixed", (p,), True)
+    advice = "to study d > p set regulator.p instead"
+    if form == "discrete":
+        if draws.largest("d") > p:
+            raise ValueError(
+                f"{draws.where('d')}: largest d = {draws.largest('d')} exceeds p = {p} from "
+                f"regulator.tau_p = {tau_p}; {advice}"
+            )
+        return tau_p
+    name = "tau" if "tau" in draws else "d"
+    largest = draws.largest("tau") if name == "tau" else (draws.largest("d") + draws.largest("delay_fraction")) * T
+    if largest > tau_p:
+        raise ValueError(
+            f"{draws.where(name)}: the largest delay tau = {largest} exceeds regulator.tau_p = {tau_p}; {advice}"
+        )
+    return tau_p
+
+
+def _theta0(draws: Draws, regulator: Mapping) -> list[float] | None:
+    if "theta0" not in regulator:
+        return None
+    if draws.smallest("p") != draws.largest("p"):
+        raise ValueError(
+            f"regulator.theta0 needs a fixed p (one value, or regulator.tau_p), but {draws.where('p')} "
+            f"ranges over {draws.smallest('p')}..{draws.largest('p')}"
+        )
+    p = draws.largest("p")
+    theta0 = [number("regulator.theta0", v) for v in _list("regulator.theta0", regulator["theta0"])]
+    if len(theta0) != p + 3:
+        raise ValueError(f"regulator.theta0 must have p + 3 = {p + 3} entries, got {len(theta0)}")
+    return theta0
+
+
+def _controller(controller, d_hat, draws: Draws, form: str):
+    """Check ``controller``, ``d_hat`` and the [stress] combinations; ``(controller, canonical d_hat)``."""
+    controller = _validate.choice("controller", CONTROLLERS[0] if controller is None else controller, CONTROLLERS)
+    if controller != "fixed_delay_rls":
+        if d_hat is not None:
+            raise ValueError(f"d_hat applies to controller = 'fixed_delay_rls' only, got controller = {controller!r}")
+    elif d_hat is None or d_hat == "p":
+        d_hat = "p"
+    else:
+        d_hat = whole("d_hat", d_hat, 0) if not isinstance(d_hat, str) else d_hat
+        if isinstance(d_hat, str) or d_hat > draws.smallest("p"):
+            raise ValueError(f"d_hat must be \"p\" or a whole number in [0, smallest p = {draws.smallest('p')}], "
+                             f"got {d_hat!r}")
+    if ("delay_change_step" in draws) != ("d_after" in draws):
+        given, missing = ("delay_change_step", "d_after") if "delay_change_step" in draws else ("d_after", "delay_change_step")
+        raise ValueError(f"{draws.where(given)} needs stress.{missing}: the delay becomes d_after at step delay_change_step")
+    if "drift" in draws and form != "continuous":
+        raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
+    return controller, d_hat
+
+
+def _metrics(metrics: Mapping) -> dict[str, float]:
+    metrics = {**METRIC_DEFAULTS, **metrics}
+    settle_tol = number("metrics.settle_tol", metrics["settle_tol"], "in (0, 1)")
+    if not 0.0 < settle_tol < 1.0:
+        raise ValueError(f"metrics.settle_tol must be in (0, 1), got {settle_tol!r}")
+    bound = number("metrics.divergence_bound", metrics["divergence_bound"], "> 0")
+    if bound <= 0:
+        raise ValueError(f"metrics.divergence_bound must be > 0, got {bound!r}")
+    return {"settle_tol": settle_tol, "divergence_bound": bound}
+
+
+def _choices(regulator: Mapping) -> dict[str, str]:
+    """The regulator's string options that differ from their defaults (the defaults are left implicit)."""
+    out = {}
+    for name, allowed in REGULATOR_CHOICES.items():
+        if name in regulator:
+            value = _validate.choice(f"regulator.{name}", regulator[name], allowed)
+            if value != allowed[0]:
+                out[name] = value
+    return out
+
+
+def _sensitivity(table: Mapping) -> dict[str, float]:
+    if "peak_ratio_above" not in table:
+        raise ValueError("sensitivity.peak_ratio_above is required in a [sensitivity] table: a number > 0")
+    above = number("sensitivity.peak_ratio_above", table["peak_ratio_above"], "> 0")
+    if above <= 0:
+        raise ValueError(f"sensitivity.peak_ratio_above must be > 0, got {above!r}")
+    return {"peak_ratio_above": above}
+
+
+def _draw_count(n_draws, grid: Mapping | None, n_cells: int) -> tuple[int, int]:
+    """``(n_draws, replicates)``: from the grid, or the given ``n_draws`` (all one cell)."""
+    if grid is None:
+        if n_draws is None:
+            raise ValueError(f"n_draws is required without a [grid]: a whole number in [1, {MAX_DRAWS}]")
+        n_draws = whole("n_draws", n_draws, 1, MAX_DRAWS)
+        return n_draws, n_draws
+    if "replicates" not in grid:
+        raise ValueError("grid.replicates is required with a [grid]: the number of draws per cell")
+    replicates = whole("grid.replicates", grid["replicates"], 1, MAX_DRAWS)
+    total = n_cells * replicates
+    if n_draws is not None and whole("n_draws", n_draws, 1) != total:
+        raise ValueError(
+            f"n_draws = {n_draws!r} is inconsistent with the grid: n_cells * grid.replicates = "
+            f"{n_cells} * {replicates} = {total}; omit n_draws or give {total}"
+        )
+    if total > MAX_DRAWS:
+        raise ValueError(f"grid: n_cells * grid.replicates = {total} exceeds {MAX_DRAWS} draws")
+    return total, replicates
+
+
+def freeze(value):
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: freeze(v) for k, v in value.items()})
+    if isinstance(value, (list, tuple)):
+        return tuple(freeze(v) for v in value)
+    return value
+
+
+def thaw(value):
+    if isinstance(value, Mapping):
+        return {k: thaw(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return [thaw(v) for v in value]
+    return value
+
+
+class ParsedSpec(NamedTuple):
+    """A spec's canonical fields and what is derived from them (``parse_spec``)."""
+
+    canonical: dict  # the SweepSpec fields, fully defaulted, JSON-able (tuples and dicts)
+    draws: Draws  # where each quantity comes from: a grid axis or a distribution
+    form: str  # "continuous" or "discrete"
+    replicates: int  # draws per grid cell (n_draws without a grid)
+    scenario: Scenario  # the static kernel choices
+
+
+def parse_spec(*, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sensitivity, grid, controller, d_hat,
+               stress) -> ParsedSpec:
+    """Check the fields of a ``SweepSpec`` (``None`` = absent) and return their canonical form."""
+    seed_ = whole("seed", 0 if seed is None else seed, 0, 2**63 - 1)
+    n_steps_ = whole("n_steps", 500 if n_steps is None else n_steps, 1)
+    T_ = number("T", 0.1 if T is None else T, "> 0 (the sampling period)")
+    if T_ <= 0:
+        raise ValueError(f"T must be > 0 (the sampling period), got {T!r}")
+    if plant is None:
+        raise ValueError("plant is required: a [plant] table with a, b and tau (or d), or phi, gamma1, gamma2, d")
+    plant_, regulator_ = table("plant", plant), table("regulator", regulator)
+    metrics_, grid_ = table("metrics", metrics), table("grid", grid)
+    choices = _choices(regulator_)
+    sensitivity_ = None if sensitivity is None else _sensitivity(table("sensitivity", sensitivity))
+
+    stress_ = table("stress", stress)
+    draws = _collect(plant_, regulator_, x0, grid_, stress_)
+    form = _plant_form(draws)
+    controller_, d_hat_ = _controller(controller, d_hat, draws, form)
+    if "x0" not in draws:
+        raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
+    if form == "continuous" and draws.largest("a") * T_ >= 709.0:
+        raise ValueError(
+            f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows "
+            "(need a * T < 709)"
+        )
+    tau_p = _delay_bound(draws, regulator_, form, T_)
+    for name, default in REGULATOR_DEFAULTS.items():
+        if name not in draws:
+            draws.dists[name] = parse_quantity(QUANTITIES[name], QUANTITIES[name].key, default)
+    theta0 = _theta0(draws, regulator_)
+    n_cells = math.prod(len(axis.params) for axis in draws.axes.values())
+    n_draws_, replicates = _draw_count(n_draws, None if grid is None else grid_, n_cells)
+    options = Options(**{name: choices.get(name, allowed[0]) for name, allowed in REGULATOR_CHOICES.items()})
+    scenario = Scenario(controller=controller_, options=options, noise="noise_std" in draws,
+                        saturation="u_max" in draws, drift="drift" in draws, delay_change="d_after" in draws)
+
+    # The canonical fields, quantities in QUANTITIES order.
+    draws.dists = {n: draws.dists[n] for n in QUANTITIES if n in draws.dists}
+
+    def section(name):
+        return {n: d.to_value() for n, d in draws.dists.items() if QUANTITIES[n].section == name}
+
+    regulator_out = section("regulator")
+    if tau_p is not None:
+        regulator_out = {"tau_p": tau_p, **{k: v for k, v in regulator_out.items() if k != "p"}}
+    if theta0 is not None:
+        regulator_out["theta0"] = theta0
+    regulator_out.update(choices)
+    canonical = {
+        "seed": seed_,
+        "n_steps": n_steps_,
+        "T": T_,
+        "n_draws": n_draws_,
+        "x0": draws.dists["x0"].to_value() if "x0" in draws.dists else None,
+        "plant": section("plant"),
+        "regulator": regulator_out,
+        "metrics": _metrics(metrics_),
+        "sensitivity": sensitivity_,
+        "grid": None,
+    }
+    if grid is not None:
+        canonical["grid"] = {"replicates": replicates, **{n: axis.params for n, axis in draws.axes.items()}}
+    # Present only when not the defaults, so that older specs keep their fingerprints.
+    canonical.update(controller=None if controller_ == CONTROLLERS[0] else controller_, d_hat=d_hat_,
+                     stress=section("stress") or None)
+    return ParsedSpec(canonical, draws, form, replicates, scenario)

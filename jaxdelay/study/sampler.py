@@ -1,0 +1,74 @@
+"""Drawing a spec's per-draw columns: pure, traceable, and compiled once per spec.
+
+Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
+``fold_in(draw_key, QUANTITY_ID[name])`` (``jaxdelay.study.schema``): a draw's value of one quantity does
+not depend on the chunk it is computed in, nor on which other quantities are random.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdelay.model.plant import zoh
+from jaxdelay.study.schema import QUANTITY_ID, STRESS_QUANTITIES, Distribution
+
+__all__ = ["compiled_sampler", "draw", "sample_quantity"]
+
+
+def sample_quantity(dist: Distribution, key):
+    """One draw of ``dist`` (a scalar array), pure and traceable; ``key`` is unused (may be None) when fixed."""
+    dtype = jnp.int64 if dist.integer else jnp.float64
+    if dist.kind == "fixed":
+        return jnp.asarray(dist.params[0], dtype)
+    if dist.kind == "choice":
+        return jnp.asarray(dist.params, dtype)[jax.random.randint(key, (), 0, len(dist.params))]
+    lo, hi = dist.params
+    if dist.kind == "integers":
+        return jax.random.randint(key, (), lo, hi + 1, jnp.int64).astype(dtype)
+    if dist.kind == "uniform":
+        x = jax.random.uniform(key, (), jnp.float64, lo, hi)
+    else:
+        x = jnp.exp(jax.random.uniform(key, (), jnp.float64, math.log(lo), math.log(hi)))
+    return jnp.clip(x, lo, np.nextafter(hi, lo))  # exactly [lo, hi), whatever the rounding
+
+
+def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict:
+    """The columns of draw ``i`` (see ``SweepSpec.sample``); ``sources`` is the spec's ``parse.Draws``."""
+    draw_key = jax.random.fold_in(jax.random.key(seed), i)
+    cell = i // replicates
+    v = {}
+    axes = sources.axes
+    if axes:
+        where = jnp.unravel_index(cell, tuple(len(axis.params) for axis in axes.values()))
+        for (name, axis), j in zip(axes.items(), where):
+            v[name] = jnp.asarray(axis.params, jnp.int64 if axis.integer else jnp.float64)[j]
+    for name, dist in sources.dists.items():
+        v[name] = sample_quantity(dist, jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
+    names = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0", "cell")
+    names += tuple(n for n in STRESS_QUANTITIES if n in v)
+    if form == "continuous":
+        if "delay_fraction" in v:
+            v["tau"] = (v["d"].astype(jnp.float64) + v["delay_fraction"]) * T
+            names += ("a", "b", "tau", "delay_fraction")
+        else:
+            names += ("a", "b", "tau")
+        plant = zoh(v["a"], v["b"], v["tau"], T)
+        v.update(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=plant.d)
+    v["cell"] = cell
+    return {name: v[name] for name in names}
+
+
+@functools.lru_cache(maxsize=16)
+def compiled_sampler(spec):
+    """The compiled sampler of a ``SweepSpec`` (draw indices -> columns), shared by equal specs. Always
+    compiled, also when called eagerly: XLA rewrites some float expressions (``(d + f) T / T`` to ``d + f``,
+    ``tau - d T`` to a fused multiply-add), so an op-by-op evaluation could differ from a jitted one in the
+    last bits."""
+    return jax.jit(jax.vmap(partial(draw, seed=spec.seed, replicates=spec.replicates, sources=spec.sources,
+                                    form=spec.form, T=spec.T)))

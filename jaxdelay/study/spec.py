@@ -1,0 +1,272 @@
+"""The sweep specification: which plants, regulators and initial states a Monte-Carlo study draws.
+
+A spec is a TOML file (``SweepSpec.from_toml``), the same nested structure as a Python mapping
+(``SweepSpec.from_dict``) or keyword arguments (``SweepSpec(seed=0, T=0.1, plant={...}, ...)``).
+It is checked completely when it is built: every mistake is a ``ValueError`` naming the dotted key
+(``plant.tau``, ``grid.p``, ``regulator.tau_p``) and the allowed range, before anything is computed.
+
+Sampled quantities
+    ``x0`` (top level); ``a, b, tau, d, delay_fraction, phi, gamma1, gamma2`` in ``[plant]``;
+    ``p, phi_min, gamma_min, P0, k0`` in ``[regulator]``. Each is a fixed number or a distribution::
+
+        { uniform = [lo, hi] }       lo < hi; draws in [lo, hi)
+        { log_uniform = [lo, hi] }   0 < lo < hi; exp(uniform(log lo, log hi)), draws in [lo, hi)
+        { integers = [lo, hi] }      whole numbers, lo <= hi; uniform over lo, lo + 1, ..., hi
+        { choice = [v1, v2, ...] }   non-empty; uniform over the list
+
+    The integer quantities ``d, p, k0`` take only whole numbers, ``integers`` or ``choice``. A
+    distribution that can leave the quantity's support (``jaxdelay.study.schema.QUANTITIES``) is an error.
+
+Plant forms
+    continuous: ``a, b`` and either ``tau`` or ``d`` (+ ``delay_fraction``, default 0, giving
+    ``tau = (d + delay_fraction) T``), sampled by ``jaxdelay.model.plant.zoh``; discrete: ``phi, gamma1,
+    gamma2, d``. The regulator's ``p`` is given directly or as ``tau_p`` (``p = delay_bound_steps(tau_p,
+    T)``, Assumption 1), in which case no delay may exceed ``tau_p``.
+
+Regulator options (fixed strings, not sampled; the same for every draw)
+    ``projection = "paper" | "metric"`` and ``rls = "covariance" | "ud"`` in ``[regulator]``, as in
+    ``RegulatorConfig`` (``jaxdelay.options``). Canonical form and fingerprint hold them only when they differ from the
+    defaults ``"paper"`` and ``"covariance"``, so the specs written before they existed keep their
+    fingerprints (and their sweeps stay resumable).
+
+Rounding sensitivity
+    ``[sensitivity]`` with ``peak_ratio_above = r`` (> 0): draws whose ``peak_ratio`` exceeds ``r`` are
+    re-run twice, with ``x0 (1 + 1e-12)`` and with the other ``rls`` form, and marked ``sensitive`` where
+    either re-run ends in another outcome class (``jaxdelay.study.engine``); for the ``oracle``, which runs
+    no (18), only the first. Absent: off.
+
+Grid
+    ``[grid]`` lists values of any sampled quantities (the axes, in TOML order) and ``replicates``.
+    Cell ``c`` is the row-major cell of the cartesian product of the axes (the last axis varies
+    fastest); draw ``i`` belongs to cell ``i // replicates``, so ``n_draws = n_cells * replicates``.
+
+Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresses``)
+    Top-level ``controller = "paper" | "oracle" | "fixed_delay_rls"`` (default ``"paper"``) and, for
+    ``fixed_delay_rls`` only, ``d_hat = "p"`` (default: each draw's p) or a whole number in ``[0, smallest
+    p]``. ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt,
+    continuous form only), ``delay_change_step`` and ``d_after`` (whole, together). A stress that is
+    absent is off and not compiled in. Like the other quantities they may be grid axes. Every controller
+    runs with every stress, ``[sensitivity]`` and the regulator options it has: ``projection`` is the
+    paper's regulator's alone, ``rls`` also ``fixed_delay_rls``'s (``jaxdelay.options.CONTROLLER_OPTIONS``);
+    another combination is a ``ValueError`` naming both keys.
+
+Reproducibility
+    Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
+    ``fold_in(draw_key, QUANTITY_ID[name])``. A draw's value of one quantity therefore does not
+    depend on the chunk it is computed in, nor on which other quantities are random. The ids are
+    part of the file format: never renumber them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+from collections.abc import Mapping
+from importlib import resources
+
+import jax
+import jax.numpy as jnp
+
+from jaxdelay.model.plant import delay_bound_steps
+from jaxdelay.options import Options, Scenario
+from jaxdelay.study.parse import Draws, freeze, parse_spec, table, thaw
+from jaxdelay.study.sampler import compiled_sampler
+
+__all__ = ["DEFAULT_SPEC_TOML", "SweepSpec", "default_spec"]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True, eq=False, repr=False)
+class SweepSpec:
+    """A sweep specification, validated and canonicalised when built (see the module docstring).
+
+    The fields mirror the TOML file; after construction they hold the canonical, fully-defaulted form
+    (read-only mappings and tuples). Two specs are equal when their fingerprints are.
+
+    Defaults: ``seed = 0``, ``n_steps = 500``, ``T = 0.1``; ``regulator.phi_min / gamma_min / P0 / k0``
+    from ``jaxdelay.paper``; ``metrics.settle_tol = 1e-3``, ``metrics.divergence_bound = 1e12``.
+    ``plant`` and ``x0`` (unless a grid axis) are required, as are ``regulator.p`` or ``regulator.tau_p``,
+    and ``n_draws`` unless there is a ``[grid]``.
+    """
+
+    seed: object = None
+    n_steps: object = None
+    T: object = None
+    n_draws: object = None
+    x0: object = None
+    plant: object = None
+    regulator: object = None
+    metrics: object = None
+    sensitivity: object = None
+    grid: object = None
+    controller: object = None
+    d_hat: object = None
+    stress: object = None
+
+    def __post_init__(self):
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        parsed = parse_spec(**fields)
+        for name, value in parsed.canonical.items():
+            object.__setattr__(self, name, freeze(value))
+        object.__setattr__(self, "_parsed", parsed)
+        object.__setattr__(self, "_fingerprint", self._hash_canonical())
+
+    # -- construction -------------------------------------------------------------------------------
+
+    @classmethod
+    def from_dict(cls, mapping: Mapping) -> SweepSpec:
+        """A spec from the nested mapping of the TOML structure (e.g. ``to_dict()``'s output)."""
+        return cls(**table("", mapping))
+
+    @classmethod
+    def from_toml_text(cls, text: str, name: str = "<string>") -> SweepSpec:
+        """A spec from TOML text; errors (syntax or content) are ValueErrors prefixed with ``name``."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{name}: invalid TOML: {err}") from err
+        try:
+            return cls.from_dict(data)
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from err
+
+    @classmethod
+    def from_toml(cls, path) -> SweepSpec:
+        """A spec from a TOML file; a missing, unreadable or non-UTF-8 file is a ``ValueError``."""
+        try:
+            with open(path, "rb") as f:
+                text = f.read().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise ValueError(f"cannot read the sweep spec {path}: {err}") from err
+        return cls.from_toml_text(text, str(path))
+
+    def replace(self, **changes) -> SweepSpec:
+        """A copy with top-level fields replaced (``spec.replace(seed=1)``), validated anew."""
+        return dataclasses.replace(self, **changes)
+
+    # -- canonical form -----------------------------------------------------------------------------
+
+    def to_dict(self) -> dict:
+        """The canonical, fully-defaulted, JSON-serialisable nested dict; ``from_dict`` round-trips it."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {name: thaw(value) for name, value in fields.items() if value is not None}
+
+    def fingerprint(self) -> str:
+        """sha256 hex of the canonical JSON (sorted keys). Sorting loses the order of the grid axes, which
+        decides the cell numbering, so the axis names in order are hashed along."""
+        return self._fingerprint
+
+    def _hash_canonical(self) -> str:
+        canonical = [self.to_dict(), list(self.sources.axes)]
+        return hashlib.sha256(json.dumps(canonical, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+    def __eq__(self, other):
+        return isinstance(other, SweepSpec) and self.fingerprint() == other.fingerprint()
+
+    def __hash__(self):
+        return hash(self.fingerprint())
+
+    def __repr__(self):
+        return f"SweepSpec.from_dict({self.to_dict()!r})"
+
+    # -- static properties for the engine ------------------------------------------------------------
+
+    @property
+    def form(self) -> str:
+        """``"continuous"`` (a, b, tau or d) or ``"discrete"`` (phi, gamma1, gamma2, d)."""
+        return self._parsed.form
+
+    @property
+    def sources(self) -> Draws:
+        """Where each sampled quantity comes from: ``sources.axes`` (grid axes, in TOML order) and
+        ``sources.dists`` (distributions and fixed values)."""
+        return self._parsed.draws
+
+    @property
+    def grid_axes(self) -> tuple[tuple[str, tuple], ...]:
+        """``((name, values), ...)`` in TOML order; empty without a grid."""
+        return tuple((name, axis.params) for name, axis in self.sources.axes.items())
+
+    @property
+    def n_cells(self) -> int:
+        return math.prod(len(values) for _, values in self.grid_axes)
+
+    @property
+    def replicates(self) -> int:
+        """Draws per grid cell (``n_draws`` without a grid)."""
+        return self._parsed.replicates
+
+    @property
+    def p_max(self) -> int:
+        """The largest p any draw can have."""
+        return int(self.sources.largest("p"))
+
+    @property
+    def d_max(self) -> int:
+        """An upper bound on the plant delay d of every draw (exact, or one too large when the largest
+        delay is an excluded upper end of a uniform range)."""
+        largest = self.sources.largest
+        if self.form == "discrete":
+            return int(largest("d"))
+        if "tau" in self.sources:
+            tau_max = largest("tau")
+        else:
+            tau_max = (largest("d") + largest("delay_fraction")) * self.T
+        return int(delay_bound_steps(tau_max, self.T))
+
+    @property
+    def theta0(self) -> tuple[float, ...] | None:
+        """The fixed initial estimate, or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
+        return self.regulator.get("theta0")
+
+    @property
+    def scenario(self) -> Scenario:
+        """The static kernel choices: controller, regulator options, which stresses (``jaxdelay.options``)."""
+        return self._parsed.scenario
+
+    @property
+    def history_length(self) -> int:
+        """Past inputs the plant keeps: the largest delay before and after a change, plus 2."""
+        return max(self.d_max, int(self.sources.largest("d_after")) if "d_after" in self.sources else 0) + 2
+
+    @property
+    def options(self) -> Options:
+        """The regulator's static kernel choices (``projection``, ``rls``)."""
+        return self.scenario.options
+
+    @property
+    def sensitivity_threshold(self) -> float | None:
+        """``sensitivity.peak_ratio_above``, or None when the rounding-sensitivity re-runs are off."""
+        return None if self.sensitivity is None else self.sensitivity["peak_ratio_above"]
+
+    @property
+    def settle_tol(self) -> float:
+        return self.metrics["settle_tol"]
+
+    @property
+    def divergence_bound(self) -> float:
+        return self.metrics["divergence_bound"]
+
+    # -- sampling ------------------------------------------------------------------------------------
+
+    def sample(self, indices) -> dict[str, jax.Array]:
+        """Per-draw columns for the draw indices ``indices`` (shape ``(C,)``); pure and traceable.
+
+        Always ``phi, gamma1, gamma2`` (float64), ``d`` (int64), ``x0``, ``p`` (int64), ``phi_min``,
+        ``gamma_min``, ``P0``, ``k0`` (int64) and ``cell`` (int64); in the continuous form also ``a, b,
+        tau`` (and ``delay_fraction`` when the delay is given as d + delay_fraction).
+        """
+        indices = jnp.asarray(indices)
+        if indices.ndim != 1:
+            raise ValueError(f"indices must be a 1-D array of draw indices, got shape {indices.shape}")
+        return compiled_sampler(self)(indices.astype(jnp.int64))
+
+
+#: The embedded default study of ``jaxdelay sweep`` (the packaged file ``jaxdelay/study/default.toml``).
+DEFAULT_SPEC_TOML = resources.files("jaxdelay.study").joinpath("default.toml").read_text(encoding="utf-8")
+
+
+def default_spec() -> SweepSpec:
+    """The embedded default study (``DEFAULT_SPEC_TOML``)."""
+    return SweepSpec.from_toml_text(DEFAULT_SPEC_TOML, "default")

@@ -1,0 +1,244 @@
+"""Summaries of a sweep's per-draw columns: outcome rates with Wilson intervals and quantiles, per grid cell,
+and the aggregations its figures show (a value on two grid axes, outcome counts per group).
+
+Plain numpy; nothing here draws (``jaxdelay.plots`` does) and nothing is ever NaN: a quantity without data is
+``None`` (in rows) or NaN only in the arrays handed to a plot as "missing".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.stats import quantile, wilson_interval
+
+__all__ = ["CELL_VALUES", "SUMMARY_KEYS", "CellGrid", "Summary", "cell_grid", "group_keys", "outcome_counts",
+           "summarize"]
+
+_QUANTILE_KEYS = ("settle_median", "settle_p90", "peak_ratio_median", "peak_ratio_p90")
+#: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
+SUMMARY_KEYS = frozenset(
+    ("cell", "n", *_QUANTILE_KEYS, *(f"{o}_{s}" for o in OUTCOMES for s in ("count", "rate", "low", "high")))
+)
+
+
+def _shape(grid_axes) -> tuple[int, ...]:
+    return tuple(len(values) for _, values in grid_axes)
+
+
+def summarize(columns: dict, grid_axes, confidence: float = 0.95) -> Summary:
+    """The ``Summary`` of per-draw ``columns`` (``outcome``, ``settle_step``, optionally ``peak_ratio``,
+    ``sensitive``, ``sensitivity_checked`` and, on a grid, ``cell``) over ``grid_axes``.
+
+    Per-cell rows are given only when there is a grid, for every cell of it (an empty cell has ``n == 0``
+    and ``None`` rates).
+    """
+    n = int(columns["outcome"].shape[0])
+    rows = [_row(columns, grid_axes, np.arange(n), None, confidence)]
+    if grid_axes:
+        shape = _shape(grid_axes)
+        cell = columns["cell"]
+        order = np.argsort(cell, kind="stable")
+        bounds = np.searchsorted(cell[order], np.arange(int(np.prod(shape)) + 1))
+        for c in range(int(np.prod(shape))):
+            rows.append(_row(columns, grid_axes, order[bounds[c] : bounds[c + 1]], c, confidence))
+    return Summary(rows=rows, grid_axes=list(grid_axes), confidence=float(confidence))
+
+
+def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: float) -> dict:
+    row: dict = {"cell": cell}
+    if grid_axes:
+        position = np.unravel_index(cell, _shape(grid_axes)) if cell is not None else None
+        for a, (name, values) in enumerate(grid_axes):
+            row[name] = None if position is None else values[int(position[a])]
+    n = int(idx.size)
+    row["n"] = n
+    outcome = columns["outcome"][idx]
+    counts = np.bincount(outcome.astype(np.int64), minlength=len(OUTCOMES))
+    low, high = wilson_interval(counts, n, confidence)
+    for o, name in enumerate(OUTCOMES):
+        row[f"{name}_count"] = int(counts[o])
+        row[f"{name}_rate"] = float(counts[o] / n) if n else None
+        row[f"{name}_low"] = float(low[o])
+        row[f"{name}_high"] = float(high[o])
+    settle = columns["settle_step"][idx][outcome == OUTCOMES.index("converged")]
+    row["settle_median"] = quantile(settle, 0.5)
+    row["settle_p90"] = quantile(settle, 0.9)
+    ratio = columns["peak_ratio"][idx] if "peak_ratio" in columns else np.zeros(0)
+    row["peak_ratio_median"] = quantile(ratio, 0.5)
+    row["peak_ratio_p90"] = quantile(ratio, 0.9)
+    if "sensitive" in columns:  # a sweep with [sensitivity]: the rate is over all the cell's draws
+        k = int(np.count_nonzero(columns["sensitive"][idx]))
+        low, high = wilson_interval(k, n, confidence)
+        row.update(sensitive_count=k, sensitive_rate=float(k / n) if n else None, sensitive_low=low,
+                   sensitive_high=high,
+                   sensitivity_checked_count=int(np.count_nonzero(columns["sensitivity_checked"][idx])))
+    return row
+
+
+@dataclass(frozen=True)
+class Summary:
+    """A sweep's summary table. ``rows[0]`` is over all draws (``cell`` and grid values ``None``), then one row
+    per grid cell.
+
+    Each row (a dict of Python scalars / ``None``, never NaN) has ``cell``, one key per grid axis with the
+    cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if
+    ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
+    step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
+    no value to take a quantile of. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
+    ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``, ``sensitive_high`` (over all of the row's
+    draws) and ``sensitivity_checked_count`` (draws that were re-run).
+    """
+
+    rows: list
+    grid_axes: list
+    confidence: float = 0.95
+
+    def to_dict(self) -> dict:
+        """A JSON-able dict: ``outcomes``, ``confidence``, ``grid_axes`` as ``[[name, [values]], ...]``, ``rows``."""
+        return {
+            "outcomes": list(OUTCOMES),
+            "confidence": self.confidence,
+            "grid_axes": [[name, list(values)] for name, values in self.grid_axes],
+            "rows": [dict(row) for row in self.rows],
+        }
+
+    def __str__(self) -> str:
+        axes = [name for name, _ in self.grid_axes]
+        sensitivity = bool(self.rows) and "sensitive_count" in self.rows[0]
+        header = ["cell", *axes, "n", *OUTCOMES, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
+        header += ["sensitive (checked)"] if sensitivity else []
+        table = [header]
+        for row in self.rows:
+            cells = ["all" if row["cell"] is None else str(row["cell"])]
+            cells += [_fmt(row[name], "{}") for name in axes]
+            cells.append(str(row["n"]))
+            cells += [_rate(row, o) for o in OUTCOMES]
+            cells += [_fmt(row[k], "{:.1f}") for k in ("settle_median", "settle_p90")]
+            cells += [_fmt(row[k], "{:.3g}") for k in ("peak_ratio_median", "peak_ratio_p90")]
+            if sensitivity:
+                cells.append(_rate(row, "sensitive") + f" ({row['sensitivity_checked_count']})")
+            table.append(cells)
+        widths = [max(len(line[j]) for line in table) for j in range(len(header))]
+        lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
+        title = (
+            f"Outcome rates in % with Wilson {100 * self.confidence:g}% intervals; "
+            "settle = settling step of the converged draws"
+        )
+        return "\n".join([title, *lines])
+
+
+def _rate(row: dict, name: str) -> str:
+    rate = row[f"{name}_rate"]
+    return "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{name}_low']:.1f}, {100 * row[f'{name}_high']:.1f}]"
+
+
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else spec.format(value)
+
+
+# --- aggregations the sweep figures show ------------------------------------------------------------------
+
+#: The per-cell values ``cell_grid`` can lay on two grid axes: ``Summary`` row values, and
+#: ``"failure_rate"`` = 1 - converged rate.
+CELL_VALUES = ("settle_median", "settle_p90", "converged_rate", "failure_rate", "not_settled_rate", "diverged_rate",
+               "non_finite_rate", "peak_ratio_median", "peak_ratio_p90")
+
+
+class CellGrid(NamedTuple):
+    """One summary value on a (y, x) grid of two grid axes (``cell_grid``)."""
+
+    values: np.ndarray  # (ny, nx), NaN where the cell has no value
+    counts: np.ndarray  # (ny, nx), draws per cell
+    converged: np.ndarray  # (ny, nx), converged draws per cell
+    y: str  # the row axis
+    x: str  # the column axis
+    yvals: tuple
+    xvals: tuple
+    pooled: list  # the other grid axes, whose draws are pooled into each (y, x) cell
+
+
+def cell_grid(results, value: str, x=None, y=None) -> CellGrid:
+    """``value`` (one of ``CELL_VALUES``) per (y, x) cell of a sweep on two or more grid axes.
+
+    ``results`` is a ``Results``. By default ``y`` is the first grid axis and ``x`` the second. With more
+    than two grid axes the draws of all values of the others are pooled into each (y, x) cell (the summary
+    is taken over the pooled draws, not averaged over cells).
+    """
+    if value not in CELL_VALUES:
+        raise ValueError(f"value must be one of {list(CELL_VALUES)}, got {value!r}")
+    axes = list(results.grid_axes)
+    names = [name for name, _ in axes]
+    if len(axes) < 2:
+        raise ValueError(f"a (y, x) grid needs results on a grid of at least two axes, got grid axes {names}")
+    for which, name in (("x", x), ("y", y)):
+        if name is not None and name not in names:
+            raise ValueError(f"{which} must be one of the grid axes {names}, got {name!r}")
+    if y is None:
+        y = next(name for name in names if name != x)
+    if x is None:
+        x = next(name for name in names if name != y)
+    if x == y:
+        raise ValueError(f"x and y must be two different grid axes, got x = y = {x!r}")
+    iy, ix = names.index(y), names.index(x)
+    yvals, xvals = axes[iy][1], axes[ix][1]
+    pooled = [name for name in names if name not in (x, y)]
+    columns, grid = results.columns, axes
+    if pooled:  # regroup the draws on the (y, x) grid, every value of the other axes together
+        position = np.unravel_index(columns["cell"], _shape(axes))
+        cell = (position[iy] * len(xvals) + position[ix]).astype(np.int64)
+        columns, grid = {**columns, "cell": cell}, [(y, yvals), (x, xvals)]
+        iy, ix = 0, 1
+    shape = _shape(grid)
+    values = np.full((len(yvals), len(xvals)), np.nan)
+    counts = np.zeros((len(yvals), len(xvals)), dtype=np.int64)
+    converged = np.zeros_like(counts)
+    for row in summarize(columns, grid).rows[1:]:
+        position = np.unravel_index(row["cell"], shape)
+        at = (position[iy], position[ix])
+        counts[at] = row["n"]
+        converged[at] = row["converged_count"]
+        if value == "failure_rate":
+            v = None if row["converged_rate"] is None else 1.0 - row["converged_rate"]
+        else:
+            v = row[value]
+        if v is not None:
+            values[at] = v
+    return CellGrid(values, counts, converged, y, x, yvals, xvals, pooled)
+
+
+def group_keys(results, by=None):
+    """``(by, key per draw)``: the grouping ``outcome_counts`` uses.
+
+    ``by`` is ``"p - d"`` (offered when there are ``p`` and ``d`` columns, and the default then), a grid
+    axis name, or ``"p"`` / ``"d"``; default: ``"p - d"`` if available, else the first grid axis.
+    """
+    cols = results.columns
+    names = [name for name, _ in results.grid_axes]
+    allowed = (["p - d"] if "p" in cols and "d" in cols else []) + names
+    allowed += [c for c in ("p", "d") if c in cols and c not in names]
+    if by is None:
+        if not allowed:
+            raise ValueError("grouping the draws needs a grid axis or 'p' and 'd' columns")
+        by = allowed[0]
+    if by not in allowed:
+        raise ValueError(f"by must be one of {allowed}, got {by!r}")
+    if by == "p - d":
+        return by, cols["p"] - cols["d"]
+    if by in names:
+        position = np.unravel_index(cols["cell"], _shape(results.grid_axes))
+        return by, np.asarray(results.grid_axes[names.index(by)][1])[position[names.index(by)]]
+    return by, cols[by]
+
+
+def outcome_counts(results, by=None):
+    """``(by, groups, counts)``: the sorted group values (``group_keys``) and, per group, how many draws
+    ended in each outcome of ``OUTCOMES`` (``counts`` of shape ``(len(groups), len(OUTCOMES))``)."""
+    by, key = group_keys(results, by)
+    groups, inverse = np.unique(key, return_inverse=True)
+    counts = np.zeros((groups.size, len(OUTCOMES)), dtype=np.int64)
+    np.add.at(counts, (inverse.ravel(), results.columns["outcome"].astype(np.int64)), 1)
+    return by, groups, counts

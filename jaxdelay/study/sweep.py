@@ -1,0 +1,198 @@
+"""``run_sweep``: every draw of a spec through the engine, chunk by chunk, saved as it goes, resumable.
+
+Data flows one way: spec -> draws (``SweepSpec.sample``, keyed by draw index) -> kernel (scan over time, in
+blocks of draws, ``shard_map`` over devices; ``jaxdelay.study.engine``) -> per-draw metrics -> ``Results``.
+With ``out`` every finished chunk is written as it completes (``jaxdelay.study.store``), so an interrupted
+sweep continues with ``resume=True``.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxdelay._version import __version__
+from jaxdelay.loop.batching import BLOCK
+from jaxdelay.study.devices import check_positive_int, local_devices
+from jaxdelay.study.engine import Engine
+from jaxdelay.study.results import Results
+from jaxdelay.study.spec import SweepSpec
+from jaxdelay.study.store import chunk_path, manifest_chunk_size, open_manifest, read_chunk, shard_path, write_chunk
+
+__all__ = ["DEFAULT_CHUNK", "default_chunk_size", "run_sweep"]
+
+#: Draws per device per kernel call by default (``default_chunk_size``).
+DEFAULT_CHUNK = 1024
+
+
+def default_chunk_size(n_draws: int, n_devices: int = 1) -> int:
+    """Draws per device per kernel call when none is given: at most ``DEFAULT_CHUNK``, whole blocks.
+
+    The kernel runs a call's draws in blocks of ``BLOCK``, so the chunk only sets how often the
+    host steps in (sampling, results, the chunk file, the progress bar). Measured on this project's
+    2-core machine (benchmarks/README.md): at 1024 draws per device the host's share of a sweep is about
+    15 % at p = 5, and a call takes 0.03 s (p = 5) to 0.2 s (p = 20). The calls a sweep needs at that
+    size share its draws evenly, in whole blocks, so the last call is not mostly padding (3000 draws on
+    two devices: two calls of 768 per device, not 1024). The chunk size never changes a result, only
+    the speed.
+    """
+    per_device = -(-check_positive_int("n_draws", n_draws) // check_positive_int("n_devices", n_devices))
+    calls = -(-per_device // DEFAULT_CHUNK)
+    return int(-(-per_device // (calls * BLOCK)) * BLOCK)
+
+
+def _my_chunks(n_chunks: int, process_index: int, process_count: int) -> range:
+    """Process ``process_index``'s contiguous, disjoint share of the chunks."""
+    return range(n_chunks * process_index // process_count, n_chunks * (process_index + 1) // process_count)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out=None,
+    *,
+    chunk_size: int | None = None,
+    devices: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    keep_trajectories=(),
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> Results:
+    """Run every draw of ``spec`` and return its per-draw parameters and metrics.
+
+    Args:
+        spec: the study.
+        out: directory for crash-safe chunk files and the results (``None``: keep everything in memory).
+        chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles);
+            default: the resumed sweep's, else ``default_chunk_size``. It changes the speed, never a result.
+        devices: how many local JAX devices to shard over (default all). On CPU, one XLA device uses one
+            core: see ``use_cpu_devices``.
+        resume: continue the sweep already in ``out`` (same spec and chunk size), computing only the
+            chunks that are missing or fail verification.
+        progress: show a progress bar (draws, draws/s, time left) on stderr.
+        keep_trajectories: draw indices whose full trajectories to keep (``Results.trajectories``).
+        process_index, process_count: this process's share of a multi-process run (default: JAX's
+            ``jax.process_index()`` and ``jax.process_count()``, set by ``jax.distributed.initialize``).
+
+    Returns:
+        ``Results`` with this process's draws: all of them in a single-process run. With ``out`` it is
+        also saved, as ``out/results.npz`` (one process) or ``out/shard_NNN.npz`` (several).
+
+    Raises:
+        ValueError: bad arguments, or a resume that does not match what ``out`` holds; before any compute.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(spec, SweepSpec):
+        raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    process_index = jax.process_index() if process_index is None else process_index
+    process_count = jax.process_count() if process_count is None else check_positive_int("process_count", process_count)
+    devices_ = local_devices(devices)
+    if chunk_size is None:
+        chunk_size = (manifest_chunk_size(Path(out)) if out is not None and resume else None) or default_chunk_size(
+            spec.n_draws, len(devices_) * process_count)
+    chunk_size = check_positive_int("chunk_size", chunk_size)
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
+    keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
+    if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
+        raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
+    n_chunks = -(-spec.n_draws // chunk_size)
+    mine = _my_chunks(n_chunks, process_index, process_count)
+    if not mine:
+        raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
+    engine = Engine(spec, chunk_size, devices_)
+    fingerprint = spec.fingerprint()
+    if out is not None:
+        out = Path(out)
+        open_manifest(out, spec, chunk_size, resume, process_index)
+
+    start = time.perf_counter()
+    columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0],
+                           sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine))
+    todo = []
+    for chunk in mine:
+        part = None
+        if out is not None and resume:
+            part = read_chunk(chunk_path(out, chunk), chunk, _chunk_draws(chunk, chunk_size, spec.n_draws), fingerprint)
+        if part is None:
+            todo.append(chunk)
+        else:
+            columns.place(part.columns)
+    bar = tqdm(total=columns.size, unit="draw", disable=not progress, smoothing=0.1, dynamic_ncols=True,
+               initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo))
+    per_call = len(engine.devices)
+    for first in range(0, len(todo), per_call):
+        group = todo[first : first + per_call]
+        wanted = [_chunk_draws(c, chunk_size, spec.n_draws) for c in group]
+        indices = np.concatenate(wanted)
+        # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
+        padded = np.concatenate([indices, np.full(engine.call_size - indices.size, indices[-1])])
+        computed = engine.run(padded)
+        offset = 0
+        for chunk, draws in zip(group, wanted, strict=True):
+            part = {name: col[offset : offset + draws.size] for name, col in computed.items()}
+            offset += draws.size
+            if out is not None:
+                write_chunk(out, spec, chunk, chunk_size, part)
+            columns.place(part)
+            bar.update(draws.size)
+    bar.close()
+
+    metadata = _metadata(spec, engine, chunk_size, process_count, time.perf_counter() - start)
+    results = Results(columns.columns, spec=spec.to_dict(), metadata=metadata, grid_axes=spec.grid_axes)
+    if keep.size:
+        mine_keep = keep[np.isin(keep, results.columns["draw"])]
+        if mine_keep.size:
+            results = Results(results.columns, results.spec, results.metadata, results.grid_axes,
+                              engine.trajectories(mine_keep))
+    if out is not None:
+        results.save(out / "results.npz" if process_count == 1 else shard_path(out, process_index))
+    return results
+
+
+class _ColumnStore:
+    """This process's result columns, allocated once and filled chunk by chunk in draw order.
+
+    Keeping every chunk's columns and joining them at the end held the results two to three times over
+    (the chunks, the joined copy, and its sort by draw): 0.66 KB per draw at 10^6 draws where the columns
+    themselves take 0.19 KB (benchmarks/scaling.py).
+    """
+
+    def __init__(self, first_draw: int, size: int):
+        self.first_draw, self.size = first_draw, size
+        self.columns: dict[str, np.ndarray] | None = None
+
+    def place(self, part: dict[str, np.ndarray]) -> None:
+        """Copy one chunk's columns (with their ``draw`` column) to where its draws belong."""
+        if self.columns is None:
+            self.columns = {name: np.empty((self.size, *col.shape[1:]), col.dtype) for name, col in part.items()}
+        at = int(part["draw"][0]) - self.first_draw
+        for name, column in self.columns.items():
+            column[at : at + part["draw"].size] = part[name]
+
+
+def _chunk_draws(chunk: int, chunk_size: int, n_draws: int) -> np.ndarray:
+    return np.arange(chunk * chunk_size, min((chunk + 1) * chunk_size, n_draws), dtype=np.int64)
+
+
+def _metadata(spec: SweepSpec, engine: Engine, chunk_size: int, process_count: int, wall_time: float) -> dict:
+    return {
+        "seed": spec.seed,
+        "n_draws": spec.n_draws,
+        "n_steps": spec.n_steps,
+        "fingerprint": spec.fingerprint(),
+        "jaxdelay_version": __version__,
+        "jax_version": jax.__version__,
+        "numpy_version": np.__version__,
+        "precision": "float64",
+        "devices": [str(d) for d in engine.devices],
+        "chunk_size": chunk_size,
+        "process_count": process_count,
+        "wall_time_s": round(wall_time, 3),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
