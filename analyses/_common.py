@@ -23,7 +23,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch, Rectangle  # noqa: E402
 
 import jaxdelay as jd  # noqa: E402
-from jaxdelay import plots, stats  # noqa: E402
+from jaxdelay import plots  # noqa: E402
+from jaxdelay.study import stats  # noqa: E402
 
 #: Where the figures and the JSON of numbers go by default (the README shows the PNGs from here).
 DEFAULT_OUT = Path(__file__).resolve().parent / "figures"

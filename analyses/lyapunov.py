@@ -25,7 +25,8 @@ from matplotlib.figure import Figure
 
 import _common as C
 import jaxdelay as jd
-from jaxdelay import metrics, reference
+from jaxdelay import reference
+from jaxdelay.loop import metrics
 
 REL = 1e-9  # the package's threshold for a rise (n_lyapunov_increase)
 SETTLE_TOL = 1e-3

@@ -18,7 +18,8 @@ import numpy as np
 
 import _common as C
 import jaxdelay as jd
-from jaxdelay import metrics, plots
+from jaxdelay import plots
+from jaxdelay.loop import metrics
 
 TOLERANCES = (1e-1, 1e-3, 1e-8)
 FIGURES = {5: (2, 3, 4), 10: (5, 6, 7)}  # p -> (eta figure, u figure, x figure) numbers of the paper

@@ -89,7 +89,7 @@ def reference_run(columns: dict, i: int, n_steps: int) -> dict:
 def kernel_inputs(columns: dict):
     """``(DrawParams, Start, history_length)`` for the columns, as a user builds them (``build_draws``)."""
     from jaxdelay import DiscretePlant, RegulatorConfig
-    from jaxdelay.simulation import build_draws
+    from jaxdelay.loop.inputs import build_draws
 
     plant = DiscretePlant(columns["phi"], columns["gamma1"], columns["gamma2"], columns["d"])
     config = RegulatorConfig(p=columns["p"], phi_min=columns["phi_min"], gamma_min=columns["gamma_min"],
@@ -102,9 +102,11 @@ def naive_jax(n_steps: int, history_length: int):
     """``jax.jit(jax.vmap(per-draw rollout))``: one compiled call over all draws, full trajectories out."""
     import jax
 
-    from jaxdelay import kernel
+    from jaxdelay import Scenario
+    from jaxdelay.loop import kernel
 
-    return jax.jit(jax.vmap(lambda params, start: kernel.rollout(params, start, n_steps, history_length)))
+    return jax.jit(jax.vmap(lambda params, start: kernel.rollout(params, start, None, n_steps=n_steps,
+                                                                  history_length=history_length, scenario=Scenario())))
 
 
 def trajectory_bytes(n_draws: int, n_steps: int, p: int) -> int:
@@ -123,10 +125,10 @@ def _numba_kernels(full: bool):
     metrics (P^-1 accumulation, V (24), theta error) that the sweep engine also computes."""
     import numba
 
-    from jaxdelay.config import PAPER_THETA0_PHI, PAPER_THETA0_PSI
+    from jaxdelay.model import paper
 
     FULL = full
-    THETA0_PHI, THETA0_PSI = float(PAPER_THETA0_PHI), float(PAPER_THETA0_PSI)
+    THETA0_PHI, THETA0_PSI = float(paper.THETA0_PHI), float(paper.THETA0_PSI)
     jit = functools.partial(numba.njit, error_model="numpy", cache=False)
 
     @jit

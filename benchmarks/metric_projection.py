@@ -37,7 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxdelay  # noqa: F401  (x64)
-from jaxdelay import metric_projection as mp
+from jaxdelay.model import metric_projection as mp
+from jaxdelay.model.regulator import ordered_sum
 
 PHI_MIN = 0.05
 WRONG = 1e-6
@@ -115,7 +116,7 @@ def hildreth(theta, P, phi_min, gamma_min, mask, sweeps):
 
     def sweep(_, lam):
         for i in range(m):
-            grad = mp._lsum(cons.Q[i] * lam) - b[i]
+            grad = ordered_sum(cons.Q[i] * lam) - b[i]
             diag = jnp.where(cons.enabled[i], cons.Q[i, i], 1.0)
             lam = lam.at[i].set(jnp.where(cons.enabled[i], jnp.maximum(0.0, lam[i] - grad / diag), 0.0))
         return lam
@@ -126,7 +127,7 @@ def hildreth(theta, P, phi_min, gamma_min, mask, sweeps):
 
 def hildreth_plain(theta, P, phi_min, gamma_min, mask, sweeps):
     cons, lam = hildreth(theta, P, phi_min, gamma_min, mask, sweeps)
-    x = theta + mp._matvec(cons.Q[: theta.shape[0]], lam)
+    x = theta + mp.matvec(cons.Q[: theta.shape[0]], lam)
     return jnp.where(mask > 0, x, 0.0)
 
 

@@ -1,6 +1,6 @@
 """Where one step of the sweep kernel spends its time: XLA:CPU's thunks (fusions, copies) per scan step.
 
-Runs the metrics kernel of ``run_sweep`` on one device for one block of draws (``kernel.BLOCK``), records a
+Runs the metrics kernel of ``run_sweep`` on one device for one block of draws (``jaxdelay.loop.batching.BLOCK``), records a
 JAX profiler trace of one call and prints, for every thunk that runs once per step, its time per step,
 with the shape it writes. The trace adds a fixed cost to every thunk (about 0.5 us here, visible on a
 scalar ``wrapped_add``), so the small entries are mostly that cost; the large ones are the real work.
@@ -44,13 +44,14 @@ def main(argv=None) -> int:
     import jax
 
     import jaxdelay as jd
-    from jaxdelay import sweep
+    from jaxdelay.loop.batching import BLOCK
+    from jaxdelay.study.engine import Engine
 
     import _baselines as B
 
     jd.use_cpu_devices(1)
     spec = B.make_spec(args.p, args.batch, args.steps)
-    engine = sweep._Engine(spec, args.batch, jax.local_devices()[:1])
+    engine = Engine(spec, args.batch, jax.local_devices()[:1])
     _, inputs = engine.draws(np.arange(args.batch))
     jax.block_until_ready(engine.metrics(*inputs))  # compile outside the trace
     shapes = _thunk_shapes(engine.metrics.lower(*inputs).compile().as_text())
@@ -64,7 +65,7 @@ def main(argv=None) -> int:
         if event.get("ph") == "X":
             total[event["name"]] += event["dur"]
             count[event["name"]] += 1
-    calls = args.steps * -(-args.batch // jd.kernel.BLOCK)  # each block runs the scan
+    calls = args.steps * -(-args.batch // BLOCK)  # each block runs the scan
     per_step = {name: t / args.steps for name, t in total.items() if count[name] == calls}
     print(f"p = {args.p} (n = {args.p + 3}), {args.batch} draws, {args.steps} steps, one device: "
           f"{len(per_step)} thunks per step, {sum(per_step.values()):.1f} us per step in them (traced)")

@@ -202,7 +202,7 @@ def main(argv=None) -> int:
             "machine": C.machine(), "versions": C.versions(), "precision": "float64", "p": args.p}
     C.print_header(info)
 
-    from jaxdelay.sweep import DEFAULT_CHUNK, default_chunk_size
+    from jaxdelay.study.sweep import DEFAULT_CHUNK, default_chunk_size
 
     def measure(kind, n_draws, n_steps, chunk_size=None):
         chunk_size = default_chunk_size(n_draws, os.cpu_count()) if chunk_size is None else chunk_size

@@ -1,4 +1,4 @@
-"""What jaxdelay's XLA:CPU setting (``jaxdelay._xla``) and the block size (``kernel.BLOCK``) are worth.
+"""What jaxdelay's XLA:CPU setting (``jaxdelay._xla``) and the block size (``jaxdelay.loop.batching.BLOCK``) are worth.
 
 Times the sweep's metrics kernel on one device (the call ``run_sweep`` makes, without its host work) in a
 fresh process per configuration, because XLA reads its flags once per process:
@@ -32,7 +32,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
-CONFIGS = {  # name -> (environment, block; None: kernel.BLOCK)
+CONFIGS = {  # name -> (environment, block; None: jaxdelay.loop.batching.BLOCK)
     "xla-defaults, block 256": ({"JAXDELAY_XLA_DEFAULTS": "1"}, 256),
     "jaxdelay": ({}, None),
     "jaxdelay, block 32": ({}, 32),
@@ -50,15 +50,16 @@ def child(p: int, draws: int, steps: int, calls: int, block: int | None) -> dict
     import jax
 
     import jaxdelay as jd
-    from jaxdelay import kernel, sweep
+    from jaxdelay.loop import batching
+    from jaxdelay.study.engine import Engine
 
     import _baselines as B
 
     if block is not None:
-        kernel.BLOCK = block  # read when the kernel is traced, below
+        batching.BLOCK = block  # read when the kernel is traced, below
     jd.use_cpu_devices(1)
     spec = B.make_spec(p, draws, steps)
-    engine = sweep._Engine(spec, draws, jax.local_devices()[:1])
+    engine = Engine(spec, draws, jax.local_devices()[:1])
     _, inputs = engine.draws(np.arange(draws))
     start = time.perf_counter()
     jax.block_until_ready(engine.metrics(*inputs))

@@ -11,12 +11,11 @@ from hypothesis import HealthCheck, settings
 os.environ.setdefault("JAXDELAY_CACHE_DIR", tempfile.mkdtemp(prefix="jaxdelay-test-xla-"))
 
 import jaxdelay  # noqa: E402,F401  (switches on x64)
-from jaxdelay import sweep  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # Two XLA CPU devices, so sweep tests can compare one device with two in this process.
 TEST_DEVICES = 2
-sweep.use_cpu_devices(TEST_DEVICES)
+jaxdelay.use_cpu_devices(TEST_DEVICES)
 
 # "ci" is derandomized and bounded so the suite's time is predictable; "thorough" is for local runs:
 #   HYPOTHESIS_PROFILE=thorough python -m pytest

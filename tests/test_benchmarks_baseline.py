@@ -45,7 +45,7 @@ def test_numba_trajectories_match_the_reference(columns):
 
 
 def test_numba_metrics_match_numpy_metrics_of_reference_runs(columns):
-    from jaxdelay import metrics
+    from jaxdelay.loop import metrics
 
     got = B.numba_batch(columns, N_STEPS)
     for i in range(columns["phi"].shape[0]):

@@ -1,5 +1,4 @@
-"""The baseline controllers (issue 8): oracle and fixed_delay_rls against independent numpy loops, and the
-paper's regulator through the harness against the kernel."""
+"""The baseline controllers: oracle and fixed_delay_rls (in both forms of (18)) against independent numpy loops."""
 
 from __future__ import annotations
 
@@ -7,7 +6,6 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import harness
 
 
 def numpy_oracle(phi, gamma1, gamma2, d, x0, n_steps):
@@ -49,7 +47,7 @@ def numpy_fixed_delay_rls(phi, gamma1, gamma2, d, d_hat, x0, n_steps, *, phi_min
 def test_oracle_settles_the_paper_cases_in_d_plus_2_steps(p, d):
     # From a zero input history the oracle applies one input u_0 = -phi^{d+2} x0 / (phi g1 + g2); u_0 reaches
     # x_{d+1} through gamma1 and x_{d+2} through gamma2, and x_{d+2} = 0: the deadbeat number is d + 2 steps.
-    traj = harness.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 40, controller="oracle")
+    traj = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 40, controller="oracle")
     x = np.abs(traj.x)
     assert np.all(x[d + 2:] < 1e-12 * jd.paper.X0)
     assert x[d + 1] > 1e-3  # not one step earlier: gamma2 u_0 still has to arrive
@@ -66,7 +64,7 @@ def test_oracle_matches_numpy_on_random_plants():
     for _ in range(20):
         a, b, tau, x0 = rng.uniform(-1, 1), rng.uniform(1, 20), rng.uniform(0, 0.6), rng.uniform(-5, 5)
         plant = jd.discretize(a, b, tau, 0.1)
-        traj = harness.simulate(plant, jd.RegulatorConfig(p=6, phi_min=0.5, gamma_min=0.01), x0, 30, controller="oracle")
+        traj = jd.simulate(plant, jd.RegulatorConfig(p=6, phi_min=0.5, gamma_min=0.01), x0, 30, controller="oracle")
         xs, us = numpy_oracle(float(plant.phi), float(plant.gamma1), float(plant.gamma2), int(plant.d), x0, 30)
         np.testing.assert_allclose(traj.x, xs, rtol=1e-10, atol=1e-12 * abs(x0))
         np.testing.assert_allclose(traj.u, us, rtol=1e-10, atol=1e-12 * abs(x0))
@@ -76,7 +74,7 @@ def test_oracle_matches_numpy_on_random_plants():
 @pytest.mark.parametrize("p, d", [(5, 0), (5, 2), (5, 5), (10, 7)])
 def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
     # Well conditioned: the paper's plant, its initial state, 60 steps (the estimates converge, nothing overflows).
-    traj = harness.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
+    traj = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
     xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, d, d, jd.paper.X0, 60,
                                    phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
     scale = np.maximum(1.0, np.abs(xs))
@@ -89,19 +87,26 @@ def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
 
 
 def test_fixed_delay_rls_with_a_wrong_guess_matches_numpy_too():
-    traj = harness.simulate(jd.paper.plant(3), jd.paper.config(5), jd.paper.X0, 40, controller="fixed_delay_rls", d_hat=0)
+    traj = jd.simulate(jd.paper.plant(3), jd.paper.config(5), jd.paper.X0, 40, controller="fixed_delay_rls", d_hat=0)
     xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, 3, 0, jd.paper.X0, 40,
                                    phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
     finite = np.abs(xs) < 1e6
     np.testing.assert_allclose(traj.x[finite], xs[finite], rtol=1e-9, atol=1e-10)
 
 
-@pytest.mark.parametrize("p, d", [(5, 3), (10, 10)])
-def test_paper_controller_through_the_harness_is_bitwise_the_kernel(p, d):
-    a = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 200)
-    b = harness.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 200)
-    for name in a._fields:
-        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+@pytest.mark.parametrize("d", [0, 3, 5])
+def test_fixed_delay_rls_in_ud_form_matches_the_covariance_numpy_loop(d):
+    """rls = "ud" carries Bierman's factors of the 3 x 3 covariance: equal to (18) in exact arithmetic."""
+    config = jd.RegulatorConfig(5, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, rls="ud")
+    traj = jd.simulate(jd.paper.plant(d), config, jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
+    xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, d, d, jd.paper.X0, 60,
+                                   phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
+    scale = np.maximum(1.0, np.abs(xs))
+    np.testing.assert_allclose(traj.x / scale, xs / scale, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10)
+    covariance = jd.simulate(jd.paper.plant(d), jd.paper.config(5), jd.paper.X0, 60, controller="fixed_delay_rls",
+                             d_hat=d)
+    assert not np.array_equal(traj.x, covariance.x), "the U-D form must actually run (it rounds differently)"
 
 
 def small_spec(**changes):

@@ -1,4 +1,4 @@
-"""The falsifier (jaxdelay.testing.falsify): finds and shrinks a planted failure, reports none on the paper's
+"""The falsifier (jaxdelay.falsify): finds and shrinks a planted failure, reports none on the paper's
 own cases, parses requirements safely, and its command line exits 0 / 1 / 2."""
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import cli, sweep, testing
-from jaxdelay.spec import SweepSpec
+from jaxdelay import cli, falsify
+from jaxdelay.falsify import shrink
+from jaxdelay.study.spec import SweepSpec
 
 #: Every draw has d > p on an unstable plant: the regulator's model (6) cannot describe it.
 PLANTED = """
@@ -59,7 +60,7 @@ d = {ds}
 
 @pytest.fixture(scope="module")
 def planted():
-    return testing.falsify(SweepSpec.from_toml_text(PLANTED), "outcome == converged")
+    return falsify.falsify(SweepSpec.from_toml_text(PLANTED), "outcome == converged")
 
 
 def test_planted_failure_is_found_in_every_draw(planted):
@@ -78,7 +79,7 @@ def test_planted_failure_is_shrunk_to_a_simpler_one_that_still_fails(planted):
     for name in ("phi", "gamma1", "gamma2", "x0"):  # rounder: at most two significant digits (first has 16)
         assert float(f"{small[name]:.1e}") == small[name], (name, small[name])
     # The reported spec reproduces it through the engine, on its own.
-    again = sweep.run_sweep(planted.counterexample_spec, None, chunk_size=1, devices=1, progress=False)
+    again = jd.run_sweep(planted.counterexample_spec, None, chunk_size=1, devices=1, progress=False)
     assert again.columns["outcome"][0] == small["outcome"]
     assert planted.parameters() == {k: small[k] for k in planted.parameters()}
     text = planted.report()
@@ -87,20 +88,20 @@ def test_planted_failure_is_shrunk_to_a_simpler_one_that_still_fails(planted):
 
 @pytest.mark.parametrize("spec", [jd.default_spec(), SweepSpec.from_toml_text(PLANTED)], ids=["default", "planted"])
 def test_spec_toml_reads_back_to_the_same_spec(spec):
-    assert SweepSpec.from_toml_text(testing.spec_toml(spec)) == spec
+    assert SweepSpec.from_toml_text(falsify.spec_toml(spec)) == spec
 
 
 @pytest.mark.parametrize("p,ds", [(5, list(range(0, 6))), (10, list(range(5, 11)))])
 def test_no_counterexample_on_the_papers_twelve_cases(p, ds):
     spec = SweepSpec.from_toml_text(PAPER.format(p=p, ds=ds))
-    result = testing.falsify(spec, "outcome == converged and final_abs_x < 1e-8 and peak_ratio < 1e6")
+    result = falsify.falsify(spec, "outcome == converged and final_abs_x < 1e-8 and peak_ratio < 1e6")
     assert not result.found and result.n_draws == len(ds) and result.counterexample is None
     assert "no counterexample" in result.report()
 
 
 def test_a_callable_requirement_works_and_is_checked():
     spec = SweepSpec.from_toml_text(PAPER.format(p=5, ds=[0, 5]))
-    result = testing.falsify(spec, lambda c: c["d"] < 5, shrink=False)
+    result = falsify.falsify(spec, lambda c: c["d"] < 5, shrink=False)
     assert result.found and result.n_failures == 1 and result.counterexample["d"] == 5
     assert result.counterexample["outcome_name"] == "converged"  # the requirement decides, not the outcome
 
@@ -119,7 +120,7 @@ COLUMNS = {"settle_step": np.array([10, 350, -1]), "d": np.array([0, 2, 5]), "p"
     ("True", [True, True, True]),
 ])
 def test_predicates_evaluate_elementwise_on_columns(text, expected):
-    predicate = testing.parse_predicate(text, COLUMNS)
+    predicate = falsify.parse_predicate(text, COLUMNS)
     np.testing.assert_array_equal(predicate(COLUMNS), expected)
 
 
@@ -143,24 +144,24 @@ def test_predicates_evaluate_elementwise_on_columns(text, expected):
 ])
 def test_predicate_parser_rejects_unsafe_or_unknown_expressions(text, match):
     with pytest.raises(ValueError, match=match):
-        testing.parse_predicate(text, COLUMNS)
+        falsify.parse_predicate(text, COLUMNS)
 
 
 def test_falsify_rejects_a_bad_requirement_before_running_anything(monkeypatch):
     def no_runs(*args, **kwargs):
         raise AssertionError("the engine ran")
 
-    monkeypatch.setattr(testing, "_run", no_runs)
+    monkeypatch.setattr(shrink, "run_sweep", no_runs)
     spec = SweepSpec.from_toml_text(PAPER.format(p=5, ds=[0]))
     for bad in ("settle_steps >= 0", "outcome.real == 0", "open('x') == 1"):
         with pytest.raises(ValueError):
-            testing.falsify(spec, bad)
+            falsify.falsify(spec, bad)
     with pytest.raises(ValueError, match="max_draws"):
-        testing.falsify(spec, "d >= 0", max_draws=0)
+        falsify.falsify(spec, "d >= 0", max_draws=0)
     with pytest.raises(ValueError, match="boolean array"):  # tried on empty columns first
-        testing.falsify(spec, lambda c: c["d"] * 1.0)
+        falsify.falsify(spec, lambda c: c["d"] * 1.0)
     with pytest.raises(ValueError, match="string expression or a callable"):
-        testing.falsify(spec, 42)
+        falsify.falsify(spec, 42)
 
 
 # --- the command line -----------------------------------------------------------------------------------
@@ -222,8 +223,9 @@ def test_cli_exits_2_on_a_bad_spec(tmp_path, text, match):
 NO_HYPOTHESIS = """
 import sys
 sys.modules["hypothesis"] = None  # as if the test extra were not installed
+import jaxdelay.falsify as falsify
 import jaxdelay.testing as testing
-assert testing.parse_predicate("d <= p")({"d": [1], "p": [2]}).tolist() == [True]
+assert falsify.parse_predicate("d <= p")({"d": [1], "p": [2]}).tolist() == [True]
 try:
     testing.plants()
 except ImportError as err:
@@ -234,8 +236,8 @@ else:
 
 
 def test_testing_imports_and_parses_without_hypothesis():
-    """hypothesis is only in the test extra: jaxdelay.testing imports without it (the falsifier and the CLI
-    need none of it), and the strategies say where to get it."""
+    """hypothesis is only in the test extra: jaxdelay.testing and jaxdelay.falsify import without it (the
+    falsifier and the CLI need none of it), and the strategies say where to get it."""
     done = subprocess.run([sys.executable, "-c", NO_HYPOTHESIS], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
 
@@ -259,7 +261,7 @@ p = 3
 
 
 def test_shrinking_stays_inside_the_spec_region():
-    result = testing.falsify(SweepSpec.from_toml_text(FIXED_BOUND), "outcome == converged", max_shrink_runs=4)
+    result = falsify.falsify(SweepSpec.from_toml_text(FIXED_BOUND), "outcome == converged", max_shrink_runs=4)
     assert result.found and result.shrink_runs >= 1 and result.reproduced
     small = result.counterexample
     assert small["p"] == 3, "p is fixed by the spec"

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import harness, kernel, paper, reference
+from jaxdelay import paper, reference
+from jaxdelay.loop import kernel
+from jaxdelay.loop.batching import BLOCK
 
 # Past a large transient this regulator's outcome can hinge on rounding (issue 2: one float64 draw
 # converged in one evaluation order and diverged in another). Kernel and reference are therefore
@@ -170,7 +172,7 @@ def test_random_draws_match_reference(options):
 
 
 # Each of 8 draws at BLOCK / 8 lanes of one block: once in every 8-lane vector, at a different position in each.
-LANE_OF = np.array([(lane + lane // 8) % 8 for lane in range(kernel.BLOCK)])
+LANE_OF = np.array([(lane + lane // 8) % 8 for lane in range(BLOCK)])
 
 
 @pytest.mark.parametrize("controller, options", [("paper", o) for o in OPTIONS] + [
@@ -187,7 +189,7 @@ def test_a_draws_result_does_not_depend_on_its_lane(controller, options):
     lane_config = jd.RegulatorConfig(p=config.p[LANE_OF], phi_min=config.phi_min[LANE_OF],
                                      gamma_min=config.gamma_min[LANE_OF], P0=config.P0[LANE_OF],
                                      k0=config.k0[LANE_OF], **options)
-    traj = harness.simulate(lanes, lane_config, x0[LANE_OF], 150, controller=controller)
+    traj = jd.simulate(lanes, lane_config, x0[LANE_OF], 150, controller=controller)
     for draw in range(8):
         same = np.flatnonzero(LANE_OF == draw)
         for name in ("x", "u", "theta_hat"):

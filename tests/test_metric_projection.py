@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from jaxdelay import metric_projection as mp
+from jaxdelay.model import metric_projection as mp
 
 N_MAX = 13  # p = 10
 PHI_MIN = 0.05

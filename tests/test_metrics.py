@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from jaxdelay.metrics import final_abs, peak_abs, settle_step, settle_threshold
+from jaxdelay.loop.metrics import final_abs, peak_abs, settle_step, settle_threshold
 
 NAN, INF = np.nan, np.inf
 

@@ -17,8 +17,9 @@ from test_properties import BATCH, IN_ASSUMPTIONS, STEPS, kernel_runs
 from test_sweep import assert_same_columns, small_spec
 
 import jaxdelay as jd
-from jaxdelay import paper, scan_metrics, sweep, testing
-from jaxdelay.spec import SweepSpec
+from jaxdelay import paper, testing
+from jaxdelay.study.engine import X0_NUDGE
+from jaxdelay.study.spec import SweepSpec
 
 
 def with_options(batch: testing.Draw, **options) -> testing.Draw:
@@ -27,9 +28,9 @@ def with_options(batch: testing.Draw, **options) -> testing.Draw:
 
 def lyapunov_rises(run) -> np.ndarray:
     """Steps of a run (within its checked horizon) where V (24) rose by more than rounding, 1e-9 relative
-    (the sweep's ``n_lyapunov_increase`` rule, ``scan_metrics.LYAPUNOV_RISE_RTOL``)."""
+    (the sweep's documented ``n_lyapunov_increase`` rule)."""
     V, V_prev = run.V[1 : run.horizon], run.V[: run.horizon - 1]
-    return np.flatnonzero(V - V_prev > scan_metrics.LYAPUNOV_RISE_RTOL * V_prev) + 1
+    return np.flatnonzero(V - V_prev > 1e-9 * V_prev) + 1
 
 
 @given(testing.batches(BATCH, **IN_ASSUMPTIONS))
@@ -102,7 +103,7 @@ def test_spec_options_are_in_the_fingerprint_and_defaults_are_implicit():
     variants = [spec_with(regulator={"projection": "metric"}), spec_with(regulator={"rls": "ud"}),
                 spec_with(sensitivity={"peak_ratio_above": 10.0})]
     assert len({base.fingerprint(), *(v.fingerprint() for v in variants)}) == 4
-    assert variants[0].options == jd.kernel.Options("metric", "covariance") and base.options == jd.kernel.Options()
+    assert variants[0].options == jd.Options("metric", "covariance") and base.options == jd.Options()
     assert SweepSpec.from_dict(variants[2].to_dict()) == variants[2] and variants[2].sensitivity_threshold == 10.0
 
 
@@ -119,7 +120,7 @@ PLANTED = 31
 
 @pytest.fixture(scope="module")
 def sensitive_run():
-    return sweep.run_sweep(SweepSpec.from_dict(SENSITIVE_SPEC), chunk_size=16, devices=1, progress=False)
+    return jd.run_sweep(SweepSpec.from_dict(SENSITIVE_SPEC), chunk_size=16, devices=1, progress=False)
 
 
 def test_sensitivity_columns(sensitive_run):
@@ -132,7 +133,7 @@ def test_sensitivity_columns(sensitive_run):
     row = {name: cols[name][PLANTED] for name in ("phi", "gamma1", "gamma2", "d", "x0")}
     plant = jd.DiscretePlant(row["phi"], row["gamma1"], row["gamma2"], row["d"])
     classes = set()
-    for rls, x0 in (("covariance", row["x0"]), ("covariance", row["x0"] * (1 + sweep.X0_NUDGE)), ("ud", row["x0"])):
+    for rls, x0 in (("covariance", row["x0"]), ("covariance", row["x0"] * (1 + X0_NUDGE)), ("ud", row["x0"])):
         traj = jd.simulate(plant, jd.RegulatorConfig(10, 0.5, 0.01, rls=rls), x0, spec.n_steps)
         with np.errstate(invalid="ignore"):
             failed = not np.all(np.abs(traj.x) <= spec.divergence_bound)
@@ -144,7 +145,7 @@ def test_sensitivity_columns(sensitive_run):
 
 
 def test_sensitivity_columns_only_when_switched_on():
-    results = sweep.run_sweep(small_spec(n_draws=8), chunk_size=8, devices=1, progress=False)
+    results = jd.run_sweep(small_spec(n_draws=8), chunk_size=8, devices=1, progress=False)
     assert "sensitive" not in results.columns and "sensitivity_checked" not in results.columns
     assert "sensitive_count" not in results.summary().rows[0] and "sensitive" not in str(results.summary())
 
@@ -152,7 +153,7 @@ def test_sensitivity_columns_only_when_switched_on():
 @pytest.fixture(scope="module")
 def options_baseline():
     spec = spec_with(regulator={"projection": "metric", "rls": "ud"}, sensitivity={"peak_ratio_above": 2.0})
-    return spec, sweep.run_sweep(spec, chunk_size=7, devices=1, progress=False)
+    return spec, jd.run_sweep(spec, chunk_size=7, devices=1, progress=False)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 256])
@@ -160,4 +161,4 @@ def test_chunk_size_does_not_change_any_draw_with_the_options(options_baseline, 
     """Bitwise batch invariance holds for the metric projection, the U-D form and the re-runs."""
     spec, baseline = options_baseline
     assert baseline.columns["sensitivity_checked"].any()
-    assert_same_columns(sweep.run_sweep(spec, chunk_size=chunk_size, devices=1, progress=False), baseline)
+    assert_same_columns(jd.run_sweep(spec, chunk_size=chunk_size, devices=1, progress=False), baseline)

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 import jaxdelay  # noqa: F401  (switches on x64)
 from jaxdelay import DiscretePlant, delay_bound_steps, discretize
-from jaxdelay.plant import zoh
+from jaxdelay.model.plant import zoh
 
 F64_EPS = float(np.finfo(np.float64).eps)
 

@@ -10,9 +10,9 @@ from matplotlib.container import BarContainer, ErrorbarContainer
 from matplotlib.figure import Figure
 
 from jaxdelay import plots
-from jaxdelay.metrics import OUTCOMES
-from jaxdelay.results import Results
-from jaxdelay.stats import wilson_interval
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.results import Results
+from jaxdelay.study.stats import wilson_interval
 
 CONV, NOT_SETTLED, DIV, NON_FINITE = range(4)
 P_VALUES, D_VALUES = (1, 2, 3), (0, 1, 2, 3)

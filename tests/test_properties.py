@@ -28,10 +28,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import jaxdelay as jd
-from jaxdelay import kernel, paper, reference, testing
-from jaxdelay import regulator as reg
-from jaxdelay.simulation import build_draws
-from jaxdelay.spec import SweepSpec
+from jaxdelay import falsify, paper, reference, testing
+from jaxdelay.loop import kernel
+from jaxdelay.loop.inputs import build_draws
+from jaxdelay.model import regulator as reg
+from jaxdelay.study.spec import SweepSpec
 
 MAX_P = 10
 MAX_EXCESS = 3
@@ -461,7 +462,8 @@ def settled(x, u, x0):
 def kernel_xu(batch: testing.Draw, n_steps: int):
     params, start, _, _ = build_draws(batch.plant, batch.config, batch.x0, n=N_PAD, history_length=HISTORY)
     with np.errstate(all="ignore"):
-        info = jax.device_get(kernel.rollout_batch(params, start, n_steps=n_steps, history_length=HISTORY))
+        info = jax.device_get(kernel.rollout_batch(params, start, None, n_steps=n_steps, history_length=HISTORY,
+                                                   scenario=jd.Scenario()))
     return info.x, info.u
 
 
@@ -496,7 +498,7 @@ def test_theorem_1_gives_no_rate_a_small_P0_x0_corner_settles_late():
 COUNTEREXAMPLES = {
     "integrator-gain-5": ((1.0, 5.0, 0.0, 0), 0, 5.0, 5.0, 66, "grid scan: delay-free integrator, paper settings"),
     "stable-phi-at-phi_min": ((0.5, 10.0, 0.0, 0), 0, 0.5, 5.0, 140, "hypothesis, shrunk, over all of 1-3"),
-    "stable-gain-12": ((0.6, 12.0, 0.0, 0), 0, 0.01, 30.0, 21, "jaxdelay.testing.falsify, shrunk"),
+    "stable-gain-12": ((0.6, 12.0, 0.0, 0), 0, 0.01, 30.0, 21, "jaxdelay.falsify, shrunk"),
     "d1-p4-unstable-plant": ((1.45, 0.3, 0.0, 1), 4, -1.0, 5.0, 579, "falsify, shrunk, with d > p excluded"),
     "d1-p3-unstable-zero": ((0.58, 19.0, 50.0, 1), 3, 0.001, 5.0, 78, "falsify, shrunk, with d > p excluded"),
 }
@@ -552,7 +554,7 @@ d = [0, 1, 2]
 def test_theorem_1_fails_somewhere_inside_the_assumptions():
     """The restriction of the property above hides nothing: over Assumptions 1-3 with the paper's settings
     (phi in [0.5, 1.3] > phi_min, gammas in [0, 20], d <= p <= 2), the falsifier finds draws that diverge."""
-    result = testing.falsify(SweepSpec.from_toml_text(CENSUS_SPEC), "d > p or outcome == converged", shrink=False)
+    result = falsify.falsify(SweepSpec.from_toml_text(CENSUS_SPEC), "d > p or outcome == converged", shrink=False)
     assert result.found and result.reproduced
     failing = result.failures.columns
     assert np.all(failing["d"] <= failing["p"]) and np.all(failing["phi"] >= 0.5)

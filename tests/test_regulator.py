@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from jaxdelay import reference
-from jaxdelay import regulator as reg
+from jaxdelay.model import regulator as reg
 
 
 def random_theta(rng, p, phi_low=0.05):

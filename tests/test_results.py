@@ -10,9 +10,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from jaxdelay.metrics import OUTCOMES
-from jaxdelay.results import Results, Summary, load_results
-from jaxdelay.stats import quantile, wilson_interval
+from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.results import Results, load_results
+from jaxdelay.study.stats import quantile, wilson_interval
+from jaxdelay.study.summary import Summary
 
 CONV, NOT_SETTLED, DIV, NON_FINITE = range(4)
 Z95 = 1.959963984540054  # standard normal 0.975 quantile, typed in so the test does not share the code's source

@@ -5,7 +5,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from jaxdelay import rls_factored as rf
+from jaxdelay.model import rls_ud as rf
 
 N_MAX = 8
 RTOL = 1e-12

@@ -5,15 +5,30 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import metrics, reference, scan_metrics
-from jaxdelay import regulator as reg
-from jaxdelay.simulation import build_draws
+from jaxdelay import reference
+from jaxdelay.loop import kernel, metrics
+from jaxdelay.loop.accumulate import MetricSettings
+from jaxdelay.loop.inputs import build_draws
 
 TOL, BOUND, STEPS = 1e-3, 1e6, 200
+# The documented rule (README, "Per-draw columns"): V rose when it grew by more than 1e-9 relative.
+RISE_RTOL = 1e-9
+
+
+def true_theta(phi, gamma1, gamma2, d, p):
+    """(6)-(7) for delay bound p: ``[phi, psi_0 .. psi_{p+1}]`` with psi_d = gamma1, psi_{d+1} = gamma2;
+    ``None`` when the plant is not of that form (a nonzero psi past p + 1)."""
+    psi = np.zeros(p + 2)
+    for index, gain in ((d, gamma1), (d + 1, gamma2)):
+        if index <= p + 1:
+            psi[index] = gain
+        elif gain != 0.0:
+            return None
+    return np.r_[phi, psi]
 
 
 def oracle(run, x0, theta_true, representable):
-    """The metric rules of jaxdelay.scan_metrics, computed on a whole trajectory (numpy, obvious)."""
+    """The metric rules of jaxdelay.loop.accumulate, computed on a whole trajectory (numpy, obvious)."""
     x, u, theta = run["x"], run["u"], run["theta_hat"]
     finite = np.isfinite(x) & np.isfinite(u) & np.all(np.isfinite(theta), axis=1)
     bad = ~finite | (np.abs(x) > BOUND)
@@ -26,7 +41,7 @@ def oracle(run, x0, theta_true, representable):
         [np.zeros((1, theta.shape[1], theta.shape[1])), np.cumsum(np.einsum("ki,kj->kij", run["zeta"], run["zeta"]), 0)[:-1]]
     )
     V = np.einsum("ki,kij,kj->k", theta_true - theta, P_inv, theta_true - theta)
-    rises = np.diff(V[ok]) > scan_metrics.LYAPUNOV_RISE_RTOL * V[ok][:-1]
+    rises = np.diff(V[ok]) > RISE_RTOL * V[ok][:-1]
     settle = int(metrics.settle_step(x[ok], TOL)) if K is None else -1
     if K is None:
         outcome = "converged" if settle >= 0 else "not_settled"
@@ -55,11 +70,10 @@ def draws():
     config = jd.RegulatorConfig(p=rng.integers(1, 9, n), phi_min=0.5, gamma_min=0.01, P0=rng.uniform(1, 10, n))
     x0 = rng.uniform(-5, 5, n)
     params, start, history, _ = build_draws(plant, config, x0)
-    settings = scan_metrics.MetricSettings(TOL, BOUND)
+    settings = MetricSettings(TOL, BOUND)
     got = jax.device_get(
-        jax.jit(lambda *a: scan_metrics.batch_metrics(*a, n_steps=STEPS, history_length=history, settings=settings))(
-            params, start
-        )
+        jax.jit(lambda *a: kernel.batch_metrics(*a, None, n_steps=STEPS, history_length=history, settings=settings,
+                                                scenario=jd.Scenario()))(params, start)
     )
     return plant, config, x0, got
 
@@ -80,8 +94,10 @@ def test_metrics_match_numpy_on_reference_trajectories(draws):
     for i in range(x0.size):
         d, p = int(plant.d[i]), int(config.p[i])
         phi, g1, g2 = (float(v[i]) for v in (plant.phi, plant.gamma1, plant.gamma2))
-        representable = bool(reg.representable(g2, d, p))
-        theta_true = np.asarray(reg.true_theta(phi, g1, g2, d, p + 3))
+        theta_true = true_theta(phi, g1, g2, d, p)
+        representable = theta_true is not None
+        if not representable:
+            theta_true = np.zeros(p + 3)  # the oracle reports the Lyapunov metrics as undefined
         expected, nudged = (
             oracle(reference.simulate(phi, g1, g2, d, p, start, STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i]),
                    x0[i], theta_true, representable)
@@ -108,8 +124,9 @@ def test_metrics_are_finite_even_for_diverging_draws(draws):
 
 def run_one(plant, config, x0, steps, bound=1e12, tol=TOL):
     params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
-    settings = scan_metrics.MetricSettings(tol, bound)
-    out = scan_metrics.batch_metrics(params, start, n_steps=steps, history_length=history, settings=settings)
+    settings = MetricSettings(tol, bound)
+    out = kernel.batch_metrics(params, start, None, n_steps=steps, history_length=history, settings=settings,
+                               scenario=jd.Scenario())
     return {name: np.asarray(value)[0] for name, value in out.items()}
 
 

@@ -15,8 +15,9 @@ import pytest
 
 import jaxdelay
 from jaxdelay import paper
-from jaxdelay.plant import delay_bound_steps, zoh
-from jaxdelay.spec import DEFAULT_SPEC_TOML, QUANTITIES, QUANTITY_ID, SweepSpec, default_spec
+from jaxdelay.model.plant import delay_bound_steps, zoh
+from jaxdelay.study.schema import QUANTITIES, QUANTITY_ID
+from jaxdelay.study.spec import DEFAULT_SPEC_TOML, SweepSpec, default_spec
 
 BASE = {
     "seed": 0,

@@ -6,30 +6,31 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import harness, kernel
-from jaxdelay.simulation import build_draws
+from jaxdelay.loop import kernel, stresses
+from jaxdelay.loop.inputs import build_draws
+from jaxdelay.study.engine import assumption_broken
 
 P, D, X0 = 5, 3, jd.paper.X0
 
 
 def paper_run(n_steps=120, **stress):
-    return harness.simulate(jd.paper.plant(D), jd.paper.config(P), X0, n_steps, **stress)
+    return jd.simulate(jd.paper.plant(D), jd.paper.config(P), X0, n_steps, **stress)
 
 
 def same(a, b, upto=None):
     return all(np.array_equal(getattr(a, f)[:upto], getattr(b, f)[:upto], equal_nan=True) for f in a._fields)
 
 
-@pytest.mark.parametrize("scenario", [harness.Scenario(saturation=True), harness.Scenario(noise=True),
-                                      harness.Scenario(delay_change=True), harness.Scenario(drift=True)])
+@pytest.mark.parametrize("scenario", [jd.Scenario(saturation=True), jd.Scenario(noise=True),
+                                      jd.Scenario(delay_change=True), jd.Scenario(drift=True)])
 def test_a_stress_compiled_in_but_off_for_the_draw_is_bitwise_the_unstressed_run(scenario):
     # u_max = inf, noise_std = 0, no delay change within the horizon, drift = 0: the stressed value is selected
     # with where, so the arithmetic is the kernel's.
     params, start, history, _ = build_draws(jd.paper.plant(np.array([0, 3, 5])), jd.paper.config(P), X0)
-    sp = harness.scenario_params(3, noise_key=np.array([[1, 2]] * 3, np.uint32), a=0.49, b=20.5, tau=0.3, T=0.1,
+    sp = stresses.stress_params(3, noise_key=np.array([[1, 2]] * 3, np.uint32), a=0.49, b=20.5, tau=0.3, T=0.1,
                                  d_after=1)
-    stressed = harness.rollout_batch(params, start, sp, n_steps=150, history_length=history, scenario=scenario)
-    plain = kernel.rollout_batch(params, start, n_steps=150, history_length=history)
+    stressed = kernel.rollout_batch(params, start, sp, n_steps=150, history_length=history, scenario=scenario)
+    plain = kernel.rollout_batch(params, start, None, n_steps=150, history_length=history, scenario=jd.Scenario())
     for name in plain._fields:
         assert np.array_equal(getattr(stressed, name), getattr(plain, name), equal_nan=True), name
 
@@ -54,7 +55,7 @@ def test_noise_changes_what_the_controller_sees_but_the_trajectory_is_the_true_x
     # Under (9) with the true x, eta_hat - x would be sum beta u; with noise it is off by the noise.
     again = paper_run(noise_std=1e-3, noise_seed=4)
     assert same(noisy, again)
-    w = np.asarray(harness.standard_normals(np.asarray(harness.noise_keys(4, 20, [0]))[0], 10))
+    w = np.asarray(stresses.standard_normals(np.asarray(stresses.noise_keys(4, 20, [0]))[0], 10))
     assert np.all(np.isfinite(w)) and np.std(w) > 0.1
 
 
@@ -72,8 +73,8 @@ def test_a_delay_change_leaves_the_steps_before_it_bitwise_unchanged():
 def test_drift_moves_phi_as_zoh_of_a_plus_drift_t():
     a, b, tau, T, drift = 0.49, 20.5, 0.35, 0.1, 0.2
     plant = jd.discretize(a, b, tau, T)
-    traj = harness.simulate(plant, jd.paper.config(P), X0, 60, drift=drift, continuous=(a, b, tau, T))
-    base = harness.simulate(plant, jd.paper.config(P), X0, 60)
+    traj = jd.simulate(plant, jd.paper.config(P), X0, 60, drift=drift, continuous=(a, b, tau, T))
+    base = jd.simulate(plant, jd.paper.config(P), X0, 60)
     assert traj.x[1] == pytest.approx(base.x[1], rel=1e-14)  # t_0 = 0: the first step's plant is the sampled one
     d = int(plant.d)
     u = np.concatenate([np.zeros(d + 1), traj.u])
@@ -119,7 +120,7 @@ def test_assumption_broken_rule():
     cols = dict(d=np.array([1, 5, 1, 1]), p=np.array([4, 4, 4, 4]), phi=np.array([1.0, 1.0, 0.2, 1.0]),
                 phi_min=np.full(4, 0.5), gamma1=np.ones(4), gamma2=np.zeros(4), gamma_min=np.full(4, 0.01),
                 delay_change_step=np.array([10, 10, 10, 500]), d_after=np.array([1, 5, 1, 3]))
-    broken = harness.assumption_broken(cols, {"n_saturated": np.zeros(4, int)}, n_steps=100)
+    broken = assumption_broken(cols, {"n_saturated": np.zeros(4, int)}, n_steps=100)
     assert broken.tolist() == [False, True, True, False]  # d > p; phi < phi_min; the change comes after the horizon
 
 

@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay import metrics, sweep
-from jaxdelay.results import load_results
-from jaxdelay.spec import SweepSpec
+from jaxdelay.loop import metrics
+from jaxdelay.loop.batching import BLOCK
+from jaxdelay.study import engine, sweep
+from jaxdelay.study.results import load_results
+from jaxdelay.study.spec import SweepSpec
 
 SPEC = """
 seed = 11
@@ -54,7 +56,7 @@ def assert_same_columns(a, b):
 
 @pytest.fixture(scope="module")
 def baseline():
-    return sweep.run_sweep(small_spec(), chunk_size=7, devices=1, progress=False)
+    return jd.run_sweep(small_spec(), chunk_size=7, devices=1, progress=False)
 
 
 def test_columns_cover_every_draw_once_with_parameters_and_metrics(baseline):
@@ -71,11 +73,11 @@ def test_columns_cover_every_draw_once_with_parameters_and_metrics(baseline):
 
 @pytest.mark.parametrize("chunk_size", [1, 3, 13, 256])
 def test_chunk_size_does_not_change_any_draw(baseline, chunk_size):
-    assert_same_columns(sweep.run_sweep(small_spec(), chunk_size=chunk_size, devices=1, progress=False), baseline)
+    assert_same_columns(jd.run_sweep(small_spec(), chunk_size=chunk_size, devices=1, progress=False), baseline)
 
 
 def test_two_devices_give_the_same_draws(baseline):
-    two = sweep.run_sweep(small_spec(), chunk_size=7, devices=2, progress=False)
+    two = jd.run_sweep(small_spec(), chunk_size=7, devices=2, progress=False)
     assert len(two.metadata["devices"]) == 2
     assert_same_columns(two, baseline)
 
@@ -92,7 +94,7 @@ def test_metrics_match_a_full_trajectory_run(baseline):
 
 
 def test_keep_trajectories_are_those_of_the_kept_draws():
-    results = sweep.run_sweep(small_spec(), chunk_size=16, devices=1, progress=False, keep_trajectories=[3, 17])
+    results = jd.run_sweep(small_spec(), chunk_size=16, devices=1, progress=False, keep_trajectories=[3, 17])
     traj = results.trajectories
     np.testing.assert_array_equal(traj["draw"], [3, 17])
     cols = results.columns
@@ -105,30 +107,30 @@ def test_keep_trajectories_are_those_of_the_kept_draws():
 
 def test_saved_results_round_trip_and_the_run_refuses_to_clobber(tmp_path, baseline):
     out = tmp_path / "run"
-    results = sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
+    results = jd.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
     assert_same_columns(load_results(out / "results.npz"), baseline)
     assert load_results(out / "results.npz").equals(results)
     before = (out / "sweep.json").read_text()
     with pytest.raises(ValueError, match="already holds a sweep"):
-        sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
+        jd.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
     with pytest.raises(ValueError, match="different spec"):
-        sweep.run_sweep(small_spec(seed=12), out, chunk_size=7, devices=1, progress=False, resume=True)
+        jd.run_sweep(small_spec(seed=12), out, chunk_size=7, devices=1, progress=False, resume=True)
     with pytest.raises(ValueError, match="chunk_size = 7"):
-        sweep.run_sweep(small_spec(), out, chunk_size=8, devices=1, progress=False, resume=True)
+        jd.run_sweep(small_spec(), out, chunk_size=8, devices=1, progress=False, resume=True)
     assert (out / "sweep.json").read_text() == before
     assert load_results(out / "results.npz").equals(results)
 
 
 def test_corrupt_or_foreign_chunk_is_recomputed(tmp_path, baseline):
     out = tmp_path / "run"
-    sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
+    jd.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False)
     chunks = sorted((out / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 6
     chunks[1].write_bytes(chunks[1].read_bytes()[:200])  # truncated
     chunks[2].unlink()  # lost
     os.replace(chunks[4], chunks[3])  # the wrong chunk under this name
     # No chunk_size: a resume takes the one the sweep was started with (7; the default would be 64).
-    resumed = sweep.run_sweep(small_spec(), out, devices=1, progress=False, resume=True)
+    resumed = jd.run_sweep(small_spec(), out, devices=1, progress=False, resume=True)
     assert_same_columns(resumed, baseline)
     assert resumed.metadata["chunk_size"] == 7
 
@@ -139,9 +141,9 @@ def test_corrupt_or_foreign_chunk_is_recomputed(tmp_path, baseline):
 ])
 def test_default_chunk_is_whole_blocks_and_wastes_less_than_a_block_per_call(n_draws, n_devices, expected):
     chunk = sweep.default_chunk_size(n_draws, n_devices)
-    assert chunk == expected and chunk % jd.kernel.BLOCK == 0 and chunk <= sweep.DEFAULT_CHUNK
+    assert chunk == expected and chunk % BLOCK == 0 and chunk <= sweep.DEFAULT_CHUNK
     calls = -(-n_draws // (chunk * n_devices))
-    assert calls * chunk * n_devices - n_draws < calls * n_devices * jd.kernel.BLOCK  # padding: under a block each
+    assert calls * chunk * n_devices - n_draws < calls * n_devices * BLOCK  # padding: under a block each
 
 
 @pytest.mark.parametrize(
@@ -156,24 +158,24 @@ def test_default_chunk_is_whole_blocks_and_wastes_less_than_a_block_per_call(n_d
 def test_bad_arguments_fail_before_anything_is_written(tmp_path, kwargs, match):
     out = tmp_path / "run"
     with pytest.raises(ValueError, match=match):
-        sweep.run_sweep(small_spec(), out, progress=False, **kwargs)
+        jd.run_sweep(small_spec(), out, progress=False, **kwargs)
     assert not out.exists()
 
 
 def test_process_shards_merge_into_the_single_process_result(tmp_path, baseline):
     out = tmp_path / "run"
     for index in (0, 1):
-        sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False, process_index=index, process_count=2)
+        jd.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False, process_index=index, process_count=2)
     assert sorted(p.name for p in out.glob("shard_*.npz")) == ["shard_000.npz", "shard_001.npz"]
-    assert_same_columns(sweep.merge(out), baseline)
+    assert_same_columns(jd.merge(out), baseline)
     assert_same_columns(load_results(out / "results.npz"), baseline)
 
 
 def test_merge_refuses_missing_draws(tmp_path):
     out = tmp_path / "run"
-    sweep.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False, process_index=0, process_count=2)
+    jd.run_sweep(small_spec(), out, chunk_size=7, devices=1, progress=False, process_index=0, process_count=2)
     with pytest.raises(ValueError, match="missing"):
-        sweep.merge(out)
+        jd.merge(out)
 
 
 # --- subprocess tests: a real SIGKILL, and two processes on JAX's distributed runtime ------------------
@@ -200,7 +202,7 @@ def test_sweep_killed_mid_run_resumes_to_the_same_results(tmp_path):
     resumed = cli("sweep", config, "--out", out, "--chunk-size", 8, "--devices", 1, "--no-progress", "--resume")
     stdout, stderr = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, stderr
-    uninterrupted = sweep.run_sweep(spec, chunk_size=8, devices=1, progress=False)
+    uninterrupted = jd.run_sweep(spec, chunk_size=8, devices=1, progress=False)
     assert_same_columns(load_results(out / "results.npz"), uninterrupted)
     assert not list(out.rglob("*.tmp")), "no temporary file survives"
 
@@ -254,14 +256,14 @@ def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, caps
 
 def test_a_second_sweep_with_the_same_shapes_does_not_compile_again(baseline):
     spec = small_spec(seed=99)  # other draws, same shapes as the baseline's spec
-    sweep.run_sweep(spec, chunk_size=7, devices=1, progress=False)
-    compiled = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
-    sweep.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
-    again = sweep._sharded_metrics.cache_info().currsize, sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    jd.run_sweep(spec, chunk_size=7, devices=1, progress=False)
+    compiled = engine.sharded_metrics.cache_info().currsize, engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    jd.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
+    again = engine.sharded_metrics.cache_info().currsize, engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
     assert again == compiled
     # Another chunk size that needs the same number of blocks per call runs the same compiled kernel.
-    sweep.run_sweep(spec, chunk_size=jd.kernel.BLOCK - 1, devices=1, progress=False)
-    assert sweep._Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size() == compiled[1]
+    jd.run_sweep(spec, chunk_size=BLOCK - 1, devices=1, progress=False)
+    assert engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size() == compiled[1]
 
 
 def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
