@@ -26,10 +26,42 @@ def reference_horizon(ref, x0):
     return small.size if small.all() else int(np.argmin(small))
 
 
-def compare_with_reference(traj, ref, x0, n_max=None, projection="paper"):
+def true_theta(phi, gamma1, gamma2, d, p):
+    """(6)-(7): ``[phi, psi_0 .. psi_{p+1}]`` with psi_d = gamma1, psi_{d+1} = gamma2; None where d > p (no such
+    form, unless gamma2 = 0 and d = p + 1)."""
+    psi = np.zeros(p + 2)
+    for index, gain in ((d, gamma1), (d + 1, gamma2)):
+        if index <= p + 1:
+            psi[index] = gain
+        elif gain != 0.0:
+            return None
+    return np.r_[phi, psi]
+
+
+def reference_V(ref, truth, k0=0):
+    """V (24) along a reference run, ``(theta - theta_hat_k)' P_k^-1 (theta - theta_hat_k)`` with
+    ``P_k^-1 = P_0^-1 + sum zeta_{j-1} zeta_{j-1}'`` over the adapting steps 0 < j <= k, j > k0 (the inverse
+    of (18); inverting the reference's P_k itself loses digits once P_k is small); and a scale for its
+    rounding: the same form with every entry's magnitude and the estimate's largest entry added."""
+    zeta = ref["zeta"]
+    n_steps, n = zeta.shape
+    steps = np.arange(n_steps)
+    adapting = ((steps >= 1) & (steps > k0)).astype(float)
+    shifted = np.concatenate([np.zeros((1, n)), zeta[:-1]]) * adapting[:, None]
+    # Step 0 never adapts (17)-(18) act for k > k0 >= 0), so the reference's P at step 0 is P_0.
+    P_inv = np.linalg.inv(ref["P"][0]) + np.cumsum(np.einsum("ki,kj->kij", shifted, shifted), axis=0)
+    error = truth - ref["theta_hat"]
+    V = np.einsum("ki,kij,kj->k", error, P_inv, error)
+    big = np.abs(error) + np.abs(ref["theta_hat"]).max()
+    return V, np.einsum("ki,kij,kj->k", big, np.abs(P_inv), big)
+
+
+def compare_with_reference(traj, ref, x0, n_max=None, projection="paper", truth=None, k0=0):
     """Compare at rtol 1e-10 on the first ``n_max`` steps before |x| first reaches the cutoff.
 
-    Each quantity's absolute tolerance is 1e-10 times its largest magnitude before the cutoff. Whether L
+    Each quantity's absolute tolerance is 1e-10 times its largest magnitude before the cutoff; V (24) is
+    compared with the reference's V (from ``truth``, the true theta of (7)) to 1e-9 of its rounding scale, or
+    must be NaN where the plant is not representable (``truth`` None). Whether L
     acted must agree exactly, except, for the metric projection, on steps where it moves the estimate by
     rounding only: once the sum constraint is active, the next estimate sits on the boundary and whether
     it is 1e-13 inside or outside is rounding, which kernel and reference do differently.
@@ -38,7 +70,7 @@ def compare_with_reference(traj, ref, x0, n_max=None, projection="paper"):
     horizon = reference_horizon(ref, x0)
     n_compare = horizon if n_max is None else min(horizon, n_max)
     p3 = ref["theta_hat"].shape[1]
-    mine = {"x": traj.x, "u": traj.u, "eta_hat": traj.eta_hat, "theta_hat": traj.theta_hat[:, :p3]}
+    mine = {"x": traj.x, "u": traj.u, "eta": traj.eta, "eta_hat": traj.eta_hat, "theta_hat": traj.theta_hat[:, :p3]}
     for name, value in mine.items():
         scale = np.abs(ref[name][:horizon]).max(initial=0.0)
         np.testing.assert_allclose(
@@ -54,6 +86,12 @@ def compare_with_reference(traj, ref, x0, n_max=None, projection="paper"):
         moved = np.abs(ref["theta_hat"] - ref["estimate"]).max(axis=1)[:n_compare]
         flags_differ &= moved > RTOL * np.abs(ref["theta_hat"][:horizon]).max(initial=0.0)
     assert not flags_differ.any(), f"L acted in one and not the other at steps {np.flatnonzero(flags_differ)[:10]}"
+    if truth is None:  # the plant is not of the form (6): V has no meaning
+        assert np.all(np.isnan(traj.V)), "V (24) must be NaN where the plant is not representable"
+    else:
+        V, scale = reference_V(ref, truth, k0)
+        off = np.abs(traj.V[:n_compare] - V[:n_compare]) > 1e-9 * scale[:n_compare]
+        assert not off.any(), f"V (24) differs from the reference's at steps {np.flatnonzero(off)[:10]}"
     return n_compare
 
 
@@ -88,7 +126,9 @@ def test_paper_cases_match_reference(paper_runs, p, d, options):
         paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p, paper.X0, 400, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN,
         **options,
     )
-    assert compare_with_reference(paper_runs(options)[(p, d)], ref, paper.X0, projection=options["projection"]) == 400
+    truth = true_theta(paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p)
+    assert compare_with_reference(paper_runs(options)[(p, d)], ref, paper.X0, projection=options["projection"],
+                                  truth=truth) == 400
 
 
 @pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
@@ -100,7 +140,7 @@ def test_paper_cases_reach_1e_minus_8_by_step_400(paper_runs, p, d, options):
     assert np.all(np.isfinite(x))
 
 
-NAMES = ("x", "u", "eta_hat", "theta_hat")
+NAMES = ("x", "u", "eta", "eta_hat", "theta_hat")
 
 
 def relative_deviation(a, b, horizon):
@@ -161,8 +201,9 @@ def test_random_draws_match_reference(options):
         )
         well_conditioned = int(np.searchsorted(sensitivity, 1e-12, side="right"))
         mine = jd.Trajectory(*(f[i] for f in traj))
-        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned, options["projection"]))
-        own = {"x": mine.x, "u": mine.u, "eta_hat": mine.eta_hat, "theta_hat": mine.theta_hat[:, : p + 3]}
+        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned, options["projection"],
+                                               truth=true_theta(*args), k0=int(config.k0[i])))
+        own = {"x": mine.x, "u": mine.u, "eta": mine.eta, "eta_hat": mine.eta_hat, "theta_hat": mine.theta_hat[:, : p + 3]}
         error = np.max([relative_deviation(own[name], ref[name], horizon) for name in NAMES], axis=0)
         assert np.all(error <= 1e3 * sensitivity + 1e-10), f"draw {i}: kernel error beyond rounding amplification"
     assert beyond_p >= 20, "the sample must exercise d > p"

@@ -267,10 +267,6 @@ def check_eta(run: Run):
               np.sum((run.truth - theta_prev) * z, axis=1), scale16, 64 * EPS * (run.p + 3))
 
 
-#: What the (32) property observed on steps where L was active: one dict per checked run.
-PROJECTED_STEPS: list[dict] = []
-
-
 def check_lyapunov_32(run: Run, record: list | None = None):
     """Where L is inactive, V_k - V_{k-1} = -eta_k^2 / (1 + zeta' P_{k-1} zeta) (32), to rounding.
 
@@ -393,7 +389,7 @@ def test_eta_8_is_the_prediction_error_and_16_holds_when_d_le_p(batch):
 @given(testing.batches(BATCH, **IN_ASSUMPTIONS))
 def test_lyapunov_difference_32_where_projection_is_inactive(batch):
     for run in all_runs(batch):
-        check_lyapunov_32(run, PROJECTED_STEPS)
+        check_lyapunov_32(run)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -616,17 +612,3 @@ def test_checks_catch_a_sign_flipped_in_13_or_18(monkeypatch, name, mutant, caug
         with pytest.raises(AssertionError):
             for run in runs:
                 ALL_CHECKS[key](run)
-
-
-def test_zz_report_lyapunov_on_projected_steps(record_property):
-    """Reports (does not assert) what the (32) property saw on steps where L was active."""
-    if not PROJECTED_STEPS:
-        print("\n(32) on projected steps: nothing recorded (the (32) property did not run)")
-        return
-    total = {key: sum(r[key] for r in PROJECTED_STEPS) for key in ("steps", "projected", "V_rose", "27_failed")}
-    largest = max(r["largest_relative_rise"] for r in PROJECTED_STEPS)
-    text = (f"(32) on projected steps, over {len(PROJECTED_STEPS)} runs and {total['steps']} adapting steps: L was "
-            f"active on {total['projected']}; V (24) rose on {total['V_rose']} of them (largest rise "
-            f"{largest:.3g} V_(k-1)) and (27) failed on {total['27_failed']}")
-    record_property("projected_steps", text)
-    print("\n" + text)

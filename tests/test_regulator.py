@@ -107,6 +107,28 @@ def test_rls_18_keeps_P_symmetric_and_adds_zeta_zeta_to_its_inverse(seed, p):
     np.testing.assert_allclose(theta_next, theta + P_next @ zeta * eta, rtol=1e-11, atol=1e-12)  # (17) as written
 
 
+@given(seed=st.integers(0, 2**32 - 1), p=st.integers(0, 8))
+def test_control_15_and_the_substitutions_8_9(seed, p):
+    """(9): eta_hat = x + sum_{i=1}^{p+1} beta_i u_{k-i}; (15): u = -phi_hat eta_hat / beta_0; and the
+    closed-loop identity (14) with (15): the delay-free state becomes theta~' zeta, i.e. the next eta_hat with
+    the same beta is exactly theta_hat' zeta_k short of x_{k+1}."""
+    rng = np.random.default_rng(seed)
+    theta = np.r_[rng.uniform(0.3, 3.0), np.abs(rng.normal(size=p + 2)) + 0.01]  # L's set: beta_0 > 0
+    beta = reference.betas(theta)
+    x, u_past = rng.normal(), rng.normal(size=p + 2)  # u_past[i - 1] = u_{k-i}
+    zeta_prev = np.r_[rng.normal(), u_past, 0.0]  # zeta_{k-1} = [x_{k-1}, u_{k-1}, ..., u_{k-p-2}]
+    eta_hat = float(reg.state_substitution(jnp.asarray(x), jnp.asarray(beta), jnp.asarray(zeta_prev)))
+    assert eta_hat == pytest.approx(x + sum(beta[i] * u_past[i - 1] for i in range(1, p + 2)), rel=1e-13, abs=1e-13)
+    u = float(reg.control(jnp.asarray(theta), jnp.asarray(beta), jnp.asarray(eta_hat)))
+    assert u == pytest.approx(-theta[0] * eta_hat / beta[0], rel=1e-14)
+    # (11)-(14) with (15): theta_hat' zeta_k = phi_hat x + sum_i psi_hat_i u_{k-i} equals
+    # phi_hat eta_hat + beta_0 u - sum_{i=1}^{p+1} beta_i u_{k-i+1} = -sum_{i=1}^{p+1} beta_i u_{k-i+1}.
+    zeta = np.r_[x, u, u_past[:-1]]
+    lhs = theta @ zeta
+    rhs = -sum(beta[i] * zeta[i] for i in range(1, p + 2))
+    assert lhs == pytest.approx(rhs, rel=1e-9, abs=1e-9 * (np.abs(theta) @ np.abs(zeta)))
+
+
 def test_true_theta_and_representable_follow_7():
     theta = np.asarray(reg.true_theta(1.2, 0.7, 0.3, 2, 8))
     np.testing.assert_array_equal(theta, [1.2, 0, 0, 0.7, 0.3, 0, 0, 0])

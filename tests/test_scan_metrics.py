@@ -27,7 +27,7 @@ def true_theta(phi, gamma1, gamma2, d, p):
     return np.r_[phi, psi]
 
 
-def oracle(run, x0, theta_true, representable):
+def oracle(run, x0, theta_true, representable, rise_rtol=RISE_RTOL):
     """The metric rules of jaxdelay.loop.accumulate, computed on a whole trajectory (numpy, obvious)."""
     x, u, theta = run["x"], run["u"], run["theta_hat"]
     finite = np.isfinite(x) & np.isfinite(u) & np.all(np.isfinite(theta), axis=1)
@@ -41,7 +41,7 @@ def oracle(run, x0, theta_true, representable):
         [np.zeros((1, theta.shape[1], theta.shape[1])), np.cumsum(np.einsum("ki,kj->kij", run["zeta"], run["zeta"]), 0)[:-1]]
     )
     V = np.einsum("ki,kij,kj->k", theta_true - theta, P_inv, theta_true - theta)
-    rises = np.diff(V[ok]) > RISE_RTOL * V[ok][:-1]
+    rises = np.diff(V[ok]) > rise_rtol * V[ok][:-1]
     settle = int(metrics.settle_step(x[ok], TOL)) if K is None else -1
     if K is None:
         outcome = "converged" if settle >= 0 else "not_settled"
@@ -90,7 +90,7 @@ def test_metrics_match_numpy_on_reference_trajectories(draws):
     draws are counted, not compared, and must stay a small minority.
     """
     plant, config, x0, got = draws
-    outcomes, ill_conditioned = [], 0
+    outcomes, ill_conditioned, tolerance_matters = [], 0, 0
     for i in range(x0.size):
         d, p = int(plant.d[i]), int(config.p[i])
         phi, g1, g2 = (float(v[i]) for v in (plant.phi, plant.gamma1, plant.gamma2))
@@ -110,10 +110,15 @@ def test_metrics_match_numpy_on_reference_trajectories(draws):
         for name, value in expected.items():
             np.testing.assert_allclose(got[name][i], value, rtol=1e-7, atol=1e-12, err_msg=f"draw {i}: {name}")
         outcomes.append(expected["outcome"])
+        run = reference.simulate(phi, g1, g2, d, p, x0[i], STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i])
+        coarser = oracle(run, x0[i], theta_true, representable, rise_rtol=1e-6)["n_lyapunov_increase"]
+        tolerance_matters += coarser != expected["n_lyapunov_increase"]
     assert ill_conditioned <= 0.15 * x0.size, ill_conditioned
     counts = np.bincount(outcomes, minlength=4)
     assert counts[metrics.OUTCOMES.index("converged")] > 50 and counts[metrics.OUTCOMES.index("diverged")] > 10, counts
     assert (got["n_lyapunov_increase"] > 0).sum() > 5, "the sample must exercise V rising under L"
+    # Rises between 1e-9 and 1e-6 relative occur, so the comparison pins the documented 1e-9 itself.
+    assert tolerance_matters >= 3, tolerance_matters
 
 
 def test_metrics_are_finite_even_for_diverging_draws(draws):
@@ -154,3 +159,16 @@ def test_non_finite_is_its_own_outcome():
 def test_x0_zero_stays_at_rest_and_counts_as_converged():
     out = run_one(jd.paper.plant(3), jd.paper.config(5), 0.0, 50)
     assert out["settle_step"] == 0 and out["peak_ratio"] == 0.0 and metrics.OUTCOMES[out["outcome"]] == "converged"
+
+
+def test_a_state_exactly_on_the_divergence_bound_has_not_diverged():
+    """"|x| beyond the bound: diverged" (README): |x| equal to the bound is still inside. With no input path
+    (gamma1 = gamma2 = 0) and adaptation held, x_k = 2^k exactly: x_10 = 1024 sits on a bound of 1024, x_11 is
+    the first beyond it."""
+    plant = jd.DiscretePlant(2.0, 0.0, 0.0, 0)
+    out = run_one(plant, jd.RegulatorConfig(0, 0.5, 0.01, k0=100), 1.0, 20, bound=1024.0)
+    assert out["diverge_step"] == 11 and metrics.OUTCOMES[out["outcome"]] == "diverged"
+    assert out["peak_abs_x"] == 2048.0 and out["final_abs_x"] == 2048.0  # the evidence: the first x beyond it
+    inside = run_one(plant, jd.RegulatorConfig(0, 0.5, 0.01, k0=100), 1.0, 11, bound=1024.0)
+    assert inside["diverge_step"] == -1 and metrics.OUTCOMES[inside["outcome"]] == "not_settled"
+    assert inside["peak_abs_x"] == 1024.0
