@@ -1,0 +1,86 @@
+"""Every controller x projection x form of (18) x stress x [sensitivity] runs, in run_sweep and in simulate,
+through the one kernel; a combination without a meaning is a ValueError naming both keys."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jaxdelay as jd
+from jaxdelay.options import CONTROLLER_OPTIONS, CONTROLLERS, PROJECTIONS, RLS_FORMS
+
+VALID, INVALID = [], []
+for controller in CONTROLLERS:
+    for projection in PROJECTIONS:
+        for rls in RLS_FORMS:
+            changed = jd.Options(projection, rls).changed()
+            (VALID if set(changed) <= set(CONTROLLER_OPTIONS[controller]) else INVALID).append((controller, projection, rls))
+IDS = [f"{c}-{p}-{r}" for c, p, r in VALID]
+
+STRESS = {"noise_std": {"choice": [0.0, 0.01]}, "u_max": {"choice": [0.5, 1e9]}, "drift": {"choice": [0.0, 0.05]},
+          "delay_change_step": {"choice": [20, 1000]}, "d_after": {"integers": [0, 2]}}
+
+
+def spec(controller, projection, rls, **extra):
+    return jd.SweepSpec.from_dict(dict(
+        seed=1, n_draws=12, n_steps=60, T=0.1, x0={"uniform": [-3.0, 3.0]},
+        plant={"a": {"uniform": [0.0, 0.8]}, "b": {"uniform": [5.0, 20.0]}, "d": {"integers": [0, 2]},
+               "delay_fraction": {"uniform": [0.0, 1.0]}},
+        regulator={"p": 2, "projection": projection, "rls": rls}, controller=controller, **extra))
+
+
+@pytest.mark.parametrize("controller, projection, rls", VALID, ids=IDS)
+def test_every_valid_combination_runs_in_a_sweep_with_every_stress_and_sensitivity(controller, projection, rls):
+    s = spec(controller, projection, rls, stress=STRESS, sensitivity={"peak_ratio_above": 1.0})
+    assert s.scenario.stresses == jd.options.STRESSES and s.options == jd.Options(projection, rls)
+    cols = jd.run_sweep(s, chunk_size=5, devices=1, progress=False).columns
+    for name in ("n_saturated", "assumption_broken", "sensitive", "sensitivity_checked", "noise_std", "d_after"):
+        assert name in cols, name
+    for name, column in cols.items():
+        assert np.all(np.isfinite(column)), name
+    assert cols["sensitivity_checked"].any() and cols["assumption_broken"].any()
+    assert np.any(cols["n_saturated"] > 0)
+
+
+#: Stresses compiled in but off for draw 1 of the two below. Drift and a delay change together are not in one
+#: group: with both compiled in, XLA contracts the plant step (5) into FMAs differently and an off draw moves
+#: in the last bit (as it did before the kernels were one); each with noise and saturation is bitwise.
+OFF = [dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], drift=[0.05, 0.0]),
+       dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], delay_change_step=[30, 10**6], d_after=[2, 1])]
+
+
+@pytest.mark.parametrize("group", [0, 1], ids=["noise-saturation-drift", "noise-saturation-delay_change"])
+@pytest.mark.parametrize("controller, projection, rls", VALID, ids=IDS)
+def test_a_stress_that_is_off_for_a_draw_leaves_it_bitwise_as_without_it(controller, projection, rls, group):
+    """simulate, one kernel for every combination: draw 1 has the stresses compiled in but off (no noise,
+    a limit it never reaches, no drift, a change after the horizon) and runs bitwise as it does unstressed."""
+    a, b, tau, T = np.array([0.3, 0.5]), np.array([12.0, 8.0]), np.array([0.15, 0.05]), 0.1
+    plant = jd.discretize(a, b, tau, T)
+    config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, projection=projection, rls=rls)
+    stressed = jd.simulate(plant, config, np.array([2.0, -1.5]), 80, controller=controller, continuous=(a, b, tau, T),
+                           **OFF[group])
+    alone = jd.simulate(jd.DiscretePlant(*(np.asarray(f)[1] for f in plant)), config, -1.5, 80, controller=controller)
+    for name in jd.Trajectory._fields:
+        assert np.array_equal(getattr(stressed, name)[1], getattr(alone, name), equal_nan=True), name
+    assert not np.array_equal(stressed.x[0], jd.simulate(jd.DiscretePlant(*(np.asarray(f)[0] for f in plant)), config,
+                                                         2.0, 80, controller=controller).x), "draw 0 is stressed"
+    assert np.max(np.abs(stressed.u[0])) <= 0.5
+
+
+@pytest.mark.parametrize("controller, projection, rls", INVALID, ids=[f"{c}-{p}-{r}" for c, p, r in INVALID])
+def test_a_combination_without_a_meaning_is_refused_naming_both_keys(controller, projection, rls):
+    option = "projection" if projection != PROJECTIONS[0] and "projection" not in CONTROLLER_OPTIONS[controller] else "rls"
+    pattern = rf"regulator\.{option} = .* has no meaning with controller = '{controller}'"
+    with pytest.raises(ValueError, match=pattern):
+        spec(controller, projection, rls)
+    config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, projection=projection, rls=rls)
+    with pytest.raises(ValueError, match=pattern):
+        jd.simulate(jd.paper.plant(1), config, 1.0, 10, controller=controller)
+
+
+def test_the_oracles_sensitivity_check_reruns_only_x0():
+    """The oracle runs no (18), so the re-run with the other form of it would be the same run: only the
+    x0 nudge is made, and a well-posed oracle draw is never sensitive."""
+    s = spec("oracle", "paper", "covariance", sensitivity={"peak_ratio_above": 1e-9})
+    cols = jd.run_sweep(s, chunk_size=8, devices=1, progress=False).columns
+    assert cols["sensitivity_checked"].all() and not cols["sensitive"].any()
