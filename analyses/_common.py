@@ -141,8 +141,17 @@ def sweep(spec: dict) -> jd.Results:
     return jd.run_sweep(jd.SweepSpec.from_dict(spec), None, progress=False)
 
 
-def study(*, seed: int, n_steps: int, plant: dict, regulator: dict, grid: dict | None = None,
-          n_draws: int | None = None, x0=None, settle_tol: float = 1e-3) -> jd.Results:
+def study(
+    *,
+    seed: int,
+    n_steps: int,
+    plant: dict,
+    regulator: dict,
+    grid: dict | None = None,
+    n_draws: int | None = None,
+    x0=None,
+    settle_tol: float = 1e-3,
+) -> jd.Results:
     """A sweep around the paper's example with the given overrides (see ``AROUND_PAPER``)."""
     spec = {
         "seed": seed,
@@ -174,7 +183,7 @@ def outcome_counts(outcome) -> dict:
 
 
 def rate(successes, n) -> dict:
-    """``{"k", "n", "rate", "low", "high"}``: a proportion with its Wilson 95% interval (jaxdelay.stats)."""
+    """``{"k", "n", "rate", "low", "high"}``: a proportion with its Wilson 95% interval (jaxdelay.study.stats)."""
     k, n = int(successes), int(n)
     low, high = stats.wilson_interval(k, n)
     return {"k": k, "n": n, "rate": k / n if n else None, "low": low, "high": high}
@@ -188,8 +197,9 @@ def rate_of(mask) -> dict:
 def fmt_rate(r: dict, digits: int = 1) -> str:
     if r["n"] == 0:
         return "- (n = 0)"
-    return (f"{100 * r['rate']:.{digits}f}% [{100 * r['low']:.{digits}f}, {100 * r['high']:.{digits}f}] "
-            f"({r['k']}/{r['n']})")
+    return (
+        f"{100 * r['rate']:.{digits}f}% [{100 * r['low']:.{digits}f}, {100 * r['high']:.{digits}f}] ({r['k']}/{r['n']})"
+    )
 
 
 def spearman(x, y) -> float | None:
@@ -233,9 +243,22 @@ def binned_rates(xv, yv, ok, xedges, yedges):
 # --- figures -------------------------------------------------------------------------------------------
 
 
-def heatmap(values, *, xlabel: str, ylabel: str, cbar_label: str, title: str, xticks=None, yticks=None,
-            extent=None, kind: str = "rate", annotate: bool | None = None, fmt=None, figsize=(7.5, 5.8),
-            counts=None):
+def heatmap(
+    values,
+    *,
+    xlabel: str,
+    ylabel: str,
+    cbar_label: str,
+    title: str,
+    xticks=None,
+    yticks=None,
+    extent=None,
+    kind: str = "rate",
+    annotate: bool | None = None,
+    fmt=None,
+    figsize=(7.5, 5.8),
+    counts=None,
+):
     """A heatmap of ``values[ny, nx]`` (NaN = no value, hatched) on its own ``Figure``; returns ``(fig, ax)``.
 
     ``kind``: ``"rate"`` (colour scale fixed to [0, 1]), ``"step"`` (linear from 0) or ``"log"``. With
@@ -261,11 +284,28 @@ def heatmap(values, *, xlabel: str, ylabel: str, cbar_label: str, title: str, xt
         extent_ = (-0.5, nx - 0.5, -0.5, ny - 0.5)
     else:
         extent_ = extent
-    ax.add_patch(Rectangle((extent_[0], extent_[2]), extent_[1] - extent_[0],
-                                              extent_[3] - extent_[2], facecolor="0.88", edgecolor="0.62",
-                                              hatch="///", linewidth=0.0, zorder=0))
-    image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, origin="lower", aspect="auto",
-                      interpolation="nearest", extent=extent_, zorder=1)
+    ax.add_patch(
+        Rectangle(
+            (extent_[0], extent_[2]),
+            extent_[1] - extent_[0],
+            extent_[3] - extent_[2],
+            facecolor="0.88",
+            edgecolor="0.62",
+            hatch="///",
+            linewidth=0.0,
+            zorder=0,
+        )
+    )
+    image = ax.imshow(
+        np.ma.masked_invalid(values),
+        cmap=cmap,
+        norm=norm,
+        origin="lower",
+        aspect="auto",
+        interpolation="nearest",
+        extent=extent_,
+        zorder=1,
+    )
     ax.set_xlim(extent_[0], extent_[1])
     ax.set_ylim(extent_[2], extent_[3])
     if xticks is not None:
@@ -282,21 +322,43 @@ def heatmap(values, *, xlabel: str, ylabel: str, cbar_label: str, title: str, xt
         size = 8 if max(nx, ny) <= 10 else 6.5
         xs = np.linspace(extent_[0], extent_[1], 2 * nx + 1)[1::2]
         ys = np.linspace(extent_[2], extent_[3], 2 * ny + 1)[1::2]
-        for i, j in zip(*np.nonzero(np.isfinite(values))):
+        for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
             r, g, b, _ = cmap(norm(values[i, j]))
             color = "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white"
             dy = 0.0
             if counts is not None:
                 dy = 0.18 * (extent_[3] - extent_[2]) / ny
-                ax.text(xs[j], ys[i] - dy, f"n={counts[i, j]}", ha="center", va="center", fontsize=size - 2,
-                        color=color, zorder=4)
-            ax.text(xs[j], ys[i] + dy * 0.6, fmt(values[i, j]), ha="center", va="center", fontsize=size,
-                    color=color, zorder=4)
+                ax.text(
+                    xs[j],
+                    ys[i] - dy,
+                    f"n={counts[i, j]}",
+                    ha="center",
+                    va="center",
+                    fontsize=size - 2,
+                    color=color,
+                    zorder=4,
+                )
+            ax.text(
+                xs[j],
+                ys[i] + dy * 0.6,
+                fmt(values[i, j]),
+                ha="center",
+                va="center",
+                fontsize=size,
+                color=color,
+                zorder=4,
+            )
     cbar = fig.colorbar(image, ax=ax, pad=0.02)
     cbar.set_label(cbar_label)
     if np.any(~np.isfinite(values)):
-        fig.legend(handles=[Patch(facecolor="0.88", edgecolor="0.62", hatch="///", label="no value (no draws or none converged)")],
-                   loc="outside lower center", fontsize=8, frameon=False)
+        fig.legend(
+            handles=[
+                Patch(facecolor="0.88", edgecolor="0.62", hatch="///", label="no value (no draws or none converged)")
+            ],
+            loc="outside lower center",
+            fontsize=8,
+            frameon=False,
+        )
     return fig, ax
 
 

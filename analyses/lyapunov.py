@@ -23,10 +23,11 @@ import itertools
 import numpy as np
 from matplotlib.figure import Figure
 
-import _common as C
 import jaxdelay as jd
 from jaxdelay import reference
 from jaxdelay.loop import metrics
+
+import _common as C
 
 REL = 1e-9  # the package's threshold for a rise (n_lyapunov_increase)
 SETTLE_TOL = 1e-3
@@ -69,8 +70,9 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
     for start in range(0, n_draws, batch):
         idx = np.arange(start, start + batch) % n_draws  # a full batch every time: one compiled kernel
         plant = jd.discretize(draws["a"][idx], draws["b"][idx], draws["tau"][idx], C.T)
-        config = jd.RegulatorConfig(p=draws["p"][idx], phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN,
-                                    P0=jd.paper.P0)
+        config = jd.RegulatorConfig(
+            p=draws["p"][idx], phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN, P0=jd.paper.P0
+        )
         tr = jd.simulate(plant, config, draws["x0"][idx], n_steps)
         keep = slice(0, min(batch, n_draws - start))
         V = tr.V[keep]
@@ -90,17 +92,31 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
             acc["blew_up"].append(~np.all(np.abs(tr.x[keep]) <= 1e12, axis=-1))
         acc["first_rise"].append(np.where(up.any(axis=-1), np.argmax(up, axis=-1) + 1, -1))
     r = {k: np.concatenate(v) for k, v in acc.items()}
-    run.report("census_setup", {"n_draws": n_draws, "n_steps": n_steps, "p": "1..10", "d": "0..p",
-                                "rise": f"V_k > V_(k-1) (1 + {REL:g})", "settle_tol": SETTLE_TOL})
+    run.report(
+        "census_setup",
+        {
+            "n_draws": n_draws,
+            "n_steps": n_steps,
+            "p": "1..10",
+            "d": "0..p",
+            "rise": f"V_k > V_(k-1) (1 + {REL:g})",
+            "settle_tol": SETTLE_TOL,
+        },
+    )
     run.report("draws_with_a_rise", C.rate_of(r["any"]), C.fmt_rate(C.rate_of(r["any"])))
     run.report("rises_off_projected_steps", int(r["off_proj"].sum()))
     run.report("rise_steps_total", int(r["n_rises"].sum()))
     run.report("projected_steps_total", int(r["n_proj"].sum()))
     rel = r["max_rel"][r["any"]]
-    run.report("largest_relative_rise_per_draw", {"median": C.quantiles(rel)[0], "p90": C.quantiles(rel)[1],
-                                                  "max": float(rel.max()) if rel.size else None})
-    run.report("draws_with_V_above_V0", C.rate_of(r["max_over_V0"] > 1 + REL),
-               C.fmt_rate(C.rate_of(r["max_over_V0"] > 1 + REL), 2))
+    run.report(
+        "largest_relative_rise_per_draw",
+        {"median": C.quantiles(rel)[0], "p90": C.quantiles(rel)[1], "max": float(rel.max()) if rel.size else None},
+    )
+    run.report(
+        "draws_with_V_above_V0",
+        C.rate_of(r["max_over_V0"] > 1 + REL),
+        C.fmt_rate(C.rate_of(r["max_over_V0"] > 1 + REL), 2),
+    )
     run.report("max_V_over_V0", float(np.nanmax(r["max_over_V0"])))
     run.report("converged_with_rises", C.rate_of(r["ok"][r["any"]]), C.fmt_rate(C.rate_of(r["ok"][r["any"]]), 2))
     run.report("converged_without_rises", C.rate_of(r["ok"][~r["any"]]), C.fmt_rate(C.rate_of(r["ok"][~r["any"]]), 2))
@@ -121,8 +137,12 @@ def census_figure(r):
         left.set_xscale("log")
     left.set_xlabel(r"largest rise $(V_k - V_{k-1}) / V_{k-1}$ of a draw")
     left.set_ylabel("draws")
-    left.set_title(f"{rel.size} of {r['any'].size} draws have a rise; all on steps where L acted"
-                   if r["off_proj"].sum() == 0 else f"{rel.size} draws with a rise", fontsize=9)
+    left.set_title(
+        f"{rel.size} of {r['any'].size} draws have a rise; all on steps where L acted"
+        if r["off_proj"].sum() == 0
+        else f"{rel.size} draws with a rise",
+        fontsize=9,
+    )
     over = r["max_over_V0"]
     above = over[np.isfinite(over) & (over > 1 + REL)]
     if above.size:
@@ -140,19 +160,30 @@ def census_figure(r):
 
 def smallest_counterexample(run, n_steps: int):
     grid = list(itertools.product([0.5, 1.0, 1.5, 2.0], [0.5, 1.0, 2.0, 5.0], [0.0, 1.0], [1.0, 2.0, 5.0], [1.0, 5.0]))
-    phi, g1, g2, x0, P0 = (np.array(v) for v in zip(*grid))
-    tr = jd.simulate(jd.DiscretePlant(phi, g1, g2, 0), jd.RegulatorConfig(0, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, P0=P0),
-                     x0, n_steps)
+    phi, g1, g2, x0, P0 = (np.array(v) for v in zip(*grid, strict=True))
+    tr = jd.simulate(
+        jd.DiscretePlant(phi, g1, g2, 0),
+        jd.RegulatorConfig(0, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, P0=P0),
+        x0,
+        n_steps,
+    )
     up = rises(tr.V)
     first = np.where(up.any(axis=-1), np.argmax(up, axis=-1) + 1, 10**9)
     complexity = (g2 != 0) * 1.0 + np.abs(np.log2(phi)) + np.log2(g1 + 1) / 4 + np.log2(x0) / 4 + (P0 != 5)
     i = int(np.lexsort((complexity, first))[0])
-    run.report("search", {"candidates": len(grid), "with_rise": int(up.any(axis=-1).sum()),
-                          "earliest_first_rise_step": int(first.min())})
+    run.report(
+        "search",
+        {
+            "candidates": len(grid),
+            "with_rise": int(up.any(axis=-1).sum()),
+            "earliest_first_rise_step": int(first.min()),
+        },
+    )
     plant = (float(phi[i]), float(g1[i]), float(g2[i]), 0)
     k = int(first[i])
-    ref = reference.simulate(*plant, 0, float(x0[i]), k + 1, phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN,
-                             P0=float(P0[i]))
+    ref = reference.simulate(
+        *plant, 0, float(x0[i]), k + 1, phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN, P0=float(P0[i])
+    )
     theta = np.array([plant[0], plant[1], plant[2]])
     P_k, P_prev = ref["P"][k], ref["P"][k - 1] if k >= 1 else None
     zeta, eta = ref["zeta"][k - 1], ref["eta"][k]
@@ -168,22 +199,45 @@ def smallest_counterexample(run, n_steps: int):
     metric = metric_projection(rls, Pinv, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN)
     ce = {
         "plant": {"phi": plant[0], "gamma1": plant[1], "gamma2": plant[2], "d": 0},
-        "regulator": {"p": 0, "phi_min": jd.paper.PHI_MIN, "gamma_min": jd.paper.GAMMA_MIN, "P0": float(P0[i]),
-                      "theta0": "paper [0.1, 0.4, 0.4] -> L -> [0.5, 0.4, 0.4]"},
-        "x0": float(x0[i]), "step": k, "theta": theta, "theta_hat_prev": before, "zeta_prev": zeta, "eta": float(eta),
-        "P_k": P_k, "rls_estimate": rls, "L_estimate": after, "metric_projection": metric,
-        "V_prev": V(before, Pinv_prev), "V_rls": V(rls, Pinv), "V_after_L": V(after, Pinv),
+        "regulator": {
+            "p": 0,
+            "phi_min": jd.paper.PHI_MIN,
+            "gamma_min": jd.paper.GAMMA_MIN,
+            "P0": float(P0[i]),
+            "theta0": "paper [0.1, 0.4, 0.4] -> L -> [0.5, 0.4, 0.4]",
+        },
+        "x0": float(x0[i]),
+        "step": k,
+        "theta": theta,
+        "theta_hat_prev": before,
+        "zeta_prev": zeta,
+        "eta": float(eta),
+        "P_k": P_k,
+        "rls_estimate": rls,
+        "L_estimate": after,
+        "metric_projection": metric,
+        "V_prev": V(before, Pinv_prev),
+        "V_rls": V(rls, Pinv),
+        "V_after_L": V(after, Pinv),
         "V_after_metric_projection": V(metric, Pinv),
         "eq32_predicted_V": V(before, Pinv_prev) - eta**2 / (1 + zeta @ P_prev @ zeta),
-        "euclid_rls": float(np.sum((theta - rls) ** 2)), "euclid_L": float(np.sum((theta - after) ** 2)),
+        "euclid_rls": float(np.sum((theta - rls) ** 2)),
+        "euclid_L": float(np.sum((theta - after) ** 2)),
         "kernel_V": [float(tr.V[i, k - 1]), float(tr.V[i, k])],
         "converges": bool(outcome_ok(tr.x[i])[()]),
     }
-    run.report("smallest_counterexample", ce, text=(
-        f"phi = {plant[0]:g}, gamma1 = {plant[1]:g}, gamma2 = {plant[2]:g}, d = p = 0, x0 = {x0[i]:g}, P0 = {P0[i]:g}: "
-        f"at step {k} V goes {ce['V_prev']:.4g} -> {ce['V_after_L']:.4g} (RLS alone: {ce['V_rls']:.4g} as (32) "
-        f"predicts {ce['eq32_predicted_V']:.4g}; metric projection: {ce['V_after_metric_projection']:.4g}); "
-        f"|theta - .|^2: RLS {ce['euclid_rls']:.4g}, L {ce['euclid_L']:.4g} ((26) holds); converges: {ce['converges']}"))
+    run.report(
+        "smallest_counterexample",
+        ce,
+        text=(
+            f"phi = {plant[0]:g}, gamma1 = {plant[1]:g}, gamma2 = {plant[2]:g}, d = p = 0, x0 = {x0[i]:g}, "
+            f"P0 = {P0[i]:g}: "
+            f"at step {k} V goes {ce['V_prev']:.4g} -> {ce['V_after_L']:.4g} (RLS alone: {ce['V_rls']:.4g} as (32) "
+            f"predicts {ce['eq32_predicted_V']:.4g}; metric projection: {ce['V_after_metric_projection']:.4g}); "
+            f"|theta - .|^2: RLS {ce['euclid_rls']:.4g}, L {ce['euclid_L']:.4g} ((26) holds); "
+            f"converges: {ce['converges']}"
+        ),
+    )
 
 
 # --- part 3: the paper's L against the P^-1-metric projection ---------------------------------------------
@@ -203,7 +257,9 @@ def metric_projection(z, M, phi_min, gamma_min):
         th[active] = lb[active]
         free = ~active
         if free.any() and active.any():
-            th[free] = z[free] - np.linalg.solve(M[np.ix_(free, free)], M[np.ix_(free, active)] @ (th[active] - z[active]))
+            th[free] = z[free] - np.linalg.solve(
+                M[np.ix_(free, free)], M[np.ix_(free, active)] @ (th[active] - z[active])
+            )
         if np.all(th >= lb - 1e-15):
             e = th - z
             val = e @ M @ e
@@ -236,8 +292,11 @@ def loop(plant, p, x0, P0, n_steps, *, metric: bool):
             Pz = P @ zeta
             P = P - np.outer(Pz, Pz) / (1.0 + zeta @ Pz)
             z = th + P @ zeta * eta
-            th = (metric_projection(z, np.linalg.inv(P), jd.paper.PHI_MIN, jd.paper.GAMMA_MIN) if metric
-                  else reference.project(z, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN))
+            th = (
+                metric_projection(z, np.linalg.inv(P), jd.paper.PHI_MIN, jd.paper.GAMMA_MIN)
+                if metric
+                else reference.project(z, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN)
+            )
             beta = reference.betas(th)
         e = theta - th
         xs[k], Vs[k] = x, e @ np.linalg.solve(P, e)
@@ -246,7 +305,7 @@ def loop(plant, p, x0, P0, n_steps, *, metric: bool):
         zeta = np.array([x] + [past(k, i) for i in range(p + 2)])
         x = phi * x + g1 * past(k, d) + g2 * past(k, d + 1)
         if not np.isfinite(x) or abs(x) > 1e12 * max(1.0, abs(x0)):
-            xs[k + 1:], Vs[k + 1:] = np.nan, np.nan
+            xs[k + 1 :], Vs[k + 1 :] = np.nan, np.nan
             break
     return xs, Vs
 
@@ -258,11 +317,15 @@ def counterfactual(run, n_steps: int, cases: dict):
         for label, metric in (("paper_L", False), ("metric_projection", True)):
             xs, Vs = loop(plant, p, x0, P0, n_steps, metric=metric)
             up = rises(Vs)
-            row[label] = {"converged": bool(outcome_ok(xs[None])[0]), "n_V_rises": int(up.sum()),
-                          "final_abs_x": float(np.abs(xs[-1])) if np.isfinite(xs[-1]) else None,
-                          "diverge_step": int(np.argmax(~np.isfinite(xs))) if not np.all(np.isfinite(xs)) else -1}
-        ref = reference.simulate(*plant, p, x0, min(n_steps, 80), phi_min=jd.paper.PHI_MIN,
-                                 gamma_min=jd.paper.GAMMA_MIN, P0=P0)["x"]
+            row[label] = {
+                "converged": bool(outcome_ok(xs[None])[0]),
+                "n_V_rises": int(up.sum()),
+                "final_abs_x": float(np.abs(xs[-1])) if np.isfinite(xs[-1]) else None,
+                "diverge_step": int(np.argmax(~np.isfinite(xs))) if not np.all(np.isfinite(xs)) else -1,
+            }
+        ref = reference.simulate(
+            *plant, p, x0, min(n_steps, 80), phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN, P0=P0
+        )["x"]
         mine = loop(plant, p, x0, P0, min(n_steps, 80), metric=False)[0]
         ok = np.isfinite(mine) & np.isfinite(ref)
         row["loop_matches_reference_first_80"] = bool(np.allclose(mine[ok], ref[ok], rtol=1e-9, atol=0))
@@ -284,8 +347,12 @@ def main(argv=None) -> int:
     for j in failed[: 0 if args.quick else 3]:
         if draws["p"][j] <= 4:  # the exact metric projection enumerates 2^(p+3) faces
             pl = jd.discretize(draws["a"][j], draws["b"][j], draws["tau"][j], C.T)
-            cases[f"random-draw-{j}"] = ((float(pl.phi), float(pl.gamma1), float(pl.gamma2), int(pl.d)),
-                                         int(draws["p"][j]), float(draws["x0"][j]), jd.paper.P0)
+            cases[f"random-draw-{j}"] = (
+                (float(pl.phi), float(pl.gamma1), float(pl.gamma2), int(pl.d)),
+                int(draws["p"][j]),
+                float(draws["x0"][j]),
+                jd.paper.P0,
+            )
     counterfactual(run, 300 if args.quick else 1000, cases)
     run.finish()
     return 0

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-import _common as C
 import jaxdelay as jd
 from jaxdelay import plots
+
+import _common as C
 
 FULL = dict(p=list(range(1, 13)), d=list(range(0, 13)), replicates=500, n_steps=1200)
 QUICK = dict(p=[1, 2, 3, 4], d=list(range(0, 6)), replicates=25, n_steps=300)
@@ -44,14 +45,26 @@ def cell_rows(results: jd.Results) -> list[dict]:
         settle = c["settle_step"][m & ok]
         med_lo, med_hi = median_interval(settle)
         fail = C.rate(row["n"] - row["converged_count"], row["n"])
-        rows.append({
-            "p": p, "d": d, "mismatch": p - d, "n": row["n"], "converged": row["converged_count"],
-            "failure_rate": fail["rate"], "failure_low": fail["low"], "failure_high": fail["high"],
-            "diverged": row["diverged_count"] + row["non_finite_count"], "not_settled": row["not_settled_count"],
-            "settle_median": row["settle_median"], "settle_median_low": med_lo, "settle_median_high": med_hi,
-            "settle_p90": row["settle_p90"], "peak_ratio_median": row["peak_ratio_median"],
-            "n_projection_median": float(np.median(c["n_projection"][m])),
-        })
+        rows.append(
+            {
+                "p": p,
+                "d": d,
+                "mismatch": p - d,
+                "n": row["n"],
+                "converged": row["converged_count"],
+                "failure_rate": fail["rate"],
+                "failure_low": fail["low"],
+                "failure_high": fail["high"],
+                "diverged": row["diverged_count"] + row["non_finite_count"],
+                "not_settled": row["not_settled_count"],
+                "settle_median": row["settle_median"],
+                "settle_median_low": med_lo,
+                "settle_median_high": med_hi,
+                "settle_p90": row["settle_p90"],
+                "peak_ratio_median": row["peak_ratio_median"],
+                "n_projection_median": float(np.median(c["n_projection"][m])),
+            }
+        )
     return rows
 
 
@@ -64,8 +77,12 @@ def trend(rows: list[dict], fixed: str, along: str, value: str) -> dict:
         if rho is not None:
             out[str(f)] = {"spearman": rho, along: [r[along] for r in cells], value: [r[value] for r in cells]}
     rhos = [v["spearman"] for v in out.values()]
-    return {"per": out, "n_positive": int(sum(r > 0 for r in rhos)), "n": len(rhos),
-            "median_spearman": float(np.median(rhos)) if rhos else None}
+    return {
+        "per": out,
+        "n_positive": int(sum(r > 0 for r in rhos)),
+        "n": len(rhos),
+        "median_spearman": float(np.median(rhos)) if rhos else None,
+    }
 
 
 def mismatch_map(rows: list[dict], value: str, kind: str, label: str, title: str, lo_mm: int = -3):
@@ -76,11 +93,20 @@ def mismatch_map(rows: list[dict], value: str, kind: str, label: str, title: str
     for r in rows:
         if r["mismatch"] >= lo_mm and r[value] is not None:
             grid[ps.index(r["p"]), mms.index(r["mismatch"])] = r[value]
-    fig, ax = C.heatmap(grid, xlabel="p - d (delay bound minus plant delay, steps)",
-                        ylabel="p (regulator's delay bound, steps)", cbar_label=label, title=title, kind=kind,
-                        xticks=(range(len(mms)), mms), yticks=(range(len(ps)), ps),
-                        fmt=(lambda v: f"{v:.2f}") if kind == "rate" else (lambda v: f"{v:.0f}"))
-    ax.axvline(mms.index(0) - 0.5, color="#e8175d", lw=2.0, label="p - d = 0: left of the line d > p (beyond the bound)")
+    fig, ax = C.heatmap(
+        grid,
+        xlabel="p - d (delay bound minus plant delay, steps)",
+        ylabel="p (regulator's delay bound, steps)",
+        cbar_label=label,
+        title=title,
+        kind=kind,
+        xticks=(range(len(mms)), mms),
+        yticks=(range(len(ps)), ps),
+        fmt=(lambda v: f"{v:.2f}") if kind == "rate" else (lambda v: f"{v:.0f}"),
+    )
+    ax.axvline(
+        mms.index(0) - 0.5, color="#e8175d", lw=2.0, label="p - d = 0: left of the line d > p (beyond the bound)"
+    )
     ax.legend(loc="lower right", fontsize=8, framealpha=0.9)
     return fig
 
@@ -89,8 +115,13 @@ def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     run = C.Run("mismatch_heatmap", args)
     cfg = QUICK if args.quick else FULL
-    results = C.study(seed=args.seed, n_steps=cfg["n_steps"], plant=C.AROUND_PAPER, regulator={},
-                      grid={"replicates": cfg["replicates"], "p": cfg["p"], "d": cfg["d"]})
+    results = C.study(
+        seed=args.seed,
+        n_steps=cfg["n_steps"],
+        plant=C.AROUND_PAPER,
+        regulator={},
+        grid={"replicates": cfg["replicates"], "p": cfg["p"], "d": cfg["d"]},
+    )
     run.report("setup", {**cfg, "n_draws": len(results), "settle_tol": 1e-3, "T": C.T})
     c = results.columns
     ok = C.converged(results)
@@ -103,13 +134,22 @@ def main(argv=None) -> int:
     run.report("cells", rows, text=f"{len(rows)} cells")
     inside = [r for r in rows if r["d"] <= r["p"]]
     worst = max(inside, key=lambda r: r["failure_rate"])
-    run.report("worst_cell_d_le_p", worst, text=(
-        f"p = {worst['p']}, d = {worst['d']}: failure {100 * worst['failure_rate']:.1f}% "
-        f"[{100 * worst['failure_low']:.1f}, {100 * worst['failure_high']:.1f}] of {worst['n']}"))
-    run.report("cells_d_le_p_with_failures", sum(r["failure_rate"] > 0 for r in inside),
-               text=f"{sum(r['failure_rate'] > 0 for r in inside)} of {len(inside)} cells")
-    run.report("settle_median_range_d_le_p", [min(r["settle_median"] for r in inside),
-                                              max(r["settle_median"] for r in inside)])
+    run.report(
+        "worst_cell_d_le_p",
+        worst,
+        text=(
+            f"p = {worst['p']}, d = {worst['d']}: failure {100 * worst['failure_rate']:.1f}% "
+            f"[{100 * worst['failure_low']:.1f}, {100 * worst['failure_high']:.1f}] of {worst['n']}"
+        ),
+    )
+    run.report(
+        "cells_d_le_p_with_failures",
+        sum(r["failure_rate"] > 0 for r in inside),
+        text=f"{sum(r['failure_rate'] > 0 for r in inside)} of {len(inside)} cells",
+    )
+    run.report(
+        "settle_median_range_d_le_p", [min(r["settle_median"] for r in inside), max(r["settle_median"] for r in inside)]
+    )
     # The paper's claim: a larger mismatch p - d settles later. At fixed p (its experiments), along d; at
     # fixed d, along p (same plant, a looser bound).
     run.report("trend_fixed_p_median_vs_mismatch", trend(rows, "p", "mismatch", "settle_median"))
@@ -121,18 +161,29 @@ def main(argv=None) -> int:
         run.report(f"settle_median_p{p}_by_d", seq)
 
     for value in ("settle_median", "settle_p90", "failure_rate"):
-        fig, _ = plots.plot_grid_heatmap(results, value, x="d", y="p",
-                                         title=f"Random plants around the paper's example, settle tol 1e-3 |x0|, "
-                                               f"{cfg['n_steps']} steps")
+        fig, _ = plots.plot_grid_heatmap(
+            results,
+            value,
+            x="d",
+            y="p",
+            title=f"Random plants around the paper's example, settle tol 1e-3 |x0|, {cfg['n_steps']} steps",
+        )
         run.figure(fig, f"heatmap_pd_{value}.png")
     n_cell = cfg["replicates"]
-    for value, kind, label in (("settle_median", "step", "settling step (median over converged draws)"),
-                               ("settle_p90", "step", "settling step (90th percentile, converged draws)"),
-                               ("failure_rate", "rate", "not converged (fraction of draws)")):
-        run.figure(mismatch_map(rows, value, kind, label, f"{value.replace('_', ' ')} per (p, p - d) cell, "
-                                f"{n_cell} draws per cell"), f"heatmap_mismatch_{value}.png")
-    fig, _ = plots.plot_outcome_rates(results, by="p - d",
-                                      title="Outcomes by p - d, pooled over p (Wilson 95% interval on converged)")
+    for value, kind, label in (
+        ("settle_median", "step", "settling step (median over converged draws)"),
+        ("settle_p90", "step", "settling step (90th percentile, converged draws)"),
+        ("failure_rate", "rate", "not converged (fraction of draws)"),
+    ):
+        run.figure(
+            mismatch_map(
+                rows, value, kind, label, f"{value.replace('_', ' ')} per (p, p - d) cell, {n_cell} draws per cell"
+            ),
+            f"heatmap_mismatch_{value}.png",
+        )
+    fig, _ = plots.plot_outcome_rates(
+        results, by="p - d", title="Outcomes by p - d, pooled over p (Wilson 95% interval on converged)"
+    )
     run.figure(fig, "outcomes_by_mismatch.png")
     run.finish()
     return 0

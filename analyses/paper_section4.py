@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import numpy as np
 
-import _common as C
 import jaxdelay as jd
 from jaxdelay import plots
 from jaxdelay.loop import metrics
+
+import _common as C
 
 TOLERANCES = (1e-1, 1e-3, 1e-8)
 FIGURES = {5: (2, 3, 4), 10: (5, 6, 7)}  # p -> (eta figure, u figure, x figure) numbers of the paper
@@ -51,14 +52,20 @@ def case_table(p: int, ds: list[int], traj: jd.Trajectory) -> list[dict]:
 
 
 def print_table(rows: list[dict], n_steps: int) -> None:
-    head = (f"{'p':>3} {'d':>3} " + " ".join(f"{'settle@' + format(t, 'g'):>12}" for t in TOLERANCES)
-            + f" {'peak|x|':>9} {'at k':>5} {'peak|u|':>9} {'|x_end|':>9} {'L act':>6} {'V up':>5}")
+    head = (
+        f"{'p':>3} {'d':>3} "
+        + " ".join(f"{'settle@' + format(t, 'g'):>12}" for t in TOLERANCES)
+        + f" {'peak|x|':>9} {'at k':>5} {'peak|u|':>9} {'|x_end|':>9} {'L act':>6} {'V up':>5}"
+    )
     print(f"horizon {n_steps} steps; settle@tol = first k with |x_j| <= tol |x0| for all j >= k (-1: never)")
     print(head)
     for r in rows:
-        print(f"{r['p']:>3} {r['d']:>3} " + " ".join(f"{r[f'settle_{t:g}']:>12}" for t in TOLERANCES)
-              + f" {r['peak_abs_x']:>9.3g} {r['peak_step']:>5} {r['peak_abs_u']:>9.3g} {r['final_abs_x']:>9.2g}"
-              + f" {r['n_projected']:>6} {r['n_V_rises']:>5}")
+        print(
+            f"{r['p']:>3} {r['d']:>3} "
+            + " ".join(f"{r[f'settle_{t:g}']:>12}" for t in TOLERANCES)
+            + f" {r['peak_abs_x']:>9.3g} {r['peak_step']:>5} {r['peak_abs_u']:>9.3g} {r['final_abs_x']:>9.2g}"
+            + f" {r['n_projected']:>6} {r['n_V_rises']:>5}"
+        )
 
 
 def claims(rows: list[dict], run: C.Run) -> None:
@@ -71,15 +78,26 @@ def claims(rows: list[dict], run: C.Run) -> None:
             order = np.argsort(mismatch)
             s_sorted = np.asarray(settle)[order]
             monotone = bool(np.all(np.diff(s_sorted) >= 0))
-            run.report(f"p{p}_settle_vs_mismatch_tol{tol:g}", {
-                "mismatch": np.asarray(mismatch)[order], "settle": s_sorted, "nondecreasing": monotone,
-                "spearman": C.spearman(mismatch, settle),
-            })
+            run.report(
+                f"p{p}_settle_vs_mismatch_tol{tol:g}",
+                {
+                    "mismatch": np.asarray(mismatch)[order],
+                    "settle": s_sorted,
+                    "nondecreasing": monotone,
+                    "spearman": C.spearman(mismatch, settle),
+                },
+            )
         peaks = [r["peak_abs_x"] for r in group]
         ds = [r["d"] for r in group]
-        run.report(f"p{p}_peak_vs_d", {"d": ds, "peak_abs_x": peaks,
-                                       "nondecreasing": bool(np.all(np.diff(peaks) >= 0)),
-                                       "spearman": C.spearman(ds, peaks)})
+        run.report(
+            f"p{p}_peak_vs_d",
+            {
+                "d": ds,
+                "peak_abs_x": peaks,
+                "nondecreasing": bool(np.all(np.diff(peaks) >= 0)),
+                "spearman": C.spearman(ds, peaks),
+            },
+        )
     run.report("all_converge_1e-8", all(r["settle_1e-08"] >= 0 for r in rows))
     run.report("max_final_abs_x", max(r["final_abs_x"] for r in rows))
     run.report("cases_with_V_rises", sum(r["n_V_rises"] > 0 for r in rows))
@@ -97,10 +115,15 @@ def summary_figure(rows: list[dict]):
         group = [r for r in rows if r["p"] == p]
         mm = [r["mismatch"] for r in group]
         for tol, marker in markers.items():
-            left.plot(mm, [r[f"settle_{tol:g}"] for r in group], marker=marker, color=color, lw=1,
-                      label=f"p = {p}, tol = {tol:g}")
-        right.plot([r["d"] for r in group], [r["peak_abs_x"] for r in group], marker="o", color=color,
-                   label=f"p = {p}")
+            left.plot(
+                mm,
+                [r[f"settle_{tol:g}"] for r in group],
+                marker=marker,
+                color=color,
+                lw=1,
+                label=f"p = {p}, tol = {tol:g}",
+            )
+        right.plot([r["d"] for r in group], [r["peak_abs_x"] for r in group], marker="o", color=color, label=f"p = {p}")
     left.set_xlabel("mismatch p - d (steps)")
     left.set_ylabel("settling step k (|x_j| <= tol |x0| for j >= k)")
     left.set_title("Settling vs mismatch (paper: longer for larger p - d)", fontsize=9)
@@ -111,8 +134,7 @@ def summary_figure(rows: list[dict]):
     right.set_title("Initial excursion vs d (paper: grows with d)", fontsize=9)
     right.legend(fontsize=8)
     right.grid(alpha=0.3)
-    fig.suptitle("Plant (45), x0 = 2, P0 = 5 I, theta0 = [0.1, 0.4, ...], phi_min = 0.5, gamma_min = 0.01",
-                 fontsize=9)
+    fig.suptitle("Plant (45), x0 = 2, P0 = 5 I, theta0 = [0.1, 0.4, ...], phi_min = 0.5, gamma_min = 0.01", fontsize=9)
     return fig
 
 
@@ -120,8 +142,7 @@ def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     run = C.Run("paper_section4", args)
     n_steps = 200 if args.quick else 400
-    settings = dict(x0=jd.paper.X0, P0=jd.paper.P0, theta0=None, phi_min=jd.paper.PHI_MIN,
-                    gamma_min=jd.paper.GAMMA_MIN)
+    settings = dict(x0=jd.paper.X0, P0=jd.paper.P0, theta0=None, phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
     groups = {p: [d for q, d in jd.paper.CASES if q == p] for p in (5, 10)}
     rows = []
     for p, ds in groups.items():
@@ -136,13 +157,16 @@ def main(argv=None) -> int:
         def title(number, what, d, p=p):
             return f"Fig. {number} equivalent: {what}\n" + plots.settings_title(p=p, d=d, **settings)
 
-        fig, axes = plots.plot_eta(traj.eta[i_eta], traj.eta_hat[i_eta], n_show=window,
-                                   title=title(fig_eta, r"$\eta_k$ and $\hat\eta_k$", p))
+        fig, axes = plots.plot_eta(
+            traj.eta[i_eta], traj.eta_hat[i_eta], n_show=window, title=title(fig_eta, r"$\eta_k$ and $\hat\eta_k$", p)
+        )
         for ax in axes:
             ax.set_xlabel("step k")
         run.figure(fig, f"fig{fig_eta}_eta_p{p}_d{p}.png")
-        for number, what, fn, name in ((fig_u, r"control input $u_k$", plots.plot_inputs, "u"),
-                                       (fig_x, r"state $x_k$", plots.plot_states, "x")):
+        for number, what, fn, name in (
+            (fig_u, r"control input $u_k$", plots.plot_inputs, "u"),
+            (fig_x, r"state $x_k$", plots.plot_states, "x"),
+        ):
             fig, axes = fn(getattr(traj, name), ds, n_show=window, title=title(number, what, ds))
             for ax in axes:
                 ax.set_xlabel("step k")

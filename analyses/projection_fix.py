@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import time
 
-import _common as C
 import numpy as np
 
 import jaxdelay as jd
+
+import _common as C
 
 PROJECTIONS = ("paper", "metric")
 P_VALUES = list(range(1, 13))
@@ -24,9 +25,15 @@ SENSITIVE_ABOVE = 100.0  # peak_ratio beyond which a draw is re-run (x0 (1 + 1e-
 
 def spec(projection: str, replicates: int, n_steps: int, seed: int, p_values) -> dict:
     return {
-        "seed": seed, "n_steps": n_steps, "T": C.T, "x0": {"uniform": [-5.0, 5.0]},
-        "plant": {"a": {"uniform": [-2.0, 2.0]}, "b": {"uniform": [0.1, 3.0]},
-                  "delay_fraction": {"uniform": [0.0, 1.0]}},
+        "seed": seed,
+        "n_steps": n_steps,
+        "T": C.T,
+        "x0": {"uniform": [-5.0, 5.0]},
+        "plant": {
+            "a": {"uniform": [-2.0, 2.0]},
+            "b": {"uniform": [0.1, 3.0]},
+            "delay_fraction": {"uniform": [0.0, 1.0]},
+        },
         "regulator": {**C.PAPER_REGULATOR, "projection": projection},
         "sensitivity": {"peak_ratio_above": SENSITIVE_ABOVE},
         "grid": {"replicates": replicates, "p": list(p_values), "d": list(range(max(p_values) + 1))},
@@ -41,13 +48,19 @@ def per_p(results: jd.Results, p_values) -> list[dict]:
         ok = c["outcome"][sel] == C.CONVERGED
         settle = c["settle_step"][sel][ok]
         ratio = c["peak_ratio"][sel]
-        rows.append({
-            "p": p, "n": int(sel.sum()), "failed": C.rate_of(~ok),
-            "diverged": C.rate_of(c["outcome"][sel] >= jd.OUTCOMES.index("diverged")),
-            "settle_q50_q90": C.quantiles(settle), "peak_ratio_q50_q90_q99": C.quantiles(ratio, (0.5, 0.9, 0.99)),
-            "V_rose": C.rate_of(c["n_lyapunov_increase"][sel] > 0),
-            "sensitive": C.rate_of(c["sensitive"][sel]), "checked": int(c["sensitivity_checked"][sel].sum()),
-        })
+        rows.append(
+            {
+                "p": p,
+                "n": int(sel.sum()),
+                "failed": C.rate_of(~ok),
+                "diverged": C.rate_of(c["outcome"][sel] >= jd.OUTCOMES.index("diverged")),
+                "settle_q50_q90": C.quantiles(settle),
+                "peak_ratio_q50_q90_q99": C.quantiles(ratio, (0.5, 0.9, 0.99)),
+                "V_rose": C.rate_of(c["n_lyapunov_increase"][sel] > 0),
+                "sensitive": C.rate_of(c["sensitive"][sel]),
+                "checked": int(c["sensitivity_checked"][sel].sum()),
+            }
+        )
     return rows
 
 
@@ -61,9 +74,16 @@ def paper_cases() -> dict:
             traj = jd.simulate(jd.paper.plant(ds), config, jd.paper.X0, 400)
             for i, d in enumerate(ds):
                 above = np.flatnonzero(np.abs(traj.x[i]) > 1e-8 * jd.paper.X0)
-                rows.append({"p": p, "d": int(d), "final_abs_x": float(abs(traj.x[i, -1])),
-                             "settle_1e-8": int(above[-1] + 1) if above.size else 0,
-                             "peak_abs_x": float(np.abs(traj.x[i]).max()), "n_projected": int(traj.projected[i].sum())})
+                rows.append(
+                    {
+                        "p": p,
+                        "d": int(d),
+                        "final_abs_x": float(abs(traj.x[i, -1])),
+                        "settle_1e-8": int(above[-1] + 1) if above.size else 0,
+                        "peak_abs_x": float(np.abs(traj.x[i]).max()),
+                        "n_projected": int(traj.projected[i].sum()),
+                    }
+                )
         out[projection] = rows
     return out
 
@@ -75,9 +95,14 @@ def cost(n_draws: int, n_steps: int, repeats: int, p: int) -> dict:
     for projection in PROJECTIONS:
         for rls in ("covariance", "ud"):
             s = spec(projection, 1, n_steps, 1, [p])
-            s = {**s, "grid": None, "n_draws": n_draws, "sensitivity": None,
-                 "plant": {**s["plant"], "d": {"integers": [0, p]}},
-                 "regulator": {**s["regulator"], "p": p, "rls": rls}}
+            s = {
+                **s,
+                "grid": None,
+                "n_draws": n_draws,
+                "sensitivity": None,
+                "plant": {**s["plant"], "d": {"integers": [0, p]}},
+                "regulator": {**s["regulator"], "p": p, "rls": rls},
+            }
             s = {k: v for k, v in s.items() if v is not None}
             sweep_spec = jd.SweepSpec.from_dict(s)
             jd.run_sweep(sweep_spec, progress=False)
@@ -100,20 +125,28 @@ def figure(rows: dict, n_steps: int):
         for ax, key in ((axes[0], "failed"), (axes[2], "sensitive")):
             rate = np.array([row[key]["rate"] for row in r])
             err = np.array([[row[key]["rate"] - row[key]["low"], row[key]["high"] - row[key]["rate"]] for row in r]).T
-            ax.errorbar(p + shift, 100 * rate, yerr=100 * err, fmt="o-", color=colour, capsize=2, label=f"{projection} L")
+            ax.errorbar(
+                p + shift, 100 * rate, yerr=100 * err, fmt="o-", color=colour, capsize=2, label=f"{projection} L"
+            )
         q90 = np.array([row["peak_ratio_q50_q90_q99"][1] for row in r])
         q50 = np.array([row["peak_ratio_q50_q90_q99"][0] for row in r])
         axes[1].semilogy(p, q90, "o-", color=colour, label=f"{projection} L, 90th pct")
         axes[1].semilogy(p, q50, "s--", color=colour, alpha=0.6, label=f"{projection} L, median")
     axes[0].set(xlabel="delay bound p", ylabel="failed (%), Wilson 95%", title="failure rate (not converged)")
     axes[1].set(xlabel="delay bound p", ylabel="peak |x| / |x0|", title="peak ratio")
-    axes[2].set(xlabel="delay bound p", ylabel="sensitive draws (%), Wilson 95%",
-                title=f"rounding-sensitive (peak ratio > {SENSITIVE_ABOVE:g} re-run)")
+    axes[2].set(
+        xlabel="delay bound p",
+        ylabel="sensitive draws (%), Wilson 95%",
+        title=f"rounding-sensitive (peak ratio > {SENSITIVE_ABOVE:g} re-run)",
+    )
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Paper's L (19)-(22) vs projection in the P^-1 metric; a ~ U(-2,2), b ~ U(0.1,3), d ~ U{0..p}, "
-                 f"{n_steps} steps", fontsize=10)
+    fig.suptitle(
+        "Paper's L (19)-(22) vs projection in the P^-1 metric; a ~ U(-2,2), b ~ U(0.1,3), d ~ U{0..p}, "
+        f"{n_steps} steps",
+        fontsize=10,
+    )
     fig.tight_layout()
     return fig
 
@@ -135,21 +168,31 @@ def main(argv=None) -> int:
     for projection in PROJECTIONS:
         print(f"  {projection} L: p, n, failed, settle q50/q90, peak ratio q50/q90/q99, V rose, sensitive (checked)")
         for r in rows[projection]:
-            print(f"    {r['p']:2d} {r['n']:5d}  {C.fmt_rate(r['failed'])}  {r['settle_q50_q90']}  "
-                  f"{[f'{v:.3g}' for v in r['peak_ratio_q50_q90_q99']]}  {C.fmt_rate(r['V_rose'])}  "
-                  f"{C.fmt_rate(r['sensitive'])} ({r['checked']})")
+            print(
+                f"    {r['p']:2d} {r['n']:5d}  {C.fmt_rate(r['failed'])}  {r['settle_q50_q90']}  "
+                f"{[f'{v:.3g}' for v in r['peak_ratio_q50_q90_q99']]}  {C.fmt_rate(r['V_rose'])}  "
+                f"{C.fmt_rate(r['sensitive'])} ({r['checked']})"
+            )
     run.report("per_p", rows, text="table above")
     run.figure(figure(rows, n_steps), "projection_fix.png")
     cases = paper_cases()
     worst = {proj: max(r["final_abs_x"] for r in rows_) for proj, rows_ in cases.items()}
     run.report("paper_cases_worst_final_abs_x", worst)
-    run.report("paper_cases", cases, text="; ".join(
-        f"{proj}: settle(1e-8) {[r['settle_1e-8'] for r in rs]}" for proj, rs in cases.items()))
+    run.report(
+        "paper_cases",
+        cases,
+        text="; ".join(f"{proj}: settle(1e-8) {[r['settle_1e-8'] for r in rs]}" for proj, rs in cases.items()),
+    )
     per_step = cost(*((32, 50, 1, 2) if args.quick else (512, 600, 3, 10)))
     run.report("seconds_per_draw_step", per_step, text=", ".join(f"{k} {v:.3g}" for k, v in per_step.items()))
-    run.report("cost_ratio", {"metric/paper": per_step["metric/covariance"] / per_step["paper/covariance"],
-                              "ud/covariance": per_step["paper/ud"] / per_step["paper/covariance"],
-                              "metric+ud/paper": per_step["metric/ud"] / per_step["paper/covariance"]})
+    run.report(
+        "cost_ratio",
+        {
+            "metric/paper": per_step["metric/covariance"] / per_step["paper/covariance"],
+            "ud/covariance": per_step["paper/ud"] / per_step["paper/covariance"],
+            "metric+ud/paper": per_step["metric/ud"] / per_step["paper/covariance"],
+        },
+    )
     run.finish()
     return 0
 

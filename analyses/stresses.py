@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 from matplotlib.figure import Figure
+from mismatch_heatmap import median_interval
 
 import _common as C
-from mismatch_heatmap import median_interval
 
 FULL = dict(replicates=300, n_steps=600)
 QUICK = dict(replicates=20, n_steps=300)
@@ -50,8 +50,17 @@ def spec(seed: int, size: dict, name: str, controller: str) -> dict:
     else:
         plant["d"] = {"integers": [0, P]}
         grid = {"replicates": size["replicates"], name: STRESSES[name]}
-    return {"seed": seed, "n_steps": size["n_steps"], "T": C.T, "x0": C.X0_AROUND_PAPER, "plant": plant,
-            "regulator": regulator, "grid": grid, "controller": controller, "stress": stress or None}
+    return {
+        "seed": seed,
+        "n_steps": size["n_steps"],
+        "T": C.T,
+        "x0": C.X0_AROUND_PAPER,
+        "plant": plant,
+        "regulator": regulator,
+        "grid": grid,
+        "controller": controller,
+        "stress": stress or None,
+    }
 
 
 def curve(results, name: str) -> list[dict]:
@@ -62,8 +71,15 @@ def curve(results, name: str) -> list[dict]:
         here = c[name] == level
         settle = c["settle_step"][ok & here]
         lo, hi = median_interval(settle)
-        rows.append({"level": level, "failure": C.rate_of(~ok[here]), "settle_median": C.quantiles(settle)[0],
-                     "settle_median_ci": [lo, hi], "assumption_broken": float(np.mean(c["assumption_broken"][here]))})
+        rows.append(
+            {
+                "level": level,
+                "failure": C.rate_of(~ok[here]),
+                "settle_median": C.quantiles(settle)[0],
+                "settle_median_ci": [lo, hi],
+                "assumption_broken": float(np.mean(c["assumption_broken"][here])),
+            }
+        )
     return rows
 
 
@@ -75,8 +91,9 @@ def figure(curves: dict) -> Figure:
             rows = curves[(name, controller)]
             x = np.arange(len(rows))
             f = np.array([[r["failure"]["rate"], r["failure"]["low"], r["failure"]["high"]] for r in rows])
-            axes[0, j].errorbar(x, 100 * f[:, 0], yerr=100 * np.abs(f[:, 1:].T - f[:, 0]), fmt="o-", capsize=3,
-                                label=controller)
+            axes[0, j].errorbar(
+                x, 100 * f[:, 0], yerr=100 * np.abs(f[:, 1:].T - f[:, 0]), fmt="o-", capsize=3, label=controller
+            )
             med = np.array([np.nan if r["settle_median"] is None else r["settle_median"] for r in rows])
             ci = np.array([[np.nan if v is None else v for v in r["settle_median_ci"]] for r in rows])
             axes[1, j].errorbar(x, med, yerr=np.abs(ci.T - med), fmt="o-", capsize=3, label=controller)
@@ -87,8 +104,11 @@ def figure(curves: dict) -> Figure:
         axes[1, j].set_ylabel("median settling step (95% CI)")
         axes[1, j].set_yscale("log")
         axes[0, j].legend(fontsize=8)
-    fig.suptitle("Stresses around the paper's example (p = 5, d ~ U{0..5}): the paper's regulator against the oracle, "
-                 "same draws", fontsize=10)
+    fig.suptitle(
+        "Stresses around the paper's example (p = 5, d ~ U{0..5}): the paper's regulator against the oracle, "
+        "same draws",
+        fontsize=10,
+    )
     fig.tight_layout()
     return fig
 
@@ -101,10 +121,19 @@ def main(argv=None):
     for name in STRESSES:
         for controller in CONTROLLERS:
             rows = curves[(name, controller)] = curve(C.sweep(spec(args.seed, size, name, controller)), name)
-            run.report(f"{name} {controller}", [{"level": r["level"], "failure": r["failure"]["rate"],
-                                                 "failure_ci": [r["failure"]["low"], r["failure"]["high"]],
-                                                 "settle_median": r["settle_median"],
-                                                 "settle_median_ci": r["settle_median_ci"]} for r in rows])
+            run.report(
+                f"{name} {controller}",
+                [
+                    {
+                        "level": r["level"],
+                        "failure": r["failure"]["rate"],
+                        "failure_ci": [r["failure"]["low"], r["failure"]["high"]],
+                        "settle_median": r["settle_median"],
+                        "settle_median_ci": r["settle_median_ci"],
+                    }
+                    for r in rows
+                ],
+            )
     run.figure(figure(curves), "stresses_degradation.png")
     run.finish()
 

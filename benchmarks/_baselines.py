@@ -26,11 +26,22 @@ P0 = 5.0
 
 # Outcome codes of the sweep engine (jaxdelay.OUTCOMES order).
 CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = 0, 1, 2, 3
-LYAPUNOV_RISE_RTOL = 1e-9  # jaxdelay.scan_metrics.LYAPUNOV_RISE_RTOL
+LYAPUNOV_RISE_RTOL = 1e-9  # jaxdelay.loop.accumulate.LYAPUNOV_RISE_RTOL
 
 #: The engine's metric columns that ``numba_batch`` returns, in order.
-METRICS = ("settle_step", "peak_abs_x", "peak_abs_u", "final_abs_x", "peak_ratio", "diverge_step", "outcome",
-           "n_projection", "n_lyapunov_increase", "max_lyapunov_increase", "final_theta_error")
+METRICS = (
+    "settle_step",
+    "peak_abs_x",
+    "peak_abs_u",
+    "final_abs_x",
+    "peak_ratio",
+    "diverge_step",
+    "outcome",
+    "n_projection",
+    "n_lyapunov_increase",
+    "max_lyapunov_increase",
+    "final_theta_error",
+)
 
 
 def spec_dict(p: int, n_draws: int, n_steps: int, seed: int = 0) -> dict:
@@ -75,9 +86,17 @@ def reference_run(columns: dict, i: int, n_steps: int) -> dict:
     from jaxdelay import reference
 
     return reference.simulate(
-        float(columns["phi"][i]), float(columns["gamma1"][i]), float(columns["gamma2"][i]), int(columns["d"][i]),
-        int(columns["p"][i]), float(columns["x0"][i]), n_steps, phi_min=float(columns["phi_min"][i]),
-        gamma_min=float(columns["gamma_min"][i]), P0=float(columns["P0"][i]), k0=int(columns["k0"][i]),
+        float(columns["phi"][i]),
+        float(columns["gamma1"][i]),
+        float(columns["gamma2"][i]),
+        int(columns["d"][i]),
+        int(columns["p"][i]),
+        float(columns["x0"][i]),
+        n_steps,
+        phi_min=float(columns["phi_min"][i]),
+        gamma_min=float(columns["gamma_min"][i]),
+        P0=float(columns["P0"][i]),
+        k0=int(columns["k0"][i]),
     )
 
 
@@ -92,8 +111,9 @@ def kernel_inputs(columns: dict):
     from jaxdelay.loop.inputs import build_draws
 
     plant = DiscretePlant(columns["phi"], columns["gamma1"], columns["gamma2"], columns["d"])
-    config = RegulatorConfig(p=columns["p"], phi_min=columns["phi_min"], gamma_min=columns["gamma_min"],
-                             P0=columns["P0"], k0=columns["k0"])
+    config = RegulatorConfig(
+        p=columns["p"], phi_min=columns["phi_min"], gamma_min=columns["gamma_min"], P0=columns["P0"], k0=columns["k0"]
+    )
     params, start, history_length, _ = build_draws(plant, config, columns["x0"])
     return params, start, history_length
 
@@ -105,8 +125,13 @@ def naive_jax(n_steps: int, history_length: int):
     from jaxdelay import Scenario
     from jaxdelay.loop import kernel
 
-    return jax.jit(jax.vmap(lambda params, start: kernel.rollout(params, start, None, n_steps=n_steps,
-                                                                  history_length=history_length, scenario=Scenario())))
+    return jax.jit(
+        jax.vmap(
+            lambda params, start: kernel.rollout(
+                params, start, None, n_steps=n_steps, history_length=history_length, scenario=Scenario()
+            )
+        )
+    )
 
 
 def trajectory_bytes(n_draws: int, n_steps: int, p: int) -> int:
@@ -119,7 +144,7 @@ def trajectory_bytes(n_draws: int, n_steps: int, p: int) -> int:
 # ----------------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _numba_kernels(full: bool):
     """``(run_draw, run_batch)`` compiled by numba; ``full`` (a compile-time constant) adds the Lyapunov
     metrics (P^-1 accumulation, V (24), theta error) that the sweep engine also computes."""
@@ -164,8 +189,7 @@ def _numba_kernels(full: bool):
         beta[0] = theta[1] + beta[1]
 
     @jit
-    def run_draw(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound,
-                 x_out, u_out):
+    def run_draw(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound, x_out, u_out):
         """One draw's closed loop and its metrics; records x_k, u_k into x_out, u_out if they are long enough."""
         n = p + 3
         record = x_out.shape[0] >= n_steps
@@ -295,8 +319,19 @@ def _numba_kernels(full: bool):
         peak_ratio = peak_x / abs(x0) if x0 != 0.0 else 0.0
         if not (FULL and representable):
             n_rise, max_rise, theta_error = -1, 0.0, -1.0
-        return (settle_step, peak_x, peak_u, final_x, peak_ratio, diverge_step, outcome, n_projection, n_rise,
-                max_rise, theta_error)
+        return (
+            settle_step,
+            peak_x,
+            peak_u,
+            final_x,
+            peak_ratio,
+            diverge_step,
+            outcome,
+            n_projection,
+            n_rise,
+            max_rise,
+            theta_error,
+        )
 
     @numba.njit(parallel=True, error_model="numpy", cache=False)
     def run_batch(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound):
@@ -308,10 +343,32 @@ def _numba_kernels(full: bool):
         max_rise, theta_err = np.empty(m), np.empty(m)
         for i in numba.prange(m):
             none = np.empty(0)
-            r = run_draw(phi[i], gamma1[i], gamma2[i], d[i], p[i], x0[i], phi_min[i], gamma_min[i], p0[i], k0[i],
-                         n_steps, settle_tol, bound, none, none)
+            r = run_draw(
+                phi[i],
+                gamma1[i],
+                gamma2[i],
+                d[i],
+                p[i],
+                x0[i],
+                phi_min[i],
+                gamma_min[i],
+                p0[i],
+                k0[i],
+                n_steps,
+                settle_tol,
+                bound,
+                none,
+                none,
+            )
             settle[i], peak_x[i], peak_u[i], final_x[i], ratio[i] = r[0], r[1], r[2], r[3], r[4]
-            diverge[i], outcome[i], n_proj[i], n_rise[i], max_rise[i], theta_err[i] = r[5], r[6], r[7], r[8], r[9], r[10]
+            diverge[i], outcome[i], n_proj[i], n_rise[i], max_rise[i], theta_err[i] = (
+                r[5],
+                r[6],
+                r[7],
+                r[8],
+                r[9],
+                r[10],
+            )
         return settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err
 
     return run_draw, run_batch
@@ -319,14 +376,24 @@ def _numba_kernels(full: bool):
 
 def _numba_args(columns: dict):
     """The columns numba takes, as writeable C arrays (a read-only array would be a second numba signature)."""
-    kinds = (("phi", np.float64), ("gamma1", np.float64), ("gamma2", np.float64), ("d", np.int64), ("p", np.int64),
-             ("x0", np.float64), ("phi_min", np.float64), ("gamma_min", np.float64), ("P0", np.float64),
-             ("k0", np.int64))
+    kinds = (
+        ("phi", np.float64),
+        ("gamma1", np.float64),
+        ("gamma2", np.float64),
+        ("d", np.int64),
+        ("p", np.int64),
+        ("x0", np.float64),
+        ("phi_min", np.float64),
+        ("gamma_min", np.float64),
+        ("P0", np.float64),
+        ("k0", np.int64),
+    )
     return tuple(np.require(columns[name], dtype, ("C", "W")) for name, dtype in kinds)
 
 
-def numba_batch(columns: dict, n_steps: int, *, settle_tol: float = 1e-3, divergence_bound: float = 1e12,
-                full: bool = True) -> dict[str, np.ndarray]:
+def numba_batch(
+    columns: dict, n_steps: int, *, settle_tol: float = 1e-3, divergence_bound: float = 1e12, full: bool = True
+) -> dict[str, np.ndarray]:
     """The engine's per-draw metrics (``METRICS``) for every draw of ``columns``, by numba's prange loop."""
     _, run_batch = _numba_kernels(bool(full))
     out = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound))

@@ -169,10 +169,15 @@ def jaxdelay_git() -> str | None:
 
     root = Path(jaxdelay.__file__).resolve().parents[1]
     try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", "jaxdelay"],
-                               capture_output=True, text=True, check=True).stdout
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--", "jaxdelay"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
     except (OSError, subprocess.CalledProcessError):
         return None
     changed = sorted({line[3:].strip() for line in dirty.splitlines() if line.strip()})
@@ -195,6 +200,8 @@ def timed(fn, *args, **kwargs):
 
 def print_header(info: dict) -> None:
     m, v = info["machine"], info["versions"]
-    print(f"machine: {m['cpu_model']}, {m['cpu_count']} cores ({m['usable_cpus']} usable), {m['memory_gb']} GB, "
-          f"load average at start {m['load_average_at_start']}")
+    print(
+        f"machine: {m['cpu_model']}, {m['cpu_count']} cores ({m['usable_cpus']} usable), {m['memory_gb']} GB, "
+        f"load average at start {m['load_average_at_start']}"
+    )
     print("versions: " + ", ".join(f"{k} {val}" for k, val in v.items()) + f"; precision {info['precision']}")

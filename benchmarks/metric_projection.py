@@ -1,4 +1,4 @@
-"""Accuracy and cost of ways to compute the ``P^-1``-metric projection of issue 7 (``jaxdelay.metric_projection``).
+"""Accuracy and cost of ways to compute the ``P^-1``-metric projection (``jaxdelay.model.metric_projection``).
 
     python benchmarks/metric_projection.py                 # p = 2, 5, 10; 2000 cases each; 5 timing runs
     python benchmarks/metric_projection.py --cases 500 --p 2 5
@@ -174,8 +174,16 @@ def run(p, count, repeats, rng):
             f(*args).block_until_ready()
             times.append(time.perf_counter() - t0)
         err = metric_error(x, ref, thetas, Ps)
-        rows.append((p, name, float(np.max(err)), float(np.median(err)), int(np.sum(err > WRONG)),
-                     statistics.median(times) / count * 1e6))
+        rows.append(
+            (
+                p,
+                name,
+                float(np.max(err)),
+                float(np.median(err)),
+                int(np.sum(err > WRONG)),
+                statistics.median(times) / count * 1e6,
+            )
+        )
     return rows, ref_seconds
 
 

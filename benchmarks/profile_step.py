@@ -1,6 +1,7 @@
 """Where one step of the sweep kernel spends its time: XLA:CPU's thunks (fusions, copies) per scan step.
 
-Runs the metrics kernel of ``run_sweep`` on one device for one block of draws (``jaxdelay.loop.batching.BLOCK``), records a
+Runs the metrics kernel of ``run_sweep`` on one device for one block of draws
+(``jaxdelay.loop.batching.BLOCK``), records a
 JAX profiler trace of one call and prints, for every thunk that runs once per step, its time per step,
 with the shape it writes. The trace adds a fixed cost to every thunk (about 0.5 us here, visible on a
 scalar ``wrapped_add``), so the small entries are mostly that cost; the large ones are the real work.
@@ -35,8 +36,12 @@ sys.path.insert(0, str(HERE))
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--p", type=int, default=5)
-    parser.add_argument("--batch", type=int, default=64, help="draws in the kernel call (one device); "
-                        "more than one block multiplies every thunk's count")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=64,
+        help="draws in the kernel call (one device); more than one block multiplies every thunk's count",
+    )
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--top", type=int, default=25)
     args = parser.parse_args(argv)
@@ -67,8 +72,10 @@ def main(argv=None) -> int:
             count[event["name"]] += 1
     calls = args.steps * -(-args.batch // BLOCK)  # each block runs the scan
     per_step = {name: t / args.steps for name, t in total.items() if count[name] == calls}
-    print(f"p = {args.p} (n = {args.p + 3}), {args.batch} draws, {args.steps} steps, one device: "
-          f"{len(per_step)} thunks per step, {sum(per_step.values()):.1f} us per step in them (traced)")
+    print(
+        f"p = {args.p} (n = {args.p + 3}), {args.batch} draws, {args.steps} steps, one device: "
+        f"{len(per_step)} thunks per step, {sum(per_step.values()):.1f} us per step in them (traced)"
+    )
     for name, us in sorted(per_step.items(), key=lambda item: -item[1])[: args.top]:
         print(f"  {us:7.2f} us  {name:40s} {shapes.get(name, '')}")
     return 0

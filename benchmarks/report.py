@@ -1,6 +1,6 @@
 """Markdown tables from ``results.json`` (throughput.py) and ``scaling.json`` (scaling.py), for the README.
 
-    python benchmarks/report.py [results.json [scaling.json]]
+python benchmarks/report.py [results.json [scaling.json]]
 """
 
 from __future__ import annotations
@@ -25,15 +25,18 @@ def throughput_tables(data: dict) -> str:
     out = []
     for n in sorted({r["n_draws"] for r in rows if r["impl"] != "reference"}):
         ps = sorted({r["p"] for r in rows if r["n_draws"] == n})
-        out.append(f"\nn_draws = {n:,}, n_steps = {rows[0]['n_steps']}: draw-steps per second, median of the timed "
-                   "calls (ratio to numba; ratio of the fastest calls in brackets)\n")
+        out.append(
+            f"\nn_draws = {n:,}, n_steps = {rows[0]['n_steps']}: draw-steps per second, median of the timed "
+            "calls (ratio to numba; ratio of the fastest calls in brackets)\n"
+        )
         out.append("| implementation | " + " | ".join(f"p = {p}" for p in ps) + " |")
         out.append("| --- |" + " --- |" * len(ps))
         for impl in ORDER:
             cells = []
             for p in ps:
-                match = [r for r in rows if r["impl"] == impl and r["p"] == p
-                         and (r["n_draws"] == n or impl == "reference")]
+                match = [
+                    r for r in rows if r["impl"] == impl and r["p"] == p and (r["n_draws"] == n or impl == "reference")
+                ]
                 if not match:
                     cells.append("skipped" if impl == "naive-jax" else "")
                     continue
@@ -42,15 +45,18 @@ def throughput_tables(data: dict) -> str:
                     cells.append(f"{r['draw_steps_per_s']:.3g}")
                     continue
                 base = numba.get((p, n))
-                ratio = "" if base is None else (
-                    f" ({r['ratio_to_numba']:.2f}x [{_best(r) / _best(base):.2f}x])")
+                ratio = "" if base is None else (f" ({r['ratio_to_numba']:.2f}x [{_best(r) / _best(base):.2f}x])")
                 cells.append(f"{r['draw_steps_per_s']:.3g}{ratio}")
             if any(cells):
                 out.append(f"| {impl} | " + " | ".join(cells) + " |")
-    out.append("\nCompile time and memory. Compile: JAX's compile events in the first call, and the median inside "
-               "each later call (recompile); +RSS: the stage's peak RSS over the RSS when it started.\n")
-    out.append("| p | n_draws | run | engine first-call compile s | engine recompile per call s | engine first call s | "
-               "naive-jax compile s | engine +RSS MB | numba +RSS MB | naive-jax +RSS MB |")
+    out.append(
+        "\nCompile time and memory. Compile: JAX's compile events in the first call, and the median inside "
+        "each later call (recompile); +RSS: the stage's peak RSS over the RSS when it started.\n"
+    )
+    out.append(
+        "| p | n_draws | run | engine first-call compile s | engine recompile per call s | engine first call s | "
+        "naive-jax compile s | engine +RSS MB | numba +RSS MB | naive-jax +RSS MB |"
+    )
     out.append("| --- |" + " --- |" * 9)
     for p in sorted({r["p"] for r in rows}):
         for n in sorted({r["n_draws"] for r in rows if r["impl"] == "engine" and r["p"] == p}):
@@ -61,9 +67,11 @@ def throughput_tables(data: dict) -> str:
                 return "" if row is None or row.get(key) is None else format(row[key], spec)
 
             recompile = statistics.median(e["compile_per_call_s"])
-            out.append(f"| {p} | {n:,} | {e.get('run', 0)} | {fmt(e, 'cold_compile_s', '.2f')} | {recompile:.2f} | "
-                       f"{e['cold_s']:.2f} | {fmt(nv, 'cold_compile_s', '.2f')} | {e['rss_increase_mb']:.0f} | "
-                       f"{fmt(nb, 'rss_increase_mb', '.0f')} | {fmt(nv, 'rss_increase_mb', '.0f')} |")
+            out.append(
+                f"| {p} | {n:,} | {e.get('run', 0)} | {fmt(e, 'cold_compile_s', '.2f')} | {recompile:.2f} | "
+                f"{e['cold_s']:.2f} | {fmt(nv, 'cold_compile_s', '.2f')} | {e['rss_increase_mb']:.0f} | "
+                f"{fmt(nb, 'rss_increase_mb', '.0f')} | {fmt(nv, 'rss_increase_mb', '.0f')} |"
+            )
     runs = data.get("runs") or [data]
     out.append("\nRuns (the `run` column above):\n")
     for i, run in enumerate(runs):
@@ -73,9 +81,11 @@ def throughput_tables(data: dict) -> str:
             continue
         compile_s = ", ".join(f"{k} {v:.1f} s" for k, v in (run.get("numba_compile_s") or {}).items())
         commit = run["versions"].get("jaxdelay_git") or "(commit not recorded)"
-        out.append(f"* run {i} ({n_rows} rows): `{run['command']}`, jaxdelay {commit}, "
-                   f"load average {run['machine']['load_average_at_start']} at start, "
-                   f"{run.get('load_average_at_end', '?')} at end; numba compile {compile_s or 'not recorded'}")
+        out.append(
+            f"* run {i} ({n_rows} rows): `{run['command']}`, jaxdelay {commit}, "
+            f"load average {run['machine']['load_average_at_start']} at start, "
+            f"{run.get('load_average_at_end', '?')} at end; numba compile {compile_s or 'not recorded'}"
+        )
     return "\n".join(out)
 
 
@@ -86,24 +96,32 @@ def scaling_tables(data: dict) -> str:
         if not rs:
             continue
         out.append(f"\nrun_sweep {title} (p = {data['p']}; one fresh process per row)\n")
-        out.append("| n_draws | n_steps | chunk | calls | first call s | median call s | compile in first call s | "
-                   "compute s (median of wall minus compile) | "
-                   "ns / draw-step | peak RSS MB | RSS before sweep MB | results MB |")
+        out.append(
+            "| n_draws | n_steps | chunk | calls | first call s | median call s | compile in first call s | "
+            "compute s (median of wall minus compile) | "
+            "ns / draw-step | peak RSS MB | RSS before sweep MB | results MB |"
+        )
         out.append("| --- |" + " --- |" * 11)
         for r in rs:
-            out.append(f"| {r['n_draws']:,} | {r['n_steps']} | {r['chunk_size']} | {r['repeats']} | "
-                       f"{r['first_wall_s']:.2f} | {r['median_wall_s']:.2f} | {r['compile_s'][0]:.2f} | "
-                       f"{r['median_compute_s']:.2f} | {r['compute_ns_per_draw_step']:.0f} | {r['peak_rss_mb']:.0f} | "
-                       f"{r['rss_before_sweep_mb']:.0f} | {r['results_mb']:.1f} |")
+            out.append(
+                f"| {r['n_draws']:,} | {r['n_steps']} | {r['chunk_size']} | {r['repeats']} | "
+                f"{r['first_wall_s']:.2f} | {r['median_wall_s']:.2f} | {r['compile_s'][0]:.2f} | "
+                f"{r['median_compute_s']:.2f} | {r['compute_ns_per_draw_step']:.0f} | {r['peak_rss_mb']:.0f} | "
+                f"{r['rss_before_sweep_mb']:.0f} | {r['results_mb']:.1f} |"
+            )
     if data.get("cli_default_study"):
         out.append("\n`jaxdelay sweep --out NEW_DIR --no-progress` (default study), fresh process each\n")
-        out.append("| run | wall s | inside run_sweep s | tracing + lowering + compiling s | persistent-cache hits "
-                   "| peak RSS MB |")
+        out.append(
+            "| run | wall s | inside run_sweep s | tracing + lowering + compiling s | persistent-cache hits "
+            "| peak RSS MB |"
+        )
         out.append("| --- | --- | --- | --- | --- | --- |")
         for c in data["cli_default_study"]:
             compiled = "" if c.get("compile_s") is None else f"{c['compile_s']:.2f}"
-            out.append(f"| {c['run']} | {c['wall_s']:.2f} | {c['sweep_wall_time_s']} | {compiled} | "
-                       f"{c.get('persistent_cache_hits', '')} | {c['peak_rss_mb']:.0f} |")
+            out.append(
+                f"| {c['run']} | {c['wall_s']:.2f} | {c['sweep_wall_time_s']} | {compiled} | "
+                f"{c.get('persistent_cache_hits', '')} | {c['peak_rss_mb']:.0f} |"
+            )
     return "\n".join(out)
 
 

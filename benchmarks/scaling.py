@@ -51,10 +51,19 @@ def parse_args(argv=None):
     parser.add_argument("--max-draws", type=int, default=None, help="drop sizes above this from the n_draws series")
     parser.add_argument("--steps-series", type=int, nargs="+", default=STEPS, help="the n_steps series")
     parser.add_argument("--steps-draws", type=int, default=10_000, help="n_draws of the n_steps series")
-    parser.add_argument("--chunk-sizes", type=int, nargs="*", default=CHUNKS,
-                        help="chunk sizes to compare at --steps-draws draws and --steps steps (none: skip)")
-    parser.add_argument("--repeats", type=int, default=3,
-                        help="run_sweep calls per process for small sizes (fewer above 2e7 draw-steps)")
+    parser.add_argument(
+        "--chunk-sizes",
+        type=int,
+        nargs="*",
+        default=CHUNKS,
+        help="chunk sizes to compare at --steps-draws draws and --steps steps (none: skip)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="run_sweep calls per process for small sizes (fewer above 2e7 draw-steps)",
+    )
     parser.add_argument("--no-cli", action="store_true", help="skip timing `jaxdelay sweep` on the default study")
     parser.add_argument("--out-json", type=Path, default=HERE / "scaling.json")
     parser.add_argument("--out-png", type=Path, default=HERE / "scaling.png")
@@ -101,9 +110,15 @@ def child(config: dict) -> dict:
         outcomes = np.bincount(results.columns["outcome"], minlength=4).tolist()
         del results
     return {
-        **config, "wall_s": walls, "compile_s": compiles, "compute_s": [w - c for w, c in zip(walls, compiles)],
-        "rss_before_sweep_mb": rss_before, "peak_rss_mb": C.maxrss_mb(), "results_mb": nbytes / 2**20,
-        "outcomes": outcomes, "devices": len(jax.devices()),
+        **config,
+        "wall_s": walls,
+        "compile_s": compiles,
+        "compute_s": [w - c for w, c in zip(walls, compiles, strict=True)],
+        "rss_before_sweep_mb": rss_before,
+        "peak_rss_mb": C.maxrss_mb(),
+        "results_mb": nbytes / 2**20,
+        "outcomes": outcomes,
+        "devices": len(jax.devices()),
     }
 
 
@@ -137,7 +152,9 @@ def summarise(r: dict) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
-_COMPILE_LOG = re.compile(r"Finished (?:tracing|jaxpr to MLIR module conversion|XLA compilation) .* in ([0-9.eE+-]+) sec")
+_COMPILE_LOG = re.compile(
+    r"Finished (?:tracing|jaxpr to MLIR module conversion|XLA compilation) .* in ([0-9.eE+-]+) sec"
+)
 
 
 def time_cli(runs: int = 2) -> list[dict]:
@@ -168,13 +185,23 @@ def time_cli(runs: int = 2) -> list[dict]:
                 sweep_s = None
             compile_s = sum(float(m.group(1)) for m in _COMPILE_LOG.finditer(stderr))
             cache_hits = stderr.count("Persistent compilation cache hit")
-            out.append({"run": i + 1, "command": " ".join(cmd[-4:]), "wall_s": wall,
-                        "peak_rss_mb": usage.ru_maxrss / 1024, "sweep_wall_time_s": sweep_s,
-                        "compile_s": compile_s, "persistent_cache_hits": cache_hits,
-                        "stdout_tail": stdout.strip().splitlines()[-3:]})
-            print(f"  jaxdelay sweep, run {i + 1}: {wall:.2f} s wall ({sweep_s} s inside run_sweep, as the CLI "
-                  f"reports it), {compile_s:.2f} s tracing + lowering + compiling ({cache_hits} persistent-cache "
-                  f"hits), peak RSS {usage.ru_maxrss / 1024:.0f} MB")
+            out.append(
+                {
+                    "run": i + 1,
+                    "command": " ".join(cmd[-4:]),
+                    "wall_s": wall,
+                    "peak_rss_mb": usage.ru_maxrss / 1024,
+                    "sweep_wall_time_s": sweep_s,
+                    "compile_s": compile_s,
+                    "persistent_cache_hits": cache_hits,
+                    "stdout_tail": stdout.strip().splitlines()[-3:],
+                }
+            )
+            print(
+                f"  jaxdelay sweep, run {i + 1}: {wall:.2f} s wall ({sweep_s} s inside run_sweep, as the CLI "
+                f"reports it), {compile_s:.2f} s tracing + lowering + compiling ({cache_hits} persistent-cache "
+                f"hits), peak RSS {usage.ru_maxrss / 1024:.0f} MB"
+            )
             sys.stdout.flush()
     return out
 
@@ -198,24 +225,37 @@ def main(argv=None) -> int:
         return 0
     import jaxdelay  # noqa: F401  (x64, for the version report)
 
-    info = {"date": datetime.date.today().isoformat(), "command": " ".join([Path(sys.executable).name, *sys.argv]),
-            "machine": C.machine(), "versions": C.versions(), "precision": "float64", "p": args.p}
+    info = {
+        "date": datetime.date.today().isoformat(),
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": C.machine(),
+        "versions": C.versions(),
+        "precision": "float64",
+        "p": args.p,
+    }
     C.print_header(info)
 
     from jaxdelay.study.sweep import DEFAULT_CHUNK, default_chunk_size
 
     def measure(kind, n_draws, n_steps, chunk_size=None):
         chunk_size = default_chunk_size(n_draws, os.cpu_count()) if chunk_size is None else chunk_size
-        config = {"p": args.p, "n_draws": n_draws, "n_steps": n_steps, "chunk_size": chunk_size,
-                  "repeats": repeats_for(n_draws * n_steps, args.repeats)}
+        config = {
+            "p": args.p,
+            "n_draws": n_draws,
+            "n_steps": n_steps,
+            "chunk_size": chunk_size,
+            "repeats": repeats_for(n_draws * n_steps, args.repeats),
+        }
         r = summarise(run_child(config))
         r["series"] = kind
         print_row(r)
         return r
 
     rows = []
-    print(f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk size, at most "
-          f"{DEFAULT_CHUNK} per device); one process per size")
+    print(
+        f"\nrun_sweep vs n_draws (p = {args.p}, n_steps = {args.steps}, default chunk size, at most "
+        f"{DEFAULT_CHUNK} per device); one process per size"
+    )
     print_head()
     for n in args.draws:
         rows.append(measure("draws", n, args.steps))
@@ -232,14 +272,18 @@ def main(argv=None) -> int:
             rows.append(measure("chunk", args.steps_draws, args.steps, c))
             write(args, info, rows, None)
     fits = {kind: linear_fit([r for r in rows if r["series"] == kind], kind) for kind in ("draws", "steps")}
-    for kind, fit in fits.items():
+    for fit in fits.values():
         if fit:
-            print(f"fit of compute time vs {fit['x']}: slope on log-log {fit['loglog_slope']:.3f} "
-                  f"(1 = linear); {fit['ns_per_draw_step_min']:.0f}..{fit['ns_per_draw_step_max']:.0f} ns per draw-step")
+            print(
+                f"fit of compute time vs {fit['x']}: slope on log-log {fit['loglog_slope']:.3f} "
+                f"(1 = linear); {fit['ns_per_draw_step_min']:.0f}..{fit['ns_per_draw_step_max']:.0f} ns per draw-step"
+            )
     cli = None
     if not args.no_cli:
-        print("\n`jaxdelay sweep --out NEW_DIR --no-progress` on the default study (11000 draws x 600 steps), "
-              "fresh process each:")
+        print(
+            "\n`jaxdelay sweep --out NEW_DIR --no-progress` on the default study (11000 draws x 600 steps), "
+            "fresh process each:"
+        )
         cli = time_cli()
     info["fits"] = fits
     info["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
@@ -258,20 +302,28 @@ def linear_fit(rows, kind):
     y = np.array([r["median_compute_s"] for r in rows])
     slope = float(np.polyfit(np.log(x), np.log(y), 1)[0])
     ns = [r["compute_ns_per_draw_step"] for r in rows]
-    return {"x": "n_draws" if kind == "draws" else "n_steps", "loglog_slope": slope,
-            "ns_per_draw_step_min": min(ns), "ns_per_draw_step_max": max(ns)}
+    return {
+        "x": "n_draws" if kind == "draws" else "n_steps",
+        "loglog_slope": slope,
+        "ns_per_draw_step_min": min(ns),
+        "ns_per_draw_step_max": max(ns),
+    }
 
 
 def print_head():
-    print(f"  {'n_draws':>9} {'n_steps':>7} {'chunk':>5} {'calls':>5} {'1st wall s':>10} {'med wall s':>10} "
-          f"{'compile s':>9} {'compute s':>9} {'ns/draw-step':>12} {'peak RSS MB':>11} {'+RSS MB':>8} {'results MB':>10}")
+    print(
+        f"  {'n_draws':>9} {'n_steps':>7} {'chunk':>5} {'calls':>5} {'1st wall s':>10} {'med wall s':>10} "
+        f"{'compile s':>9} {'compute s':>9} {'ns/draw-step':>12} {'peak RSS MB':>11} {'+RSS MB':>8} {'results MB':>10}"
+    )
 
 
 def print_row(r):
-    print(f"  {r['n_draws']:>9} {r['n_steps']:>7} {r['chunk_size']:>5} {r['repeats']:>5} {r['first_wall_s']:>10.2f} "
-          f"{r['median_wall_s']:>10.2f} {r['first_compile_s']:>9.2f} {r['median_compute_s']:>9.2f} "
-          f"{r['compute_ns_per_draw_step']:>12.0f} {r['peak_rss_mb']:>11.0f} {r['rss_increase_mb']:>8.0f} "
-          f"{r['results_mb']:>10.1f}")
+    print(
+        f"  {r['n_draws']:>9} {r['n_steps']:>7} {r['chunk_size']:>5} {r['repeats']:>5} {r['first_wall_s']:>10.2f} "
+        f"{r['median_wall_s']:>10.2f} {r['first_compile_s']:>9.2f} {r['median_compute_s']:>9.2f} "
+        f"{r['compute_ns_per_draw_step']:>12.0f} {r['peak_rss_mb']:>11.0f} {r['rss_increase_mb']:>8.0f} "
+        f"{r['results_mb']:>10.1f}"
+    )
     sys.stdout.flush()
 
 
@@ -286,14 +338,19 @@ def plot(rows, path, info):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
-    for row_axes, kind, xkey, xlabel in ((axes[0], "draws", "n_draws", "n_draws"),
-                                         (axes[1], "steps", "n_steps", "n_steps")):
+    for row_axes, kind, xkey, xlabel in (
+        (axes[0], "draws", "n_draws", "n_draws"),
+        (axes[1], "steps", "n_steps", "n_steps"),
+    ):
         rs = sorted((r for r in rows if r["series"] == kind), key=lambda r: r[xkey])
         if not rs:
             continue
         x = [r[xkey] for r in rs]
-        fixed = (f"p = {info['p']}, n_steps = {rs[0]['n_steps']}" if kind == "draws"
-                 else f"p = {info['p']}, n_draws = {rs[0]['n_draws']}")
+        fixed = (
+            f"p = {info['p']}, n_steps = {rs[0]['n_steps']}"
+            if kind == "draws"
+            else f"p = {info['p']}, n_draws = {rs[0]['n_draws']}"
+        )
         ax = row_axes[0]
         ax.plot(x, [r["first_wall_s"] for r in rs], "o-", label="first run_sweep call of the process, wall")
         ax.plot(x, [r["median_compute_s"] for r in rs], "s--", label="wall minus JAX compile (median over calls)")
@@ -326,8 +383,9 @@ def plot(rows, path, info):
     for ax in axes.flat:
         ax.grid(True, which="both", alpha=0.3)
     m = info["machine"]
-    fig.suptitle(f"jaxdelay run_sweep scaling, float64, {m['cpu_model']}, {m['cpu_count']} cores, {info['date']}",
-                 fontsize=11)
+    fig.suptitle(
+        f"jaxdelay run_sweep scaling, float64, {m['cpu_model']}, {m['cpu_count']} cores, {info['date']}", fontsize=11
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -15,7 +15,8 @@ a ~ U(-1, 1), b ~ U(0.5, 20), tau ~ U(0, p T), x0 ~ U(-5, 5), phi_min 0.5, gamma
 Timing: each implementation is called once cold (compile included), then ``--repeats`` times in interleaved
 rounds (engine, numba, ..., engine, numba, ...), so that the machine's noise hits all of them alike; the
 figure quoted is the median (``best x`` in the table: the same ratio from the fastest call of each, less
-sensitive to other load on a shared machine). JAX results are waited for with ``block_until_ready``. ``run_sweep`` builds and
+sensitive to other load on a shared machine). JAX results are waited for with ``block_until_ready``.
+``run_sweep`` builds and
 ``CompileTimer`` sums JAX's own compile events (trace, lower, XLA compile) inside each call. Before jaxdelay
 commit 4897cda ``run_sweep`` compiled its kernel anew on every call; since then a second call with the
 same shapes compiles nothing. ``engine`` is what a call costs, ``engine-compute`` is that minus any compile
@@ -57,17 +58,25 @@ def parse_args(argv=None):
     parser.add_argument("--draws", type=int, nargs="+", default=[1000, 10000, 100000], help="n_draws values")
     parser.add_argument("--steps", type=int, default=500, help="n_steps (horizon)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per implementation after the cold one")
-    parser.add_argument("--repeats-large", type=int, default=3,
-                        help="timed calls for n_draws >= 100000 (default 3)")
-    parser.add_argument("--one-thread-max-draws", type=int, default=10000,
-                        help="run numba-1thread only up to this many draws (default 10000)")
+    parser.add_argument("--repeats-large", type=int, default=3, help="timed calls for n_draws >= 100000 (default 3)")
+    parser.add_argument(
+        "--one-thread-max-draws",
+        type=int,
+        default=10000,
+        help="run numba-1thread only up to this many draws (default 10000)",
+    )
     parser.add_argument("--ref-draws", type=int, default=5, help="draws run by the numpy reference loop")
-    parser.add_argument("--naive-max-gb", type=float, default=3.0,
-                        help="skip naive-jax when its trajectories would exceed this many GB")
-    parser.add_argument("--quick", action="store_true",
-                        help="about a minute: p 5 10, 2000 draws, 3 repeats, 2 reference draws")
-    parser.add_argument("--merge", action="store_true",
-                        help="keep the rows of --out-json that this run does not re-measure (its runs are listed)")
+    parser.add_argument(
+        "--naive-max-gb", type=float, default=3.0, help="skip naive-jax when its trajectories would exceed this many GB"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="about a minute: p 5 10, 2000 draws, 3 repeats, 2 reference draws"
+    )
+    parser.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the rows of --out-json that this run does not re-measure (its runs are listed)",
+    )
     parser.add_argument("--replot", action="store_true", help="only redraw --out-png from --out-json")
     parser.add_argument("--no-numba", action="store_true", help="skip the numba baselines")
     parser.add_argument("--out-json", type=Path, default=HERE / "results.json")
@@ -136,8 +145,10 @@ def main(argv=None) -> int:
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
     }
     C.print_header(info)
-    print(f"JAX devices: {len(info['jax_devices'])} CPU; numba threads: {info['numba_threads']}; "
-          f"n_steps {args.steps}; repeats {args.repeats} (median quoted)\n")
+    print(
+        f"JAX devices: {len(info['jax_devices'])} CPU; numba threads: {info['numba_threads']}; "
+        f"n_steps {args.steps}; repeats {args.repeats} (median quoted)\n"
+    )
 
     previous = load_previous(args)
     rows, checks = [], []
@@ -146,8 +157,11 @@ def main(argv=None) -> int:
         tiny = B.sample_columns(B.make_spec(args.p[0], 2, 10))
         for name, full in (("numba", True), ("numba-lite", False)):
             numba_compile[name] = C.timed(B.numba_batch, tiny, 10, full=full)[1]
-        print("numba compile (first call, 2 draws x 10 steps): "
-              + ", ".join(f"{k} {v:.2f} s" for k, v in numba_compile.items()) + "\n")
+        print(
+            "numba compile (first call, 2 draws x 10 steps): "
+            + ", ".join(f"{k} {v:.2f} s" for k, v in numba_compile.items())
+            + "\n"
+        )
     for p in args.p:
         for n_index, n_draws in enumerate(args.draws):
             spec = B.make_spec(p, n_draws, args.steps)
@@ -168,11 +182,11 @@ def main(argv=None) -> int:
                     with C.PeakRSS() as mem:
                         metrics, seconds = C.timed(B.numba_batch, columns, args.steps, full=full)
                     t[name].add(seconds, mem, cold=True)
-                    impls[name] = (lambda full=full: B.numba_batch(columns, args.steps, full=full))
+                    impls[name] = lambda full=full, columns=columns: B.numba_batch(columns, args.steps, full=full)
                     if full:
                         checks.append(compare_metrics(p, n_draws, metrics, results.columns, np))
 
-                def one_thread():  # the same compiled function, on one thread
+                def one_thread(columns=columns):  # the same compiled function, on one thread
                     threads = numba.get_num_threads()
                     numba.set_num_threads(1)
                     try:
@@ -197,7 +211,7 @@ def main(argv=None) -> int:
                 params, start = jax.device_put((params, start))
                 naive = B.naive_jax(args.steps, history_length)
 
-                def naive_call():
+                def naive_call(naive=naive, params=params, start=start):
                     out = naive(params, start)
                     jax.block_until_ready(out)
                     del out
@@ -208,8 +222,10 @@ def main(argv=None) -> int:
                 impls["naive-jax"] = naive_call
             else:
                 del t["naive-jax"]
-                print(f"p={p} n={n_draws}: naive-jax skipped, its trajectories would take {naive_gb:.1f} GB "
-                      f"(> --naive-max-gb {args.naive_max_gb})")
+                print(
+                    f"p={p} n={n_draws}: naive-jax skipped, its trajectories would take {naive_gb:.1f} GB "
+                    f"(> --naive-max-gb {args.naive_max_gb})"
+                )
 
             # --- interleaved timed rounds -------------------------------------------------------------
             del results
@@ -229,17 +245,28 @@ def main(argv=None) -> int:
             for name, tm in t.items():
                 median = statistics.median(tm.times)
                 row = {
-                    "impl": name, "p": p, "n_draws": n_draws, "n_steps": args.steps, "draw_steps": draw_steps,
-                    "median_s": median, "times_s": tm.times, "cold_s": tm.cold_s,
+                    "impl": name,
+                    "p": p,
+                    "n_draws": n_draws,
+                    "n_steps": args.steps,
+                    "draw_steps": draw_steps,
+                    "median_s": median,
+                    "times_s": tm.times,
+                    "cold_s": tm.cold_s,
                     # compile_s: compile work in the first call (JAX's compile events; numba: its one-off compile
                     # of the process, timed on a tiny batch). recompile_per_call_s: compile inside later calls.
-                    "compile_s": (getattr(tm, "cold_compile_s", None) if name in ("engine", "naive-jax")
-                                  else numba_compile.get(name)),
+                    "compile_s": (
+                        getattr(tm, "cold_compile_s", None)
+                        if name in ("engine", "naive-jax")
+                        else numba_compile.get(name)
+                    ),
                     "recompile_per_call_s": statistics.median(tm.compile) if name == "engine" else None,
                     "cold_minus_median_s": tm.cold_s - median,
                     "cold_compile_s": getattr(tm, "cold_compile_s", None),
-                    "draw_steps_per_s": draw_steps / median, "best_draw_steps_per_s": draw_steps / min(tm.times),
-                    "peak_rss_mb": max(tm.peak_mb), "rss_increase_mb": max(tm.increase_mb),
+                    "draw_steps_per_s": draw_steps / median,
+                    "best_draw_steps_per_s": draw_steps / min(tm.times),
+                    "peak_rss_mb": max(tm.peak_mb),
+                    "rss_increase_mb": max(tm.increase_mb),
                     "load_average_1min_after": round(os.getloadavg()[0], 2),
                 }
                 if name == "engine":
@@ -248,7 +275,10 @@ def main(argv=None) -> int:
                 if name == "engine":
                     compute = [w - c for w, c in zip(tm.times, tm.compile, strict=True)]
                     found["engine-compute"] = {
-                        **row, "impl": "engine-compute", "median_s": statistics.median(compute), "times_s": compute,
+                        **row,
+                        "impl": "engine-compute",
+                        "median_s": statistics.median(compute),
+                        "times_s": compute,
                         "draw_steps_per_s": draw_steps / statistics.median(compute),
                         "best_draw_steps_per_s": draw_steps / min(compute),
                     }
@@ -258,8 +288,9 @@ def main(argv=None) -> int:
             base = found.get("numba")
             for row in found.values():
                 row["ratio_to_numba"] = None if base is None else row["draw_steps_per_s"] / base["draw_steps_per_s"]
-                row["best_ratio_to_numba"] = (None if base is None else
-                                              row["best_draw_steps_per_s"] / base["best_draw_steps_per_s"])
+                row["best_ratio_to_numba"] = (
+                    None if base is None else row["best_draw_steps_per_s"] / base["best_draw_steps_per_s"]
+                )
                 rows.append(row)
             print_rows(p, n_draws, found)
             write(args, info, rows, checks, numba_compile, previous)
@@ -287,11 +318,23 @@ def time_reference(columns, args, np):
     tracemalloc.stop()
     draw_steps = n * args.steps
     return {
-        "impl": "reference", "p": int(columns["p"][0]), "n_draws": n, "n_steps": args.steps,
-        "draw_steps": draw_steps, "median_s": seconds, "times_s": [seconds], "cold_s": None, "compile_s": None,
-        "recompile_per_call_s": None, "cold_minus_median_s": None, "cold_compile_s": None, "draw_steps_per_s": draw_steps / seconds,
-        "best_draw_steps_per_s": draw_steps / seconds, "peak_rss_mb": mem.peak_mb,
-        "rss_increase_mb": mem.increase_mb, "tracemalloc_peak_mb_one_draw": traced_peak / 2**20,
+        "impl": "reference",
+        "p": int(columns["p"][0]),
+        "n_draws": n,
+        "n_steps": args.steps,
+        "draw_steps": draw_steps,
+        "median_s": seconds,
+        "times_s": [seconds],
+        "cold_s": None,
+        "compile_s": None,
+        "recompile_per_call_s": None,
+        "cold_minus_median_s": None,
+        "cold_compile_s": None,
+        "draw_steps_per_s": draw_steps / seconds,
+        "best_draw_steps_per_s": draw_steps / seconds,
+        "peak_rss_mb": mem.peak_mb,
+        "rss_increase_mb": mem.increase_mb,
+        "tracemalloc_peak_mb_one_draw": traced_peak / 2**20,
     }
 
 
@@ -301,7 +344,9 @@ def compare_metrics(p, n_draws, mine, engine, np):
     both_converged = same_outcome & (engine["outcome"] == B.CONVERGED)
     rel = np.abs(mine["peak_abs_x"] - engine["peak_abs_x"]) / np.abs(engine["peak_abs_x"])
     out = {
-        "check": "numba metrics vs engine", "p": p, "n_draws": n_draws,
+        "check": "numba metrics vs engine",
+        "p": p,
+        "n_draws": n_draws,
         "same_outcome": float(same_outcome.mean()),
         "same_settle_step": float((mine["settle_step"] == engine["settle_step"]).mean()),
         "same_n_projection": float((mine["n_projection"] == engine["n_projection"]).mean()),
@@ -309,10 +354,12 @@ def compare_metrics(p, n_draws, mine, engine, np):
         "outcome_counts_engine": np.bincount(engine["outcome"], minlength=4).tolist(),
         "outcome_counts_numba": np.bincount(mine["outcome"], minlength=4).tolist(),
     }
-    print(f"check p={p} n={n_draws}: numba vs engine metrics: same outcome {out['same_outcome']:.4f}, same "
-          f"settle_step {out['same_settle_step']:.4f}, same n_projection {out['same_n_projection']:.4f}, median "
-          f"rel. diff of peak |x| (converged) {out['peak_abs_x_rel_diff_median']:.1e}; outcomes (converged, "
-          f"not settled, diverged, non-finite) engine {out['outcome_counts_engine']} numba {out['outcome_counts_numba']}")
+    print(
+        f"check p={p} n={n_draws}: numba vs engine metrics: same outcome {out['same_outcome']:.4f}, same "
+        f"settle_step {out['same_settle_step']:.4f}, same n_projection {out['same_n_projection']:.4f}, median "
+        f"rel. diff of peak |x| (converged) {out['peak_abs_x_rel_diff_median']:.1e}; outcomes (converged, "
+        f"not settled, diverged, non-finite) engine {out['outcome_counts_engine']} numba {out['outcome_counts_numba']}"
+    )
     return out
 
 
@@ -338,16 +385,24 @@ def check_trajectories(p, columns, n_steps, with_numba, np, jax, count=5, sensit
     sub = B.subset(columns, np.array(chosen))
     params, start, history_length = B.kernel_inputs(sub)
     naive_x = np.asarray(jax.device_get(B.naive_jax(n_steps, history_length)(params, start).x))
-    out = {"check": "x against the reference", "p": p, "draws": chosen, "reference_self_sensitivity_max":
-           max(sensitivities), "naive_jax_max_rel_diff": max(B.max_relative_difference(naive_x[j], r["x"])
-                                                            for j, r in enumerate(refs))}
+    out = {
+        "check": "x against the reference",
+        "p": p,
+        "draws": chosen,
+        "reference_self_sensitivity_max": max(sensitivities),
+        "naive_jax_max_rel_diff": max(B.max_relative_difference(naive_x[j], r["x"]) for j, r in enumerate(refs)),
+    }
     if with_numba:
-        out["numba_max_rel_diff"] = max(B.max_relative_difference(B.numba_trajectory(columns, i, n_steps)[0], r["x"])
-                                        for i, r in zip(chosen, refs, strict=True))
+        out["numba_max_rel_diff"] = max(
+            B.max_relative_difference(B.numba_trajectory(columns, i, n_steps)[0], r["x"])
+            for i, r in zip(chosen, refs, strict=True)
+        )
         assert out["numba_max_rel_diff"] < 1e-9, out
-    print(f"check p={p}: max rel. diff of x from the reference over draws {chosen} (reference's own one-ulp "
-          f"sensitivity <= {out['reference_self_sensitivity_max']:.1e}): numba "
-          f"{out.get('numba_max_rel_diff', float('nan')):.1e}, naive-jax {out['naive_jax_max_rel_diff']:.1e}")
+    print(
+        f"check p={p}: max rel. diff of x from the reference over draws {chosen} (reference's own one-ulp "
+        f"sensitivity <= {out['reference_self_sensitivity_max']:.1e}): numba "
+        f"{out.get('numba_max_rel_diff', float('nan')):.1e}, naive-jax {out['naive_jax_max_rel_diff']:.1e}"
+    )
     return out
 
 
@@ -357,10 +412,14 @@ def fmt(value, spec):
 
 def print_rows(p, n_draws, found):
     first = found["engine"]
-    print(f"\np = {p}, n_draws = {n_draws}, n_steps = {first['n_steps']} (1-minute load average after: "
-          f"{first['load_average_1min_after']}; this benchmark alone makes about {os.cpu_count()})")
-    print(f"  {'implementation':<15} {'draw-steps/s':>13} {'x numba':>8} {'best x':>7} {'median s':>9} {'min s':>8} "
-          f"{'cold s':>8} {'compile s':>9} {'recompile':>9} {'peak RSS MB':>11} {'+RSS MB':>8}")
+    print(
+        f"\np = {p}, n_draws = {n_draws}, n_steps = {first['n_steps']} (1-minute load average after: "
+        f"{first['load_average_1min_after']}; this benchmark alone makes about {os.cpu_count()})"
+    )
+    print(
+        f"  {'implementation':<15} {'draw-steps/s':>13} {'x numba':>8} {'best x':>7} {'median s':>9} {'min s':>8} "
+        f"{'cold s':>8} {'compile s':>9} {'recompile':>9} {'peak RSS MB':>11} {'+RSS MB':>8}"
+    )
     for name in IMPLEMENTATIONS:
         if name not in found:
             continue
@@ -369,10 +428,12 @@ def print_rows(p, n_draws, found):
         best = "" if r["best_ratio_to_numba"] is None else f"{r['best_ratio_to_numba']:.3f}"
         cold = "" if r["cold_s"] is None else f"{r['cold_s']:.3f}"
         extra = f"  ({r['n_draws']} draws)" if name == "reference" else ""
-        print(f"  {name:<15} {r['draw_steps_per_s']:>13.4g} {ratio:>8} {best:>7} {r['median_s']:>9.4f} "
-              f"{min(r['times_s']):>8.4f} {cold:>8} "
-              f"{fmt(r['compile_s'], '.3f'):>9} {fmt(r.get('recompile_per_call_s'), '.3f'):>9} "
-              f"{r['peak_rss_mb']:>11.0f} {r['rss_increase_mb']:>8.0f}{extra}")
+        print(
+            f"  {name:<15} {r['draw_steps_per_s']:>13.4g} {ratio:>8} {best:>7} {r['median_s']:>9.4f} "
+            f"{min(r['times_s']):>8.4f} {cold:>8} "
+            f"{fmt(r['compile_s'], '.3f'):>9} {fmt(r.get('recompile_per_call_s'), '.3f'):>9} "
+            f"{r['peak_rss_mb']:>11.0f} {r['rss_increase_mb']:>8.0f}{extra}"
+        )
     sys.stdout.flush()
 
 
@@ -394,8 +455,12 @@ def write(args, info, rows, checks, numba_compile, previous=([], [], [])):
     new = {(r["impl"], r["p"], r["n_draws"]) for r in rows}
     if any(r["impl"] == "reference" for r in rows):
         new |= {("reference", r["p"], None) for r in rows if r["impl"] == "reference"}
-    kept = [r for r in old_rows if (r["impl"], r["p"], r["n_draws"]) not in new
-            and not (r["impl"] == "reference" and ("reference", r["p"], None) in new)]
+    kept = [
+        r
+        for r in old_rows
+        if (r["impl"], r["p"], r["n_draws"]) not in new
+        and not (r["impl"] == "reference" and ("reference", r["p"], None) in new)
+    ]
     new_checks = {(c["check"], c["p"], c.get("n_draws")) for c in checks}
     kept_checks = [c for c in old_checks if (c["check"], c["p"], c.get("n_draws")) not in new_checks]
     data = {
@@ -414,21 +479,35 @@ def plot(rows, path, info):
     import matplotlib.pyplot as plt
 
     sizes = sorted({r["n_draws"] for r in rows if r["impl"] != "reference"})
-    styles = {"engine": ("C0", "-", "o"), "engine-compute": ("C0", "--", "o"), "numba": ("C1", "-", "s"),
-              "numba-lite": ("C1", ":", "s"), "numba-1thread": ("C1", "-.", "^"), "naive-jax": ("C2", "-", "D"),
-              "reference": ("C3", "-", "v")}
-    labels = {"engine": "jaxdelay run_sweep, wall time per call",
-              "engine-compute": "jaxdelay run_sweep minus compile inside the call", "numba": "numba prange (all metrics)",
-              "numba-lite": "numba prange (no Lyapunov metrics)", "numba-1thread": "numba, 1 thread (all metrics)",
-              "naive-jax": "jit(vmap(scan)), 1 device, trajectories", "reference": "numpy reference loop"}
+    styles = {
+        "engine": ("C0", "-", "o"),
+        "engine-compute": ("C0", "--", "o"),
+        "numba": ("C1", "-", "s"),
+        "numba-lite": ("C1", ":", "s"),
+        "numba-1thread": ("C1", "-.", "^"),
+        "naive-jax": ("C2", "-", "D"),
+        "reference": ("C3", "-", "v"),
+    }
+    labels = {
+        "engine": "jaxdelay run_sweep, wall time per call",
+        "engine-compute": "jaxdelay run_sweep minus compile inside the call",
+        "numba": "numba prange (all metrics)",
+        "numba-lite": "numba prange (no Lyapunov metrics)",
+        "numba-1thread": "numba, 1 thread (all metrics)",
+        "naive-jax": "jit(vmap(scan)), 1 device, trajectories",
+        "reference": "numpy reference loop",
+    }
     fig, axes = plt.subplots(1, len(sizes), figsize=(max(5.2 * len(sizes), 9.0), 5.4), sharey=True, squeeze=False)
     for ax, n in zip(axes[0], sizes, strict=True):
         for impl in IMPLEMENTATIONS:
-            pts = sorted((r["p"], r["draw_steps_per_s"]) for r in rows
-                         if r["impl"] == impl and (r["n_draws"] == n or impl == "reference"))
+            pts = sorted(
+                (r["p"], r["draw_steps_per_s"])
+                for r in rows
+                if r["impl"] == impl and (r["n_draws"] == n or impl == "reference")
+            )
             if pts:
                 color, ls, marker = styles[impl]
-                ax.plot(*zip(*pts), color=color, linestyle=ls, marker=marker, label=labels[impl])
+                ax.plot(*zip(*pts, strict=True), color=color, linestyle=ls, marker=marker, label=labels[impl])
         ax.set_yscale("log")
         ax.set_xlabel("delay bound p (regressor length p + 3)")
         ax.set_title(f"n_draws = {n:,}, n_steps = {rows[0]['n_steps']}")
@@ -443,8 +522,11 @@ def plot(rows, path, info):
     order = [labels[i] for i in IMPLEMENTATIONS if labels[i] in handles]
     fig.legend([handles[k] for k in order], order, loc="lower center", ncol=4, fontsize=8.5, frameon=False)
     m = info["machine"]
-    fig.suptitle(f"jaxdelay vs baselines, float64, {m['cpu_model']}, {m['cpu_count']} cores, {info['date']} "
-                 "(reference: same line in every panel, a few draws)", fontsize=10)
+    fig.suptitle(
+        f"jaxdelay vs baselines, float64, {m['cpu_model']}, {m['cpu_count']} cores, {info['date']} "
+        "(reference: same line in every panel, a few draws)",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -87,16 +87,24 @@ def main(argv=None) -> int:
         return 0
 
     env_base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXDELAY_XLA_DEFAULTS")}
-    print(f"metrics kernel, one device, {args.draws} draws x {args.steps} steps; draw-steps/s per device, "
-          f"median of {args.rounds} fresh processes x {args.calls} calls (ratio to {BASELINE})")
+    print(
+        f"metrics kernel, one device, {args.draws} draws x {args.steps} steps; draw-steps/s per device, "
+        f"median of {args.rounds} fresh processes x {args.calls} calls (ratio to {BASELINE})"
+    )
     for p in args.p:
         rates = {name: [] for name in CONFIGS}
         first = {name: [] for name in CONFIGS}
         for _ in range(args.rounds):
             for name, (env, block) in CONFIGS.items():
                 config = {"p": p, "draws": args.draws, "steps": args.steps, "calls": args.calls, "block": block}
-                run = subprocess.run([sys.executable, __file__, "--child", json.dumps(config)], cwd=HERE,
-                                     env={**env_base, **env}, capture_output=True, text=True, check=True)
+                run = subprocess.run(
+                    [sys.executable, __file__, "--child", json.dumps(config)],
+                    cwd=HERE,
+                    env={**env_base, **env},
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
                 result = json.loads(run.stdout.strip().splitlines()[-1])
                 rates[name].append(result["rate"])
                 first[name].append(result["first_call_s"])
@@ -104,8 +112,10 @@ def main(argv=None) -> int:
         print(f"p = {p}")
         for name in CONFIGS:
             rate = np.median(rates[name])
-            print(f"  {name:26s} {rate:10.3g}  {rate / base:5.2f}x   first call (compile + run) "
-                  f"{np.median(first[name]):.2f} s")
+            print(
+                f"  {name:26s} {rate:10.3g}  {rate / base:5.2f}x   first call (compile + run) "
+                f"{np.median(first[name]):.2f} s"
+            )
     return 0
 
 

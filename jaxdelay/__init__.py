@@ -25,7 +25,7 @@ _xla.configure()  # before anything below could start JAX's backend
 jax.config.update("jax_enable_x64", True)
 
 from jaxdelay import reference  # noqa: E402
-from jaxdelay._version import __version__  # noqa: E402
+from jaxdelay._version import __version__ as __version__  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402

@@ -52,8 +52,11 @@ def configure() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if xla_bridge.backends_are_initialized():
         if with_threshold(flags) != flags:
-            warnings.warn("jaxdelay was imported after JAX started computing, so its XLA:CPU setting (jaxdelay._xla) "
-                          "does not apply and the kernel runs about half as fast; import jaxdelay first, or set "
-                          "JAXDELAY_XLA_DEFAULTS=1 to silence this", stacklevel=3)
+            warnings.warn(
+                "jaxdelay was imported after JAX started computing, so its XLA:CPU setting (jaxdelay._xla) "
+                "does not apply and the kernel runs about half as fast; import jaxdelay first, or set "
+                "JAXDELAY_XLA_DEFAULTS=1 to silence this",
+                stacklevel=3,
+            )
         return
     os.environ["XLA_FLAGS"] = with_threshold(flags)

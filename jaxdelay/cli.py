@@ -124,9 +124,7 @@ def _format_table(p: int, ds: list[int], traj, steps: int, tol: float) -> list[s
         f"{'p':>3} {'d':>3} {'settle':>7} {'peak |x|':>11} {'peak |u|':>11} {last:>11}",
     ]
     for i, d in enumerate(ds):
-        lines.append(
-            f"{p:>3} {d:>3} {int(settle[i]):>7} {peak_x[i]:>11.4e} {peak_u[i]:>11.4e} {final_x[i]:>11.4e}"
-        )
+        lines.append(f"{p:>3} {d:>3} {int(settle[i]):>7} {peak_x[i]:>11.4e} {peak_u[i]:>11.4e} {final_x[i]:>11.4e}")
     return lines
 
 
@@ -152,17 +150,31 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
         i_eta = ds.index(p) if p in ds else len(ds) - 1
         d_eta = ds[i_eta]
 
-        def title(number: int, what: str, d) -> str:
+        def title(number: int, what: str, d, p=p) -> str:
             return f"Fig. {number}: {what}\n" + plots.settings_title(p=p, d=d, **settings)
 
         figures = [
-            (f"fig{fig_eta}_eta_p{p}_d{d_eta}.png",
-             plots.plot_eta(traj.eta[i_eta], traj.eta_hat[i_eta], n_show=window,
-                            title=title(fig_eta, r"$\eta_k$ and $\hat\eta_k$ converge to zero", d_eta))),
-            (f"fig{fig_u}_u_p{p}.png",
-             plots.plot_inputs(traj.u, ds, n_show=window, title=title(fig_u, r"control input $u_k$ for each delay $d$", ds))),
-            (f"fig{fig_x}_x_p{p}.png",
-             plots.plot_states(traj.x, ds, n_show=window, title=title(fig_x, r"state regulation $x_k$ for each delay $d$", ds))),
+            (
+                f"fig{fig_eta}_eta_p{p}_d{d_eta}.png",
+                plots.plot_eta(
+                    traj.eta[i_eta],
+                    traj.eta_hat[i_eta],
+                    n_show=window,
+                    title=title(fig_eta, r"$\eta_k$ and $\hat\eta_k$ converge to zero", d_eta),
+                ),
+            ),
+            (
+                f"fig{fig_u}_u_p{p}.png",
+                plots.plot_inputs(
+                    traj.u, ds, n_show=window, title=title(fig_u, r"control input $u_k$ for each delay $d$", ds)
+                ),
+            ),
+            (
+                f"fig{fig_x}_x_p{p}.png",
+                plots.plot_states(
+                    traj.x, ds, n_show=window, title=title(fig_x, r"state regulation $x_k$ for each delay $d$", ds)
+                ),
+            ),
         ]
         for name, (fig, _axes) in figures:
             try:
@@ -193,14 +205,23 @@ def _add_sweep(subparsers) -> None:
     )
     cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
-    cmd.add_argument("--chunk-size", type=_whole_number_at_least(1), default=None,
-                     help="draws per device per kernel call (default: the resumed sweep's, else "
-                          "jaxdelay.study.sweep.default_chunk_size)")
+    cmd.add_argument(
+        "--chunk-size",
+        type=_whole_number_at_least(1),
+        default=None,
+        help="draws per device per kernel call (default: the resumed sweep's, else "
+        "jaxdelay.study.sweep.default_chunk_size)",
+    )
     _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
     cmd.add_argument("--resume", action="store_true", help="continue the sweep already in --out")
     cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
-    cmd.add_argument("--keep-trajectories", type=_index_list, default=(), metavar="I,J,...",
-                     help="draw indices whose full trajectories to keep in results.npz")
+    cmd.add_argument(
+        "--keep-trajectories",
+        type=_index_list,
+        default=(),
+        metavar="I,J,...",
+        help="draw indices whose full trajectories to keep in results.npz",
+    )
     group = cmd.add_argument_group("several processes (jax.distributed)")
     group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
     group.add_argument("--num-processes", type=_whole_number_at_least(1), help="processes in the run")
@@ -211,9 +232,12 @@ def _add_sweep(subparsers) -> None:
 def _add_jax_arguments(cmd, devices_help: str) -> None:
     """The process-wide JAX settings the computing subcommands share (applied by ``_start_jax``)."""
     cmd.add_argument("--devices", type=_whole_number_at_least(1), default=None, help=devices_help)
-    cmd.add_argument("--no-compile-cache", action="store_true",
-                     help="do not keep compiled kernels on disk (default: keep them in $JAXDELAY_CACHE_DIR, "
-                          "else ~/.cache/jaxdelay/xla, so the next run with the same shapes skips compiling)")
+    cmd.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not keep compiled kernels on disk (default: keep them in $JAXDELAY_CACHE_DIR, "
+        "else ~/.cache/jaxdelay/xla, so the next run with the same shapes skips compiling)",
+    )
 
 
 def _index_list(text: str) -> tuple[int, ...]:
@@ -275,12 +299,17 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
     _start_jax(args, default_devices=os.cpu_count() or 1)
     spec = default_spec() if args.config is None else SweepSpec.from_toml(args.config)
     results = run_sweep(
-        spec, args.out, chunk_size=args.chunk_size, resume=args.resume, progress=not args.no_progress,
+        spec,
+        args.out,
+        chunk_size=args.chunk_size,
+        resume=args.resume,
+        progress=not args.no_progress,
         keep_trajectories=args.keep_trajectories,
     )
     if results.metadata["process_count"] > 1:
-        print(f"wrote this process's shard to {args.out}; when every process is done: jaxdelay merge {args.out}",
-              file=out)
+        print(
+            f"wrote this process's shard to {args.out}; when every process is done: jaxdelay merge {args.out}", file=out
+        )
         return 0
     _report(results, out)
     print(f"wrote {args.out / 'results.npz'}", file=out)
@@ -336,16 +365,20 @@ def _add_falsify(subparsers) -> None:
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML): the region to search")
     cmd.add_argument(
-        "--require", required=True, metavar="EXPR",
+        "--require",
+        required=True,
+        metavar="EXPR",
         help="what every draw must satisfy, e.g. 'settle_step <= 300 and settle_step >= 0': column names "
-             "(parameters and metrics; outcome names such as converged are constants), numbers, + - * / // %% **, "
-             "comparisons, and/or/not",
+        "(parameters and metrics; outcome names such as converged are constants), numbers, + - * / // %% **, "
+        "comparisons, and/or/not",
     )
-    cmd.add_argument("--max-draws", type=_whole_number_at_least(1), default=10_000,
-                     help="run at most this many of the spec's draws")
+    cmd.add_argument(
+        "--max-draws", type=_whole_number_at_least(1), default=10_000, help="run at most this many of the spec's draws"
+    )
     cmd.add_argument("--no-shrink", action="store_true", help="report the first violating draw as it is")
-    cmd.add_argument("--max-shrink-runs", type=_whole_number_at_least(0), default=8,
-                     help="engine runs to spend shrinking")
+    cmd.add_argument(
+        "--max-shrink-runs", type=_whole_number_at_least(0), default=8, help="engine runs to spend shrinking"
+    )
     _add_jax_arguments(cmd, devices_help="CPU devices to shard each run over, one core each (default: one)")
     cmd.set_defaults(run=_run_falsify)
 
@@ -361,8 +394,12 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
         raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
     spec = SweepSpec.from_toml_text(text, str(args.config))
     result = falsify(
-        spec, args.require, max_draws=args.max_draws, shrink=not args.no_shrink,
-        max_shrink_runs=args.max_shrink_runs, devices=args.devices or 1,
+        spec,
+        args.require,
+        max_draws=args.max_draws,
+        shrink=not args.no_shrink,
+        max_shrink_runs=args.max_shrink_runs,
+        devices=args.devices or 1,
     )
     print(result.report(), file=out)
     return 1 if result.found else 0

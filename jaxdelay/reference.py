@@ -15,7 +15,17 @@ import numbers
 
 import numpy as np
 
-__all__ = ["THETA0_PHI", "THETA0_PSI", "betas", "factorize", "project", "project_metric", "psis", "simulate", "ud_update"]
+__all__ = [
+    "THETA0_PHI",
+    "THETA0_PSI",
+    "betas",
+    "factorize",
+    "project",
+    "project_metric",
+    "psis",
+    "simulate",
+    "ud_update",
+]
 
 #: The paper's initial estimate (Section 4): ``theta_hat_0 = [0.1, 0.4, ..., 0.4]``.
 THETA0_PHI, THETA0_PSI = 0.1, 0.4
@@ -42,7 +52,8 @@ def project_metric(theta, P, phi_min, gamma_min):
     inverse of P), step as far toward that minimiser as feasibility allows, add the constraint that
     blocks, drop the one with the most negative multiplier; stop at a KKT point. ``theta`` in K is
     returned unchanged, and so is one that violates a constraint by less than 1e-13 relative (the slack
-    of a constraint an earlier step made active is rounding, as in ``jaxdelay.metric_projection``). Where P is not positive definite (the covariance form of (18) loses definiteness
+    of a constraint an earlier step made active is rounding, as in ``jaxdelay.model.metric_projection``).
+    Where P is not positive definite (the covariance form of (18) loses definiteness
     past a large transient, see ``rls_factored``) there is no ``P^-1`` metric: the result is NaN.
     """
     t = np.array(theta, dtype=np.float64)
@@ -146,15 +157,31 @@ def psis(phi, beta):
     return psi
 
 
-def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5.0, theta0=None, k0=0,
-             projection="paper", rls="covariance"):
+def simulate(
+    phi,
+    gamma1,
+    gamma2,
+    d,
+    p,
+    x0,
+    n_steps,
+    *,
+    phi_min,
+    gamma_min,
+    P0=5.0,
+    theta0=None,
+    k0=0,
+    projection="paper",
+    rls="covariance",
+):
     """Run the closed loop of one draw for ``n_steps`` steps.
 
     ``projection`` (``"paper"`` or ``"metric"``) and ``rls`` (``"covariance"`` or ``"ud"``) as in
     ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
-    ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``), ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
+    ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``),
+    ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
     ``projected`` (L changed the RLS estimate at step k).
     """
     _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
@@ -166,7 +193,11 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
         U, dd = factorize(P)
 
     def L(theta, P):
-        return project(theta, phi_min, gamma_min) if projection == "paper" else project_metric(theta, P, phi_min, gamma_min)
+        return (
+            project(theta, phi_min, gamma_min)
+            if projection == "paper"
+            else project_metric(theta, P, phi_min, gamma_min)
+        )
 
     theta_hat = L(theta0, P)
     beta = betas(theta_hat)
@@ -198,9 +229,17 @@ def simulate(phi, gamma1, gamma2, d, p, x0, n_steps, *, phi_min, gamma_min, P0=5
         u = -theta_hat[0] * eta_hat / beta[0]  # (15)
         u_past[k] = u
         zeta_prev = np.array([x] + [u_at(k - i) for i in range(p + 2)])  # zeta_k (6)
-        for name, value in (("x", x), ("u", u), ("eta", eta), ("eta_hat", eta_hat),
-                            ("theta_hat", theta_hat.copy()), ("estimate", estimate.copy()), ("zeta", zeta_prev), ("P", P.copy()),
-                            ("projected", projected)):
+        for name, value in (
+            ("x", x),
+            ("u", u),
+            ("eta", eta),
+            ("eta_hat", eta_hat),
+            ("theta_hat", theta_hat.copy()),
+            ("estimate", estimate.copy()),
+            ("zeta", zeta_prev),
+            ("P", P.copy()),
+            ("projected", projected),
+        ):
             out[name].append(value)
         x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
     return {name: np.array(values) for name, values in out.items()}

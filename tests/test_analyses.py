@@ -12,8 +12,15 @@ from pathlib import Path
 import pytest
 
 ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
-SCRIPTS = ("paper_section4", "mismatch_heatmap", "failure_regions", "lyapunov", "baselines", "stresses",
-           "projection_fix")
+SCRIPTS = (
+    "paper_section4",
+    "mismatch_heatmap",
+    "failure_regions",
+    "lyapunov",
+    "baselines",
+    "stresses",
+    "projection_fix",
+)
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +29,13 @@ def outputs(tmp_path_factory):
     out = {}
     for name in SCRIPTS:
         d = tmp_path_factory.mktemp(name)
-        proc = subprocess.run([sys.executable, str(ANALYSES / f"{name}.py"), "--quick", "--out", str(d)],
-                              capture_output=True, text=True, timeout=300, cwd=ANALYSES.parent)
+        proc = subprocess.run(
+            [sys.executable, str(ANALYSES / f"{name}.py"), "--quick", "--out", str(d)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=ANALYSES.parent,
+        )
         assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
         out[name] = (d, json.loads((d / f"{name}.json").read_text()), proc.stdout)
     return out
@@ -70,7 +82,7 @@ def test_paper_section4_numbers_are_consistent(outputs):
         claim = nums[f"p{p}_peak_vs_d"]
         assert claim["peak_abs_x"] == [r["peak_abs_x"] for r in rows if r["p"] == p]
         s = nums[f"p{p}_settle_vs_mismatch_tol0.1"]
-        assert s["nondecreasing"] == all(a <= b for a, b in zip(s["settle"], s["settle"][1:]))
+        assert s["nondecreasing"] == all(a <= b for a, b in zip(s["settle"], s["settle"][1:], strict=True))
         assert s["spearman"] is None or -1.0 <= s["spearman"] <= 1.0
 
 

@@ -29,7 +29,9 @@ def one_ulp_sensitivity(columns, i):
     """How far the reference's x moves (relative) when x0 moves by one ulp: its own conditioning."""
     nudged = {**columns, "x0": columns["x0"].copy()}
     nudged["x0"][i] = np.nextafter(nudged["x0"][i], np.inf)
-    return B.max_relative_difference(B.reference_run(nudged, i, N_STEPS)["x"], B.reference_run(columns, i, N_STEPS)["x"])
+    return B.max_relative_difference(
+        B.reference_run(nudged, i, N_STEPS)["x"], B.reference_run(columns, i, N_STEPS)["x"]
+    )
 
 
 def test_numba_trajectories_match_the_reference(columns):
@@ -63,10 +65,18 @@ def test_numba_metrics_match_numpy_metrics_of_reference_runs(columns):
 
 def test_numba_freezes_a_diverging_draw_at_the_bound():
     # d = 4 > p = 1: the regulator's model cannot describe the plant, and it diverges.
-    columns = {"phi": np.array([1.3, 1.3]), "gamma1": np.array([1.0, 1.0]), "gamma2": np.array([0.5, 0.5]),
-               "d": np.array([4, 4]), "p": np.array([1, 1]), "x0": np.array([1.0, 1.0]),
-               "phi_min": np.array([0.5, 0.5]), "gamma_min": np.array([0.01, 0.01]), "P0": np.array([5.0, 5.0]),
-               "k0": np.array([0, 0])}
+    columns = {
+        "phi": np.array([1.3, 1.3]),
+        "gamma1": np.array([1.0, 1.0]),
+        "gamma2": np.array([0.5, 0.5]),
+        "d": np.array([4, 4]),
+        "p": np.array([1, 1]),
+        "x0": np.array([1.0, 1.0]),
+        "phi_min": np.array([0.5, 0.5]),
+        "gamma_min": np.array([0.01, 0.01]),
+        "P0": np.array([5.0, 5.0]),
+        "k0": np.array([0, 0]),
+    }
     bound = 1e6
     with np.errstate(all="ignore"):
         ref = B.reference_run(columns, 0, N_STEPS)

@@ -14,19 +14,39 @@ for controller in CONTROLLERS:
     for projection in PROJECTIONS:
         for rls in RLS_FORMS:
             changed = jd.Options(projection, rls).changed()
-            (VALID if set(changed) <= set(CONTROLLER_OPTIONS[controller]) else INVALID).append((controller, projection, rls))
+            (VALID if set(changed) <= set(CONTROLLER_OPTIONS[controller]) else INVALID).append(
+                (controller, projection, rls)
+            )
 IDS = [f"{c}-{p}-{r}" for c, p, r in VALID]
 
-STRESS = {"noise_std": {"choice": [0.0, 0.01]}, "u_max": {"choice": [0.5, 1e9]}, "drift": {"choice": [0.0, 0.05]},
-          "delay_change_step": {"choice": [20, 1000]}, "d_after": {"integers": [0, 2]}}
+STRESS = {
+    "noise_std": {"choice": [0.0, 0.01]},
+    "u_max": {"choice": [0.5, 1e9]},
+    "drift": {"choice": [0.0, 0.05]},
+    "delay_change_step": {"choice": [20, 1000]},
+    "d_after": {"integers": [0, 2]},
+}
 
 
 def spec(controller, projection, rls, **extra):
-    return jd.SweepSpec.from_dict(dict(
-        seed=1, n_draws=12, n_steps=60, T=0.1, x0={"uniform": [-3.0, 3.0]},
-        plant={"a": {"uniform": [0.0, 0.8]}, "b": {"uniform": [5.0, 20.0]}, "d": {"integers": [0, 2]},
-               "delay_fraction": {"uniform": [0.0, 1.0]}},
-        regulator={"p": 2, "projection": projection, "rls": rls}, controller=controller, **extra))
+    return jd.SweepSpec.from_dict(
+        dict(
+            seed=1,
+            n_draws=12,
+            n_steps=60,
+            T=0.1,
+            x0={"uniform": [-3.0, 3.0]},
+            plant={
+                "a": {"uniform": [0.0, 0.8]},
+                "b": {"uniform": [5.0, 20.0]},
+                "d": {"integers": [0, 2]},
+                "delay_fraction": {"uniform": [0.0, 1.0]},
+            },
+            regulator={"p": 2, "projection": projection, "rls": rls},
+            controller=controller,
+            **extra,
+        )
+    )
 
 
 @pytest.mark.parametrize("controller, projection, rls", VALID, ids=IDS)
@@ -45,8 +65,10 @@ def test_every_valid_combination_runs_in_a_sweep_with_every_stress_and_sensitivi
 #: Stresses compiled in but off for draw 1 of the two below. Drift and a delay change together are not in one
 #: group: with both compiled in, XLA contracts the plant step (5) into FMAs differently and an off draw moves
 #: in the last bit (as it did before the kernels were one); each with noise and saturation is bitwise.
-OFF = [dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], drift=[0.05, 0.0]),
-       dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], delay_change_step=[30, 10**6], d_after=[2, 1])]
+OFF = [
+    dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], drift=[0.05, 0.0]),
+    dict(noise_std=[0.01, 0.0], noise_seed=3, u_max=[0.5, np.inf], delay_change_step=[30, 10**6], d_after=[2, 1]),
+]
 
 
 @pytest.mark.parametrize("group", [0, 1], ids=["noise-saturation-drift", "noise-saturation-delay_change"])
@@ -57,19 +79,24 @@ def test_a_stress_that_is_off_for_a_draw_leaves_it_bitwise_as_without_it(control
     a, b, tau, T = np.array([0.3, 0.5]), np.array([12.0, 8.0]), np.array([0.15, 0.05]), 0.1
     plant = jd.discretize(a, b, tau, T)
     config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, projection=projection, rls=rls)
-    stressed = jd.simulate(plant, config, np.array([2.0, -1.5]), 80, controller=controller, continuous=(a, b, tau, T),
-                           **OFF[group])
+    stressed = jd.simulate(
+        plant, config, np.array([2.0, -1.5]), 80, controller=controller, continuous=(a, b, tau, T), **OFF[group]
+    )
     alone = jd.simulate(jd.DiscretePlant(*(np.asarray(f)[1] for f in plant)), config, -1.5, 80, controller=controller)
     for name in jd.Trajectory._fields:
         assert np.array_equal(getattr(stressed, name)[1], getattr(alone, name), equal_nan=True), name
-    assert not np.array_equal(stressed.x[0], jd.simulate(jd.DiscretePlant(*(np.asarray(f)[0] for f in plant)), config,
-                                                         2.0, 80, controller=controller).x), "draw 0 is stressed"
+    assert not np.array_equal(
+        stressed.x[0],
+        jd.simulate(jd.DiscretePlant(*(np.asarray(f)[0] for f in plant)), config, 2.0, 80, controller=controller).x,
+    ), "draw 0 is stressed"
     assert np.max(np.abs(stressed.u[0])) <= 0.5
 
 
 @pytest.mark.parametrize("controller, projection, rls", INVALID, ids=[f"{c}-{p}-{r}" for c, p, r in INVALID])
 def test_a_combination_without_a_meaning_is_refused_naming_both_keys(controller, projection, rls):
-    option = "projection" if projection != PROJECTIONS[0] and "projection" not in CONTROLLER_OPTIONS[controller] else "rls"
+    option = (
+        "projection" if projection != PROJECTIONS[0] and "projection" not in CONTROLLER_OPTIONS[controller] else "rls"
+    )
     pattern = rf"regulator\.{option} = .* has no meaning with controller = '{controller}'"
     with pytest.raises(ValueError, match=pattern):
         spec(controller, projection, rls)

@@ -35,7 +35,11 @@ def numpy_fixed_delay_rls(phi, gamma1, gamma2, d, d_hat, x0, n_steps, *, phi_min
         ph, g1, g2 = theta
         z = x
         for j in range(k, k + d_hat + 1):
-            z = ph * z + g1 * u.get(j - d_hat, 0.0) * (j - d_hat < k) + g2 * u.get(j - d_hat - 1, 0.0) * (j - d_hat - 1 < k)
+            z = (
+                ph * z
+                + g1 * u.get(j - d_hat, 0.0) * (j - d_hat < k)
+                + g2 * u.get(j - d_hat - 1, 0.0) * (j - d_hat - 1 < k)
+            )
         u[k] = -ph * z / max(ph * g1 + g2, min(phi_min, 1.0) * gamma_min)
         z_prev = np.array([x, u.get(k - d_hat, 0.0), u.get(k - d_hat - 1, 0.0)])
         xs.append(x)
@@ -49,10 +53,10 @@ def test_oracle_settles_the_paper_cases_in_d_plus_2_steps(p, d):
     # x_{d+1} through gamma1 and x_{d+2} through gamma2, and x_{d+2} = 0: the deadbeat number is d + 2 steps.
     traj = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 40, controller="oracle")
     x = np.abs(traj.x)
-    assert np.all(x[d + 2:] < 1e-12 * jd.paper.X0)
+    assert np.all(x[d + 2 :] < 1e-12 * jd.paper.X0)
     assert x[d + 1] > 1e-3  # not one step earlier: gamma2 u_0 still has to arrive
     phi, g1, g2 = jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2
-    assert traj.u[0] == pytest.approx(-phi ** (d + 2) * jd.paper.X0 / (phi * g1 + g2), rel=1e-14)
+    assert traj.u[0] == pytest.approx(-(phi ** (d + 2)) * jd.paper.X0 / (phi * g1 + g2), rel=1e-14)
     assert np.all(np.abs(traj.u[1:]) < 1e-14)  # no zero cancellation: the input does not grow like 1.1^k
     xs, us = numpy_oracle(phi, g1, g2, d, jd.paper.X0, 40)
     np.testing.assert_allclose(traj.x, xs, rtol=0, atol=1e-12)
@@ -68,18 +72,29 @@ def test_oracle_matches_numpy_on_random_plants():
         xs, us = numpy_oracle(float(plant.phi), float(plant.gamma1), float(plant.gamma2), int(plant.d), x0, 30)
         np.testing.assert_allclose(traj.x, xs, rtol=1e-10, atol=1e-12 * abs(x0))
         np.testing.assert_allclose(traj.u, us, rtol=1e-10, atol=1e-12 * abs(x0))
-        assert np.all(np.abs(traj.x[int(plant.d) + 2:]) < 1e-10 * abs(x0))
+        assert np.all(np.abs(traj.x[int(plant.d) + 2 :]) < 1e-10 * abs(x0))
 
 
 @pytest.mark.parametrize("p, d", [(5, 0), (5, 2), (5, 5), (10, 7)])
 def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
     # Well conditioned: the paper's plant, its initial state, 60 steps (the estimates converge, nothing overflows).
     traj = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
-    xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, d, d, jd.paper.X0, 60,
-                                   phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
+    xs, us = numpy_fixed_delay_rls(
+        jd.paper.PHI,
+        jd.paper.GAMMA1,
+        jd.paper.GAMMA2,
+        d,
+        d,
+        jd.paper.X0,
+        60,
+        phi_min=jd.paper.PHI_MIN,
+        gamma_min=jd.paper.GAMMA_MIN,
+    )
     scale = np.maximum(1.0, np.abs(xs))
     np.testing.assert_allclose(traj.x / scale, xs / scale, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(
+        traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10
+    )
     # Its 3 estimates sit at phi, psi_d_hat, psi_{d_hat+1} of (6) (regulation excites too little for them to
     # converge to the plant's, so only their place is checked).
     support = np.flatnonzero(np.any(traj.theta_hat != 0, axis=0))
@@ -88,8 +103,17 @@ def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
 
 def test_fixed_delay_rls_with_a_wrong_guess_matches_numpy_too():
     traj = jd.simulate(jd.paper.plant(3), jd.paper.config(5), jd.paper.X0, 40, controller="fixed_delay_rls", d_hat=0)
-    xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, 3, 0, jd.paper.X0, 40,
-                                   phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
+    xs, us = numpy_fixed_delay_rls(
+        jd.paper.PHI,
+        jd.paper.GAMMA1,
+        jd.paper.GAMMA2,
+        3,
+        0,
+        jd.paper.X0,
+        40,
+        phi_min=jd.paper.PHI_MIN,
+        gamma_min=jd.paper.GAMMA_MIN,
+    )
     finite = np.abs(xs) < 1e6
     np.testing.assert_allclose(traj.x[finite], xs[finite], rtol=1e-9, atol=1e-10)
 
@@ -99,21 +123,43 @@ def test_fixed_delay_rls_in_ud_form_matches_the_covariance_numpy_loop(d):
     """rls = "ud" carries Bierman's factors of the 3 x 3 covariance: equal to (18) in exact arithmetic."""
     config = jd.RegulatorConfig(5, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, rls="ud")
     traj = jd.simulate(jd.paper.plant(d), config, jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
-    xs, us = numpy_fixed_delay_rls(jd.paper.PHI, jd.paper.GAMMA1, jd.paper.GAMMA2, d, d, jd.paper.X0, 60,
-                                   phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN)
+    xs, us = numpy_fixed_delay_rls(
+        jd.paper.PHI,
+        jd.paper.GAMMA1,
+        jd.paper.GAMMA2,
+        d,
+        d,
+        jd.paper.X0,
+        60,
+        phi_min=jd.paper.PHI_MIN,
+        gamma_min=jd.paper.GAMMA_MIN,
+    )
     scale = np.maximum(1.0, np.abs(xs))
     np.testing.assert_allclose(traj.x / scale, xs / scale, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10)
-    covariance = jd.simulate(jd.paper.plant(d), jd.paper.config(5), jd.paper.X0, 60, controller="fixed_delay_rls",
-                             d_hat=d)
+    np.testing.assert_allclose(
+        traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10
+    )
+    covariance = jd.simulate(
+        jd.paper.plant(d), jd.paper.config(5), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d
+    )
     assert not np.array_equal(traj.x, covariance.x), "the U-D form must actually run (it rounds differently)"
 
 
 def small_spec(**changes):
-    base = dict(seed=5, n_draws=30, n_steps=150, T=0.1, x0={"uniform": [-5.0, 5.0]},
-                plant={"a": {"uniform": [0.0, 1.0]}, "b": {"uniform": [5.0, 25.0]}, "d": {"integers": [0, 3]},
-                       "delay_fraction": {"uniform": [0.0, 1.0]}},
-                regulator={"p": 4})
+    base = dict(
+        seed=5,
+        n_draws=30,
+        n_steps=150,
+        T=0.1,
+        x0={"uniform": [-5.0, 5.0]},
+        plant={
+            "a": {"uniform": [0.0, 1.0]},
+            "b": {"uniform": [5.0, 25.0]},
+            "d": {"integers": [0, 3]},
+            "delay_fraction": {"uniform": [0.0, 1.0]},
+        },
+        regulator={"p": 4},
+    )
     return jd.SweepSpec.from_dict({**base, **changes})
 
 
@@ -129,21 +175,29 @@ def test_sweep_controllers_share_the_draws_and_the_oracle_settles_every_one():
 
 @pytest.mark.parametrize("controller", ["oracle", "fixed_delay_rls"])
 def test_sweep_controllers_are_chunk_size_invariant(controller):
-    runs = [jd.run_sweep(small_spec(controller=controller), chunk_size=c, devices=1, progress=False).columns
-            for c in (1, 7, 256)]
+    runs = [
+        jd.run_sweep(small_spec(controller=controller), chunk_size=c, devices=1, progress=False).columns
+        for c in (1, 7, 256)
+    ]
     for other in runs[1:]:
         assert other.keys() == runs[0].keys()
         for name in runs[0]:
             assert np.array_equal(other[name], runs[0][name]), name
 
 
-@pytest.mark.parametrize("changes, match", [
-    (dict(controller="pid"), "controller must be one of 'paper', 'oracle', 'fixed_delay_rls'"),
-    (dict(d_hat=0), "d_hat applies to controller = 'fixed_delay_rls' only"),
-    (dict(controller="fixed_delay_rls", d_hat=5), r"d_hat must be \"p\" or a whole number in \[0, smallest p = 4\]"),
-    (dict(controller="fixed_delay_rls", d_hat="q"), "d_hat must be"),
-    (dict(controller="fixed_delay_rls", d_hat=-1), "d_hat must be a whole number >= 0"),
-])
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(controller="pid"), "controller must be one of 'paper', 'oracle', 'fixed_delay_rls'"),
+        (dict(d_hat=0), "d_hat applies to controller = 'fixed_delay_rls' only"),
+        (
+            dict(controller="fixed_delay_rls", d_hat=5),
+            r"d_hat must be \"p\" or a whole number in \[0, smallest p = 4\]",
+        ),
+        (dict(controller="fixed_delay_rls", d_hat="q"), "d_hat must be"),
+        (dict(controller="fixed_delay_rls", d_hat=-1), "d_hat must be a whole number >= 0"),
+    ],
+)
 def test_bad_controller_keys_are_named(changes, match):
     with pytest.raises(ValueError, match=match):
         small_spec(**changes)

@@ -27,8 +27,10 @@ STORED = Path(__file__).parent / "data" / "default_study_columns.json"
 
 
 def column_hashes(columns: dict) -> dict[str, str]:
-    return {name: hashlib.sha256(np.ascontiguousarray(col).tobytes() + str(col.dtype).encode()).hexdigest()
-            for name, col in columns.items()}
+    return {
+        name: hashlib.sha256(np.ascontiguousarray(col).tobytes() + str(col.dtype).encode()).hexdigest()
+        for name, col in columns.items()
+    }
 
 
 def machine() -> dict:

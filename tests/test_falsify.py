@@ -106,42 +106,53 @@ def test_a_callable_requirement_works_and_is_checked():
     assert result.counterexample["outcome_name"] == "converged"  # the requirement decides, not the outcome
 
 
-COLUMNS = {"settle_step": np.array([10, 350, -1]), "d": np.array([0, 2, 5]), "p": np.array([5, 5, 2]),
-           "outcome": np.array([0, 0, 2]), "x0": np.array([2.0, -1.0, 0.5])}
+COLUMNS = {
+    "settle_step": np.array([10, 350, -1]),
+    "d": np.array([0, 2, 5]),
+    "p": np.array([5, 5, 2]),
+    "outcome": np.array([0, 0, 2]),
+    "x0": np.array([2.0, -1.0, 0.5]),
+}
 
 
-@pytest.mark.parametrize("text,expected", [
-    ("settle_step <= 300 and settle_step >= 0", [True, False, False]),
-    ("0 <= settle_step <= 300", [True, False, False]),
-    ("d > p or outcome == converged", [True, True, True]),
-    ("not (outcome == diverged)", [True, True, False]),
-    ("x0 * x0 < 2 ** 2 and -x0 != 1", [False, False, True]),
-    ("(d + 1) // 2 % 2 == 1 or settle_step / 10 > 30", [False, True, True]),
-    ("True", [True, True, True]),
-])
+@pytest.mark.parametrize(
+    "text,expected",
+    [
+        ("settle_step <= 300 and settle_step >= 0", [True, False, False]),
+        ("0 <= settle_step <= 300", [True, False, False]),
+        ("d > p or outcome == converged", [True, True, True]),
+        ("not (outcome == diverged)", [True, True, False]),
+        ("x0 * x0 < 2 ** 2 and -x0 != 1", [False, False, True]),
+        ("(d + 1) // 2 % 2 == 1 or settle_step / 10 > 30", [False, True, True]),
+        ("True", [True, True, True]),
+    ],
+)
 def test_predicates_evaluate_elementwise_on_columns(text, expected):
     predicate = falsify.parse_predicate(text, COLUMNS)
     np.testing.assert_array_equal(predicate(COLUMNS), expected)
 
 
-@pytest.mark.parametrize("text,match", [
-    ("settle_step.real > 0", "attribute access"),
-    ("abs(x0) < 1", "function calls"),
-    ("__import__('os').system('true') == 0", "function calls"),
-    ("().__class__.__bases__[0] == 1", "subscripts"),
-    ("().__class__ == 1", "attribute access"),
-    ("COLUMNS['d'] > 0", "subscripts"),
-    ("unknown_column > 1", "unknown name 'unknown_column'"),
-    ("d > 'a'", "only numbers"),
-    ("(lambda: 1)() == 1", "function calls"),
-    ("d in p", "'in' / 'is'"),
-    ("settle_step + 1", "must be a comparison"),
-    ("settle_step and d > 1", "each side of and/or"),
-    ("not d", "'not' must apply"),
-    ("[d for d in p] == 1", "comprehensions"),
-    ("d >", "not a valid expression"),
-    ("1 if d else 0 == 1", "conditional"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("settle_step.real > 0", "attribute access"),
+        ("abs(x0) < 1", "function calls"),
+        ("__import__('os').system('true') == 0", "function calls"),
+        ("().__class__.__bases__[0] == 1", "subscripts"),
+        ("().__class__ == 1", "attribute access"),
+        ("COLUMNS['d'] > 0", "subscripts"),
+        ("unknown_column > 1", "unknown name 'unknown_column'"),
+        ("d > 'a'", "only numbers"),
+        ("(lambda: 1)() == 1", "function calls"),
+        ("d in p", "'in' / 'is'"),
+        ("settle_step + 1", "must be a comparison"),
+        ("settle_step and d > 1", "each side of and/or"),
+        ("not d", "'not' must apply"),
+        ("[d for d in p] == 1", "comprehensions"),
+        ("d >", "not a valid expression"),
+        ("1 if d else 0 == 1", "conditional"),
+    ],
+)
 def test_predicate_parser_rejects_unsafe_or_unknown_expressions(text, match):
     with pytest.raises(ValueError, match=match):
         falsify.parse_predicate(text, COLUMNS)
@@ -192,12 +203,15 @@ def test_cli_exits_1_and_prints_the_minimal_counterexample(tmp_path):
     assert spec.n_draws == 1 and spec.plant["d"] > spec.regulator["p"]
 
 
-@pytest.mark.parametrize("argv,match", [
-    (["--require", "abs(x0) < 1"], "function calls"),
-    (["--require", "nonexistent >= 0"], "unknown name 'nonexistent'"),
-    ([], "the following arguments are required: --require"),
-    (["--require", "d >= 0", "--max-draws", "0"], "must be a whole number >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["--require", "abs(x0) < 1"], "function calls"),
+        (["--require", "nonexistent >= 0"], "unknown name 'nonexistent'"),
+        ([], "the following arguments are required: --require"),
+        (["--require", "d >= 0", "--max-draws", "0"], "must be a whole number >= 1"),
+    ],
+)
 def test_cli_exits_2_on_a_bad_requirement(tmp_path, argv, match):
     config = tmp_path / "paper.toml"
     config.write_text(PAPER.format(p=5, ds=[0]))
@@ -206,11 +220,14 @@ def test_cli_exits_2_on_a_bad_requirement(tmp_path, argv, match):
     assert err.count("\n") == 1 and match in err, err
 
 
-@pytest.mark.parametrize("text,match", [
-    (PAPER.format(p=5, ds=[0]) + "\n[surprise]\nx = 1\n", "surprise is not a known key"),
-    ("seed = 0\nn_draws = [\n", "invalid TOML"),
-    (None, "cannot read"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        (PAPER.format(p=5, ds=[0]) + "\n[surprise]\nx = 1\n", "surprise is not a known key"),
+        ("seed = 0\nn_draws = [\n", "invalid TOML"),
+        (None, "cannot read"),
+    ],
+)
 def test_cli_exits_2_on_a_bad_spec(tmp_path, text, match):
     config = tmp_path / "spec.toml"
     if text is not None:

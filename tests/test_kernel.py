@@ -73,9 +73,7 @@ def compare_with_reference(traj, ref, x0, n_max=None, projection="paper", truth=
     mine = {"x": traj.x, "u": traj.u, "eta": traj.eta, "eta_hat": traj.eta_hat, "theta_hat": traj.theta_hat[:, :p3]}
     for name, value in mine.items():
         scale = np.abs(ref[name][:horizon]).max(initial=0.0)
-        np.testing.assert_allclose(
-            value[:n_compare], ref[name][:n_compare], rtol=RTOL, atol=RTOL * scale, err_msg=name
-        )
+        np.testing.assert_allclose(value[:n_compare], ref[name][:n_compare], rtol=RTOL, atol=RTOL * scale, err_msg=name)
     # Padding stays exactly zero while the run is finite; once a value overflows, 0 * inf is NaN there too.
     finite = np.isfinite(traj.x) & np.isfinite(traj.u) & np.all(np.isfinite(traj.theta_hat[:, :p3]), axis=1)
     finite_steps = finite.size if finite.all() else int(np.argmin(finite))
@@ -123,12 +121,24 @@ def paper_runs():
 @pytest.mark.parametrize("p,d", paper.CASES)
 def test_paper_cases_match_reference(paper_runs, p, d, options):
     ref = reference.simulate(
-        paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p, paper.X0, 400, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN,
+        paper.PHI,
+        paper.GAMMA1,
+        paper.GAMMA2,
+        d,
+        p,
+        paper.X0,
+        400,
+        phi_min=paper.PHI_MIN,
+        gamma_min=paper.GAMMA_MIN,
         **options,
     )
     truth = true_theta(paper.PHI, paper.GAMMA1, paper.GAMMA2, d, p)
-    assert compare_with_reference(paper_runs(options)[(p, d)], ref, paper.X0, projection=options["projection"],
-                                  truth=truth) == 400
+    assert (
+        compare_with_reference(
+            paper_runs(options)[(p, d)], ref, paper.X0, projection=options["projection"], truth=truth
+        )
+        == 400
+    )
 
 
 @pytest.mark.parametrize("options", OPTIONS, ids=OPTION_IDS)
@@ -187,8 +197,9 @@ def test_random_draws_match_reference(options):
         d, p = int(plant.d[i]), int(config.p[i])
         beyond_p += d > p
         args = (float(plant.phi[i]), float(plant.gamma1[i]), float(plant.gamma2[i]), d, p)
-        settings = dict(phi_min=config.phi_min[i], gamma_min=config.gamma_min[i], P0=config.P0[i], k0=int(config.k0[i]),
-                        **options)
+        settings = dict(
+            phi_min=config.phi_min[i], gamma_min=config.gamma_min[i], P0=config.P0[i], k0=int(config.k0[i]), **options
+        )
         ref = reference.simulate(*args, x0[i], steps, **settings)
         nudged = [  # the reference against itself, with one input one ulp off
             reference.simulate(*args, np.nextafter(x0[i], np.inf), steps, **settings),
@@ -201,9 +212,18 @@ def test_random_draws_match_reference(options):
         )
         well_conditioned = int(np.searchsorted(sensitivity, 1e-12, side="right"))
         mine = jd.Trajectory(*(f[i] for f in traj))
-        compared.append(compare_with_reference(mine, ref, x0[i], well_conditioned, options["projection"],
-                                               truth=true_theta(*args), k0=int(config.k0[i])))
-        own = {"x": mine.x, "u": mine.u, "eta": mine.eta, "eta_hat": mine.eta_hat, "theta_hat": mine.theta_hat[:, : p + 3]}
+        compared.append(
+            compare_with_reference(
+                mine, ref, x0[i], well_conditioned, options["projection"], truth=true_theta(*args), k0=int(config.k0[i])
+            )
+        )
+        own = {
+            "x": mine.x,
+            "u": mine.u,
+            "eta": mine.eta,
+            "eta_hat": mine.eta_hat,
+            "theta_hat": mine.theta_hat[:, : p + 3],
+        }
         error = np.max([relative_deviation(own[name], ref[name], horizon) for name in NAMES], axis=0)
         assert np.all(error <= 1e3 * sensitivity + 1e-10), f"draw {i}: kernel error beyond rounding amplification"
     assert beyond_p >= 20, "the sample must exercise d > p"
@@ -216,9 +236,11 @@ def test_random_draws_match_reference(options):
 LANE_OF = np.array([(lane + lane // 8) % 8 for lane in range(BLOCK)])
 
 
-@pytest.mark.parametrize("controller, options", [("paper", o) for o in OPTIONS] + [
-    ("oracle", OPTIONS[0]), ("fixed_delay_rls", OPTIONS[0])], ids=[f"paper-{i}" for i in OPTION_IDS] + [
-    "oracle", "fixed_delay_rls"])
+@pytest.mark.parametrize(
+    "controller, options",
+    [("paper", o) for o in OPTIONS] + [("oracle", OPTIONS[0]), ("fixed_delay_rls", OPTIONS[0])],
+    ids=[f"paper-{i}" for i in OPTION_IDS] + ["oracle", "fixed_delay_rls"],
+)
 def test_a_draws_result_does_not_depend_on_its_lane(controller, options):
     """Bitwise: the same draw in different lanes (SIMD vectors, positions in a vector) of one block.
 
@@ -227,9 +249,14 @@ def test_a_draws_result_does_not_depend_on_its_lane(controller, options):
     """
     plant, config, x0 = random_draws(8, seed=5, **options)
     lanes = jd.DiscretePlant(*(np.asarray(f)[LANE_OF] for f in plant))
-    lane_config = jd.RegulatorConfig(p=config.p[LANE_OF], phi_min=config.phi_min[LANE_OF],
-                                     gamma_min=config.gamma_min[LANE_OF], P0=config.P0[LANE_OF],
-                                     k0=config.k0[LANE_OF], **options)
+    lane_config = jd.RegulatorConfig(
+        p=config.p[LANE_OF],
+        phi_min=config.phi_min[LANE_OF],
+        gamma_min=config.gamma_min[LANE_OF],
+        P0=config.P0[LANE_OF],
+        k0=config.k0[LANE_OF],
+        **options,
+    )
     traj = jd.simulate(lanes, lane_config, x0[LANE_OF], 150, controller=controller)
     for draw in range(8):
         same = np.flatnonzero(LANE_OF == draw)
@@ -244,12 +271,15 @@ def test_padded_run_equals_unpadded():
     config = jd.RegulatorConfig(p=np.array([2, 7]), phi_min=0.5, gamma_min=0.01)
     batch = jd.simulate(plant, config, np.array([2.0, -1.0]), 120)
     for i, p in enumerate((2, 7)):
-        single = jd.simulate(jd.DiscretePlant(*(f[i] for f in plant)), jd.RegulatorConfig(p, 0.5, 0.01), [2.0, -1.0][i], 120)
+        single = jd.simulate(
+            jd.DiscretePlant(*(f[i] for f in plant)), jd.RegulatorConfig(p, 0.5, 0.01), [2.0, -1.0][i], 120
+        )
         # Equal to rounding: vectors of another length are vectorized, and so rounded, differently.
         for name in ("x", "u", "eta", "eta_hat", "V"):
             expected = getattr(single, name)
-            np.testing.assert_allclose(getattr(batch, name)[i], expected, rtol=1e-13,
-                                       atol=1e-13 * np.abs(expected).max(), err_msg=name)
+            np.testing.assert_allclose(
+                getattr(batch, name)[i], expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max(), err_msg=name
+            )
         np.testing.assert_allclose(batch.theta_hat[i, :, : p + 3], single.theta_hat, rtol=1e-13, atol=1e-15)
         assert np.all(batch.theta_hat[i, :, p + 3 :] == 0.0)
 
@@ -283,7 +313,7 @@ def test_eta_8_is_the_prediction_error_16():
         for k in range(1, 60):
             zeta = np.r_[traj.x[k - 1], [u[k - 1 - i + p + 2] for i in range(p + 2)]]
             expected = traj.x[k] - traj.theta_hat[k - 1] @ zeta
-            assert traj.eta[k] == pytest.approx(expected, rel=1e-9, abs=1e-12 * np.abs(traj.x[:k + 1]).max())
+            assert traj.eta[k] == pytest.approx(expected, rel=1e-9, abs=1e-12 * np.abs(traj.x[: k + 1]).max())
 
 
 def test_bound_violated_runs_and_diverges_without_raising():

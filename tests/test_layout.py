@@ -19,12 +19,19 @@ ROOT = PACKAGE.parent
 
 #: Layer of each top-level module or subpackage of jaxdelay: a module may import from its own layer or below.
 LAYERS = {
-    "_version": 0, "_validate": 0, "_xla": 0, "options": 0,
+    "_version": 0,
+    "_validate": 0,
+    "_xla": 0,
+    "options": 0,
     "model": 1,
     "loop": 2,
     "study": 3,
-    "falsify": 4, "testing": 4, "plots": 4,
-    "cli": 5, "__main__": 5, "__init__": 5,
+    "falsify": 4,
+    "testing": 4,
+    "plots": 4,
+    "cli": 5,
+    "__main__": 5,
+    "__init__": 5,
 }
 
 
@@ -68,8 +75,11 @@ def test_every_module_has_a_layer():
             layer(dotted)  # KeyError: a new top-level module needs a layer in LAYERS
 
 
-@pytest.mark.parametrize("dotted, path", [m for m in ALL if m[0] != "jaxdelay.reference"], ids=[m[0] for m in ALL
-                                                                                              if m[0] != "jaxdelay.reference"])
+@pytest.mark.parametrize(
+    "dotted, path",
+    [m for m in ALL if m[0] != "jaxdelay.reference"],
+    ids=[m[0] for m in ALL if m[0] != "jaxdelay.reference"],
+)
 def test_no_module_imports_from_a_layer_above_it(dotted, path):
     own = layer(dotted)
     for target, line in imported(path):
@@ -87,8 +97,12 @@ def test_the_reference_imports_nothing_of_jaxdelay():
 def test_the_settings_layer_does_not_import_jax():
     for name in ("options", "_validate", "_version"):
         tree = ast.parse((PACKAGE / f"{name}.py").read_text())
-        roots = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
-        roots |= {node.module.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+        roots = {
+            alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names
+        }
+        roots |= {
+            node.module.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module
+        }
         assert "jax" not in roots and "jaxlib" not in roots, name
 
 
@@ -97,8 +111,11 @@ def test_every_public_module_declares_all_and_defines_it(dotted, path):
     if any(part.startswith("_") for part in dotted.split(".")[1:]) or dotted.endswith("__main__"):
         return
     tree = ast.parse(path.read_text())
-    declared = [node for node in tree.body if isinstance(node, ast.Assign)
-                and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets)]
+    declared = [
+        node
+        for node in tree.body
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets)
+    ]
     if dotted in ("jaxdelay.model", "jaxdelay.loop", "jaxdelay.study"):  # namespace docstrings only
         assert not declared and all(isinstance(node, ast.Expr) for node in tree.body), dotted
         return
@@ -122,22 +139,32 @@ def _private_uses(path: Path) -> list[str]:
                     aliases[alias.asname or alias.name.split(".")[0]] = alias.asname and alias.name or "jaxdelay"
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("jaxdelay"):
             for alias in node.names:
-                if alias.name.startswith("_") and not alias.name.startswith("__") and \
-                        alias.name not in ("_validate", "_xla", "_version"):
+                if (
+                    alias.name.startswith("_")
+                    and not alias.name.startswith("__")
+                    and alias.name not in ("_validate", "_xla", "_version")
+                ):
                     bad.append(f"{path.name}:{node.lineno} imports {node.module}.{alias.name}")
                 else:
                     aliases[alias.asname or alias.name] = f"{node.module}.{alias.name}"
     for node in ast.walk(tree):
         if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases:
-            if node.attr.startswith("_") and not node.attr.startswith("__") and \
-                    node.attr not in ("_validate", "_xla", "_version", "_fields", "_replace", "_asdict", "_make"):
+            if (
+                node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and node.attr not in ("_validate", "_xla", "_version", "_fields", "_replace", "_asdict", "_make")
+            ):
                 bad.append(f"{path.name}:{node.lineno} reads {aliases[node.value.id]}.{node.attr}")
     return bad
 
 
 def test_no_private_name_is_used_outside_its_module():
-    files = [path for _, path in ALL] + sorted((ROOT / "tests").glob("*.py")) + sorted((ROOT / "benchmarks").glob("*.py")) \
+    files = (
+        [path for _, path in ALL]
+        + sorted((ROOT / "tests").glob("*.py"))
+        + sorted((ROOT / "benchmarks").glob("*.py"))
         + sorted((ROOT / "analyses").glob("*.py"))
+    )
     bad = [use for path in files for use in _private_uses(path)]
     assert not bad, "\n".join(bad)
 
@@ -148,9 +175,25 @@ def test_the_controllers_the_settings_name_are_the_ones_the_kernel_has():
 
 
 def test_the_public_api_keeps_every_name_it_had():
-    before = {"OUTCOMES", "DiscretePlant", "RegulatorConfig", "Results", "Summary", "SweepSpec", "Trajectory",
-              "default_spec", "delay_bound_steps", "discretize", "load_results", "merge", "paper", "reference",
-              "run_sweep", "simulate", "use_cpu_devices"}
+    before = {
+        "OUTCOMES",
+        "DiscretePlant",
+        "RegulatorConfig",
+        "Results",
+        "Summary",
+        "SweepSpec",
+        "Trajectory",
+        "default_spec",
+        "delay_bound_steps",
+        "discretize",
+        "load_results",
+        "merge",
+        "paper",
+        "reference",
+        "run_sweep",
+        "simulate",
+        "use_cpu_devices",
+    }
     assert before <= set(jaxdelay.__all__)
     for name in jaxdelay.__all__:
         assert hasattr(jaxdelay, name), name

@@ -98,8 +98,7 @@ def test_kkt_conditions(seed, p, log10_cond):
     assert np.all(th[mask == 0] == 0.0)
 
 
-@given(seed=st.integers(0, 2**32 - 1), p=st.integers(0, 10), log10_cond=st.floats(0.0, 8.0),
-       on_boundary=st.booleans())
+@given(seed=st.integers(0, 2**32 - 1), p=st.integers(0, 10), log10_cond=st.floats(0.0, 8.0), on_boundary=st.booleans())
 def test_feasible_theta_is_returned_bitwise(seed, p, log10_cond, on_boundary):
     _, P, gamma_min, mask = random_case(seed, p, log10_cond)
     rng = np.random.default_rng(seed + 1)
@@ -134,7 +133,7 @@ def batch(seeds, feasible_share=0.3):
         if (seed * 0.618) % 1.0 < feasible_share:
             t = np.where(mask > 0, np.abs(t) + 1.0, 0.0)
         cases.append((t, P, PHI_MIN + 0.01 * (seed % 3), gamma_min, mask))
-    return [np.array(column) for column in zip(*cases)]
+    return [np.array(column) for column in zip(*cases, strict=True)]
 
 
 def test_batch_last_equals_per_draw_bitwise():

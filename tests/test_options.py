@@ -58,8 +58,10 @@ def test_ud_equals_covariance_form_on_well_conditioned_runs():
     of (18) agree to 1e-10 of their magnitude over all 400 steps (with the metric projection too: see
     tests/test_kernel.py, where both agree with the reference)."""
     for p, ds in ((5, np.arange(0, 6)), (10, np.arange(5, 11))):
-        traces = [testing.kernel_trace(paper.plant(ds), jd.RegulatorConfig(p, 0.5, 0.01, rls=rls),
-                                       paper.X0, 400) for rls in ("covariance", "ud")]
+        traces = [
+            testing.kernel_trace(paper.plant(ds), jd.RegulatorConfig(p, 0.5, 0.01, rls=rls), paper.X0, 400)
+            for rls in ("covariance", "ud")
+        ]
         for name in ("x", "u", "theta_hat", "P"):
             a, b = getattr(traces[0], name), getattr(traces[1], name)
             scale = np.abs(a).reshape(len(ds), -1).max(axis=1).reshape((-1,) + (1,) * (a.ndim - 1))
@@ -100,8 +102,11 @@ def test_spec_rejects_bad_options(sections, match):
 def test_spec_options_are_in_the_fingerprint_and_defaults_are_implicit():
     base = small_spec()
     assert spec_with(regulator={"projection": "paper", "rls": "covariance"}).fingerprint() == base.fingerprint()
-    variants = [spec_with(regulator={"projection": "metric"}), spec_with(regulator={"rls": "ud"}),
-                spec_with(sensitivity={"peak_ratio_above": 10.0})]
+    variants = [
+        spec_with(regulator={"projection": "metric"}),
+        spec_with(regulator={"rls": "ud"}),
+        spec_with(sensitivity={"peak_ratio_above": 10.0}),
+    ]
     assert len({base.fingerprint(), *(v.fingerprint() for v in variants)}) == 4
     assert variants[0].options == jd.Options("metric", "covariance") and base.options == jd.Options()
     assert SweepSpec.from_dict(variants[2].to_dict()) == variants[2] and variants[2].sensitivity_threshold == 10.0
@@ -110,10 +115,19 @@ def test_spec_options_are_in_the_fingerprint_and_defaults_are_implicit():
 #: A study inside Assumptions 1-3 (p = 10, long horizon) where draw 31 changes outcome class under
 #: x0 (1 + 1e-12) or the other form of (18): found by running 200 draws of it.
 SENSITIVE_SPEC = dict(
-    seed=0, n_draws=40, n_steps=1500, T=0.1, x0={"uniform": [-5.0, 5.0]},
-    plant={"a": {"uniform": [-2.0, 2.0]}, "b": {"uniform": [0.1, 3.0]}, "d": {"integers": [0, 10]},
-           "delay_fraction": {"uniform": [0.0, 1.0]}},
-    regulator={"p": 10}, sensitivity={"peak_ratio_above": 100.0},
+    seed=0,
+    n_draws=40,
+    n_steps=1500,
+    T=0.1,
+    x0={"uniform": [-5.0, 5.0]},
+    plant={
+        "a": {"uniform": [-2.0, 2.0]},
+        "b": {"uniform": [0.1, 3.0]},
+        "d": {"integers": [0, 10]},
+        "delay_fraction": {"uniform": [0.0, 1.0]},
+    },
+    regulator={"p": 10},
+    sensitivity={"peak_ratio_above": 100.0},
 )
 PLANTED = 31
 
@@ -140,7 +154,9 @@ def test_sensitivity_columns(sensitive_run):
         classes.add("failed" if failed else "converged" if abs(traj.x[-1]) <= 1e-3 * abs(x0) else "not_settled")
     assert len(classes) > 1, classes
     summary = sensitive_run.summary().rows[0]
-    assert summary["sensitive_count"] == cols["sensitive"].sum() and summary["sensitive_low"] <= summary["sensitive_rate"]
+    assert (
+        summary["sensitive_count"] == cols["sensitive"].sum() and summary["sensitive_low"] <= summary["sensitive_rate"]
+    )
     assert "sensitive" in str(sensitive_run.summary())
 
 

@@ -37,7 +37,7 @@ def _int_exp(a: float, t: float, s0: float, s1: float, panels: int = 4) -> float
         return 0.0
     edges = np.linspace(s0, s1, panels + 1)
     parts = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         half, mid = 0.5 * (hi - lo), 0.5 * (hi + lo)
         parts.append(half * float(np.dot(_GL_WEIGHTS, np.exp(a * (t - (mid + half * _GL_NODES))))))
     return math.fsum(parts)
@@ -57,7 +57,7 @@ def _oracle_states(a, b, tau, T, x0, u):
         t = n * T
         cuts = sorted({0.0, t, *(s for s in switches if 0.0 < s < t)})
         parts = [math.exp(a * t) * x0]
-        for s0, s1 in zip(cuts[:-1], cuts[1:]):
+        for s0, s1 in zip(cuts[:-1], cuts[1:], strict=True):
             j = math.floor(((s0 + s1) / 2 - tau) / T)
             u_j = u[j] if 0 <= j < n_u else 0.0
             if u_j != 0.0:
@@ -200,10 +200,7 @@ def _exprel_series(z: float) -> float:
     return 1 + z / 2 + z * z / 6 + z**3 / 24 + z**4 / 120
 
 
-SMALL_A = sorted(
-    {0.0, -0.0, 5e-324, -5e-324, 1e-300, -1e-300}
-    | {s * 10.0**-k for s in (1, -1) for k in range(4, 17)}
-)
+SMALL_A = sorted({0.0, -0.0, 5e-324, -5e-324, 1e-300, -1e-300} | {s * 10.0**-k for s in (1, -1) for k in range(4, 17)})
 
 
 @pytest.mark.parametrize("b", [1.0, -2.5])
@@ -214,7 +211,7 @@ def test_gains_are_continuous_as_a_goes_to_zero(b):
     g1 = np.array([float(discretize(a, b, tau, T).gamma1) for a in SMALL_A])
     g2 = np.array([float(discretize(a, b, tau, T).gamma2) for a in SMALL_A])
     assert np.all(np.isfinite(g1)) and np.all(np.isfinite(g2))
-    for a, got1, got2 in zip(SMALL_A, g1, g2):
+    for a, got1, got2 in zip(SMALL_A, g1, g2, strict=True):
         want1 = b * h * _exprel_series(a * h)
         want2 = b * math.exp(a * h) * eps * _exprel_series(a * eps)
         assert got1 == pytest.approx(want1, rel=2e-15, abs=0), a
@@ -226,7 +223,7 @@ def test_gains_are_continuous_as_a_goes_to_zero(b):
     sign = math.copysign(1.0, b)
     assert np.all(np.diff(sign * g1) >= 0) and np.all(np.diff(sign * g2) >= 0)
     # and Lipschitz through 0 with the derivative's bound: |gamma1(a) - gamma1(0)| <= |a| |b| h^2 (for |a h| < 1)
-    for a, got1, got2 in zip(SMALL_A, g1, g2):
+    for a, got1, got2 in zip(SMALL_A, g1, g2, strict=True):
         assert abs(got1 - b * h) <= abs(a) * abs(b) * h * h + 2 * F64_EPS * abs(b) * h
         assert abs(got2 - b * eps) <= abs(a) * abs(b) * T * T + 2 * F64_EPS * abs(b) * eps
 
@@ -314,7 +311,7 @@ def _assert_matches_scalar_calls(plant, args, n):
     assert any(np.shape(field) == (n,) for field in plant)
     for i in range(n):
         scalar = discretize(*(v[i] if np.ndim(v) else v for v in args))
-        for name, batched, single in zip(DiscretePlant._fields, plant, scalar):
+        for name, batched, single in zip(DiscretePlant._fields, plant, scalar, strict=True):
             assert np.shape(single) == ()
             np.testing.assert_allclose(np.broadcast_to(batched, (n,))[i], single, rtol=1e-15, atol=0, err_msg=name)
 
@@ -344,8 +341,12 @@ def test_scalars_broadcast_against_one_array(batched):
     plant = discretize(*args)
     _assert_matches_scalar_calls(plant, args, n)
     # the fields that depend on the batched input are batched
-    depends = {"a": ("phi", "gamma1", "gamma2"), "b": ("gamma1", "gamma2"), "tau": ("gamma1", "gamma2", "d"),
-               "T": ("phi", "gamma1", "gamma2", "d")}[batched]
+    depends = {
+        "a": ("phi", "gamma1", "gamma2"),
+        "b": ("gamma1", "gamma2"),
+        "tau": ("gamma1", "gamma2", "d"),
+        "T": ("phi", "gamma1", "gamma2", "d"),
+    }[batched]
     for name in depends:
         assert np.shape(getattr(plant, name)) == (n,), name
 
@@ -357,7 +358,7 @@ def test_jit_and_vmap_of_zoh_agree_with_discretize():
     eager = discretize(*args)
     for traced in (jax.jit(zoh)(*args), jax.vmap(zoh)(*args), jax.jit(jax.vmap(zoh))(*args)):
         assert isinstance(traced, DiscretePlant)
-        for name, want, got in zip(DiscretePlant._fields, eager, traced):
+        for name, want, got in zip(DiscretePlant._fields, eager, traced, strict=True):
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-15, atol=0, err_msg=name)
 
 
@@ -463,7 +464,7 @@ def test_finite_input_never_returns_non_finite_gains(a, b, tau, T):
         plant = discretize(a, b, tau, T)
     except ValueError:
         return
-    for name, field in zip(DiscretePlant._fields, plant):
+    for name, field in zip(DiscretePlant._fields, plant, strict=True):
         assert np.all(np.isfinite(np.asarray(field))), f"{name} = {field} returned without an error"
 
 
@@ -489,8 +490,19 @@ def test_delay_bound_satisfies_assumption_1(tau_p, T):
 
 @pytest.mark.parametrize(
     ("tau_p", "T", "p"),
-    [(0.5, 0.1, 5), (0.3, 0.1, 3), (0.7, 0.1, 7), (0.55, 0.1, 5), (0.0, 0.1, 0), (0.09, 0.1, 0), (0.1, 0.1, 1),
-     (1.0, 1 / 3, 3), (5.9, 0.1, 59), (4.6, 0.1, 46), (2.0, 0.4, 5)],
+    [
+        (0.5, 0.1, 5),
+        (0.3, 0.1, 3),
+        (0.7, 0.1, 7),
+        (0.55, 0.1, 5),
+        (0.0, 0.1, 0),
+        (0.09, 0.1, 0),
+        (0.1, 0.1, 1),
+        (1.0, 1 / 3, 3),
+        (5.9, 0.1, 59),
+        (4.6, 0.1, 46),
+        (2.0, 0.4, 5),
+    ],
 )
 def test_delay_bound_exact_values(tau_p, T, p):
     assert int(delay_bound_steps(tau_p, T)) == p

@@ -126,7 +126,7 @@ def test_annotations_match_the_summary(results, value):
     fig, axes = plots.plot_grid_heatmap(results, value)
     expected = expected_grid(results, value)
     texts = cell_texts(axes[0])
-    assert set(texts) == {(int(i), int(j)) for i, j in zip(*np.nonzero(~np.isnan(expected)))}
+    assert set(texts) == {(int(i), int(j)) for i, j in zip(*np.nonzero(~np.isnan(expected)), strict=True)}
     for (i, j), text in texts.items():
         # 3-4 significant figures (2 for ratios >= 1e4, written like 6.4e11)
         assert float(text) == pytest.approx(expected[i, j], rel=0.05 if float(text) >= 1e4 else 5e-3, abs=5e-4)
@@ -188,9 +188,7 @@ def test_more_than_two_axes_pool_the_others(results):
     # Split every cell's draws over a third axis q: pooling over q gives back the 2-axis summary.
     cols = results.columns
     q = np.arange(len(results)) % 2
-    three = Results(
-        {**cols, "cell": (q * 12 + cols["cell"]).astype(np.int64)}, grid_axes=[("q", (0, 1)), *GRID]
-    )
+    three = Results({**cols, "cell": (q * 12 + cols["cell"]).astype(np.int64)}, grid_axes=[("q", (0, 1)), *GRID])
     for value in ("settle_median", "failure_rate", "peak_ratio_p90"):
         _, axes = plots.plot_grid_heatmap(three, value, x="d", y="p")
         _, ref = plots.plot_grid_heatmap(results, value)

@@ -68,7 +68,14 @@ class Run:
         self.source, self.draw = source, draw
         self.x, self.u, self.eta, self.theta_hat, self.beta = x, u, eta, theta_hat, beta
         self.P, self.P_inv, self.zeta, self.V, self.projected, self.P0, self.project = (
-            P, P_inv, zeta, V, projected, P0, project)
+            P,
+            P_inv,
+            zeta,
+            V,
+            projected,
+            P0,
+            project,
+        )
         plant, config = draw.plant, draw.config
         self.p, self.k0 = int(config.p), int(config.k0)
         self.phi_min, self.gamma_min = float(config.phi_min), float(config.gamma_min)
@@ -92,8 +99,9 @@ class Run:
 def unstack(batch: testing.Draw, i: int) -> testing.Draw:
     plant = jd.DiscretePlant(*(np.asarray(f)[i].item() for f in batch.plant))
     c = batch.config
-    config = jd.RegulatorConfig(p=int(c.p[i]), phi_min=float(c.phi_min[i]), gamma_min=float(c.gamma_min[i]),
-                                P0=float(c.P0[i]), k0=int(c.k0[i]))
+    config = jd.RegulatorConfig(
+        p=int(c.p[i]), phi_min=float(c.phi_min[i]), gamma_min=float(c.gamma_min[i]), P0=float(c.P0[i]), k0=int(c.k0[i])
+    )
     return testing.Draw(plant, config, float(batch.x0[i]))
 
 
@@ -114,20 +122,43 @@ def kernel_runs(batch: testing.Draw, n_steps: int = STEPS) -> list[Run]:
             out, _ = _kernel_project(jnp.asarray(padded), draw.config.phi_min, draw.config.gamma_min, mask)
             return np.asarray(out)[:, :n]
 
-        runs.append(Run(
-            "kernel", draw, x=trace.x[i], u=trace.u[i], eta=trace.eta[i], theta_hat=trace.theta_hat[i, :, :n],
-            beta=trace.beta[i, :, : n - 1], P=trace.P[i, :, :n, :n], P_inv=trace.P_inv[i, :, :n, :n],
-            zeta=trace.zeta[i, :, :n], V=trace.V[i], projected=trace.projected[i], P0=trace.P0[i, :n, :n],
-            project=project,
-        ))
+        runs.append(
+            Run(
+                "kernel",
+                draw,
+                x=trace.x[i],
+                u=trace.u[i],
+                eta=trace.eta[i],
+                theta_hat=trace.theta_hat[i, :, :n],
+                beta=trace.beta[i, :, : n - 1],
+                P=trace.P[i, :, :n, :n],
+                P_inv=trace.P_inv[i, :, :n, :n],
+                zeta=trace.zeta[i, :, :n],
+                V=trace.V[i],
+                projected=trace.projected[i],
+                P0=trace.P0[i, :n, :n],
+                project=project,
+            )
+        )
     return runs
 
 
 def reference_run(draw: testing.Draw, n_steps: int = STEPS) -> Run:
     plant, config = draw.plant, draw.config
     with np.errstate(all="ignore"):
-        r = reference.simulate(plant.phi, plant.gamma1, plant.gamma2, plant.d, config.p, draw.x0, n_steps,
-                               phi_min=config.phi_min, gamma_min=config.gamma_min, P0=config.P0, k0=config.k0)
+        r = reference.simulate(
+            plant.phi,
+            plant.gamma1,
+            plant.gamma2,
+            plant.d,
+            config.p,
+            draw.x0,
+            n_steps,
+            phi_min=config.phi_min,
+            gamma_min=config.gamma_min,
+            P0=config.P0,
+            k0=config.k0,
+        )
         n = config.p + 3
         P0 = config.P0 * np.eye(n)
         # P_k^-1 accumulated as (18) inverted, for V (24); the kernel does the same.
@@ -145,8 +176,22 @@ def reference_run(draw: testing.Draw, n_steps: int = STEPS) -> Run:
     def project(thetas, config=config):
         return np.array([reference.project(t, config.phi_min, config.gamma_min) for t in thetas])
 
-    return Run("reference", draw, x=r["x"], u=r["u"], eta=r["eta"], theta_hat=r["theta_hat"], beta=beta, P=r["P"],
-               P_inv=P_inv, zeta=r["zeta"], V=V, projected=r["projected"], P0=P0, project=project)
+    return Run(
+        "reference",
+        draw,
+        x=r["x"],
+        u=r["u"],
+        eta=r["eta"],
+        theta_hat=r["theta_hat"],
+        beta=beta,
+        P=r["P"],
+        P_inv=P_inv,
+        zeta=r["zeta"],
+        V=V,
+        projected=r["projected"],
+        P0=P0,
+        project=project,
+    )
 
 
 def all_runs(batch: testing.Draw, n_steps: int = STEPS) -> list[Run]:
@@ -166,9 +211,11 @@ def close(name, run, value, expected, scale, rtol):
         bad = ~(np.abs(value - expected) <= scale + 1e-300)
     if np.any(bad):
         k = tuple(np.argwhere(bad)[0])
-        raise AssertionError(f"{name} fails at index {k} of {run!r}: {value[k]!r} vs {expected[k]!r} "
-                             f"(|difference| = {abs(value[k] - expected[k]):.3g} = "
-                             f"{abs(value[k] - expected[k]) / scale[k]:.3g} of the tolerance {scale[k]:.3g})")
+        raise AssertionError(
+            f"{name} fails at index {k} of {run!r}: {value[k]!r} vs {expected[k]!r} "
+            f"(|difference| = {abs(value[k] - expected[k]):.3g} = "
+            f"{abs(value[k] - expected[k]) / scale[k]:.3g} of the tolerance {scale[k]:.3g})"
+        )
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -195,8 +242,14 @@ def check_covariance_18(run: Run):
     # Rounding: each entry of P_k is off by ~eps |P_{k-1}|, and P_k zeta multiplies that by |zeta|.
     size = np.abs(P_prev).max(axis=(1, 2))
     scale = size + (np.abs(P).max(axis=(1, 2)) + size) * np.abs(z).sum(1) * np.abs(b).max(1)
-    close("P_{k-1} = P_k + P_k zeta zeta' P_{k-1} (18)", run, residual[adapt], 0.0,
-          scale[adapt, None, None], 64 * EPS * (run.p + 3))
+    close(
+        "P_{k-1} = P_k + P_k zeta zeta' P_{k-1} (18)",
+        run,
+        residual[adapt],
+        0.0,
+        scale[adapt, None, None],
+        64 * EPS * (run.p + 3),
+    )
     condition = np.linalg.norm(P, np.inf, axis=(1, 2)) * np.linalg.norm(P_inv, np.inf, axis=(1, 2))
     well = condition < 1e10
     try:
@@ -228,8 +281,14 @@ def check_projection(run: Run):
     P_prev = run.P[adapt - 1]
     rounding = 64 * EPS * (run.p + 3) * np.abs(P_prev).max(axis=(1, 2))[:, None] * np.abs(z).sum(1, keepdims=True)
     scale = np.abs(theta[adapt - 1]).max(1, keepdims=True) + np.abs(step).max(1, keepdims=True)
-    close("theta_hat_k = L[theta_hat_{k-1} + P_k zeta_{k-1} eta_k] (17)", run, out, theta[adapt],
-          scale + 1e9 * rounding * np.abs(eta), 1e-9)
+    close(
+        "theta_hat_k = L[theta_hat_{k-1} + P_k zeta_{k-1} eta_k] (17)",
+        run,
+        out,
+        theta[adapt],
+        scale + 1e9 * rounding * np.abs(eta),
+        1e-9,
+    )
     if run.truth is not None and run.inside:
         before = np.sum((run.truth - rls) ** 2, axis=1)
         after = np.sum((run.truth - out) ** 2, axis=1)
@@ -263,8 +322,14 @@ def check_eta(run: Run):
     close("eta_k = x_k - theta_hat_{k-1} . zeta_{k-1}", run, eta, x - dot, scale, 64 * EPS * (run.p + 3))
     if run.truth is not None:
         scale16 = scale + np.sum(np.abs(run.truth * z), axis=1)
-        close("(16) eta_k = (theta - theta_hat_{k-1}) . zeta_{k-1}", run, eta,
-              np.sum((run.truth - theta_prev) * z, axis=1), scale16, 64 * EPS * (run.p + 3))
+        close(
+            "(16) eta_k = (theta - theta_hat_{k-1}) . zeta_{k-1}",
+            run,
+            eta,
+            np.sum((run.truth - theta_prev) * z, axis=1),
+            scale16,
+            64 * EPS * (run.p + 3),
+        )
 
 
 def check_lyapunov_32(run: Run, record: list | None = None):
@@ -285,11 +350,14 @@ def check_lyapunov_32(run: Run, record: list | None = None):
     held = k <= run.k0
     assert np.array_equal(V[held], V_prev[held]), f"V changed while adaptation is held in {run!r}"
     z, P_prev = run.zeta[: h - 1], run.P[: h - 1]
-    predicted = -run.eta[1:h] ** 2 / (1.0 + np.einsum("si,sij,sj->s", z, P_prev, z))
+    predicted = -(run.eta[1:h] ** 2) / (1.0 + np.einsum("si,sij,sj->s", z, P_prev, z))
     # With delta = eta_k - (theta - theta_hat_{k-1}) . zeta_{k-1}, the rounding residual of (16) (see
     # check_eta), the algebra of (28)-(32) gives V_k - V_{k-1} = -eta_k^2 / (1 + zeta' P_{k-1} zeta) + delta^2.
-    terms = (np.abs(run.x[1:h]) + np.sum(np.abs(run.beta[: h - 1, 1:] * z[:, 1:-1]), axis=1)
-             + np.sum(np.abs((run.theta_hat[: h - 1]) * z) + np.abs(run.truth * z), axis=1))
+    terms = (
+        np.abs(run.x[1:h])
+        + np.sum(np.abs(run.beta[: h - 1, 1:] * z[:, 1:-1]), axis=1)
+        + np.sum(np.abs((run.theta_hat[: h - 1]) * z) + np.abs(run.truth * z), axis=1)
+    )
     delta = 64 * EPS * (run.p + 3) * terms
     # Each P_j is P_{j-1} minus a correction: its entries carry ~eps |P_{j-1}| of rounding, which stays in
     # every later P_k. Relative to P_k (the inverse of P_k^-1) that is eps max_j |P_j| |P_k^-1|: large after a
@@ -297,8 +365,14 @@ def check_lyapunov_32(run: Run, record: list | None = None):
     largest = np.maximum.accumulate(np.linalg.norm(previous(run.P[:h], run.P0), np.inf, axis=(1, 2)))
     rho = 64 * EPS * (run.p + 3) * largest[1:] * np.linalg.norm(run.P_inv[1:h], np.inf, axis=(1, 2))
     free = ~held & ~run.projected[1:h]
-    close("(32) V_k - V_{k-1} = -eta_k^2 / (1 + zeta' P_{k-1} zeta)", run, (V - V_prev)[free], predicted[free],
-          ((scale + np.abs(predicted)) * (1.0 + 1e9 * rho) + 1e9 * delta**2)[free], 1e-9)
+    close(
+        "(32) V_k - V_{k-1} = -eta_k^2 / (1 + zeta' P_{k-1} zeta)",
+        run,
+        (V - V_prev)[free],
+        predicted[free],
+        ((scale + np.abs(predicted)) * (1.0 + 1e9 * rho) + 1e9 * delta**2)[free],
+        1e-9,
+    )
     if record is not None:
         active = np.flatnonzero(~held & run.projected[1:h])
         rls = run.theta_hat[active] + np.einsum("sij,sj->si", run.P[active + 1], z[active]) * run.eta[active + 1, None]
@@ -307,12 +381,16 @@ def check_lyapunov_32(run: Run, record: list | None = None):
         rise = (V - V_prev)[active]
         with np.errstate(divide="ignore", invalid="ignore"):
             relative_rise = np.where(V_prev[active] > 0, rise / V_prev[active], 0.0)
-        record.append({
-            "source": run.source, "steps": int(h - 1), "projected": int(active.size),
-            "V_rose": int(np.sum(rise > 1e-9 * V_prev[active])),
-            "27_failed": int(np.sum(V[active] > V_rls * (1 + 1e-9) + 1e-300)),
-            "largest_relative_rise": float(np.max(relative_rise, initial=0.0)),
-        })
+        record.append(
+            {
+                "source": run.source,
+                "steps": int(h - 1),
+                "projected": int(active.size),
+                "V_rose": int(np.sum(rise > 1e-9 * V_prev[active])),
+                "27_failed": int(np.sum(V[active] > V_rls * (1 + 1e-9) + 1e-300)),
+                "largest_relative_rise": float(np.max(relative_rise, initial=0.0)),
+            }
+        )
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -440,10 +518,16 @@ T1_BATCH = 16
 #: On a grid of the corners (phi, gain, split, |x0| at their bounds, every d <= p <= 10) the slowest settles
 #: at step 389 for P0 = 5, 322 for P0 = 20; the horizon is not tuned to pass.
 THEOREM_1_REGION = dict(
-    delay="within", assumptions=True, form="either", max_p=MAX_P,
-    phi=st.floats(0.95, 1.1), gain=st.floats(1.0, 3.0),
+    delay="within",
+    assumptions=True,
+    form="either",
+    max_p=MAX_P,
+    phi=st.floats(0.95, 1.1),
+    gain=st.floats(1.0, 3.0),
     P0=st.floats(np.log10(5.0), np.log10(20.0)).map(lambda e: float(min(max(10.0**e, 5.0), 20.0))),
-    phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN, k0=0,
+    phi_min=paper.PHI_MIN,
+    gamma_min=paper.GAMMA_MIN,
+    k0=0,
     x0=st.floats(1.0, 5.0).flatmap(lambda m: st.sampled_from([m, -m])),
 )
 
@@ -458,8 +542,9 @@ def settled(x, u, x0):
 def kernel_xu(batch: testing.Draw, n_steps: int):
     params, start, _, _ = build_draws(batch.plant, batch.config, batch.x0, n=N_PAD, history_length=HISTORY)
     with np.errstate(all="ignore"):
-        info = jax.device_get(kernel.rollout_batch(params, start, None, n_steps=n_steps, history_length=HISTORY,
-                                                   scenario=jd.Scenario()))
+        info = jax.device_get(
+            kernel.rollout_batch(params, start, None, n_steps=n_steps, history_length=HISTORY, scenario=jd.Scenario())
+        )
     return info.x, info.u
 
 
@@ -470,8 +555,9 @@ def test_theorem_1_x_and_u_vanish_around_the_paper_example(batch):
     ok = settled(x, u, batch.x0)
     assert ok.all(), f"not settled: {[unstack(batch, i) for i in np.flatnonzero(~ok)]}"
     plant, config, x0 = unstack(batch, 0)
-    ref = reference.simulate(*plant, config.p, x0, T1_STEPS, phi_min=config.phi_min, gamma_min=config.gamma_min,
-                             P0=config.P0)
+    ref = reference.simulate(
+        *plant, config.p, x0, T1_STEPS, phi_min=config.phi_min, gamma_min=config.gamma_min, P0=config.P0
+    )
     assert settled(ref["x"], ref["u"], x0), f"reference did not settle: {unstack(batch, 0)}"
 
 
@@ -518,10 +604,15 @@ def test_theorem_1_counterexample_inside_the_assumptions_diverges(name):
     x, _ = kernel_xu(testing.stack([testing.Draw(plant, config, x0)]), 600)  # one compiled kernel for all cases
     assert diverge_step(x[0], x0) == step
     with np.errstate(all="ignore"):
-        for x0_, P0_ in ((x0, P0), (np.nextafter(x0, np.inf), P0), (np.nextafter(x0, -np.inf), P0),
-                         (x0, np.nextafter(P0, np.inf))):
-            ref = reference.simulate(phi, gamma1, gamma2, d, p, x0_, n_steps, phi_min=paper.PHI_MIN,
-                                     gamma_min=paper.GAMMA_MIN, P0=P0_)
+        for x0_, P0_ in (
+            (x0, P0),
+            (np.nextafter(x0, np.inf), P0),
+            (np.nextafter(x0, -np.inf), P0),
+            (x0, np.nextafter(P0, np.inf)),
+        ):
+            ref = reference.simulate(
+                phi, gamma1, gamma2, d, p, x0_, n_steps, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN, P0=P0_
+            )
             assert diverge_step(ref["x"], x0) == step, (x0_, P0_)
 
 
@@ -584,8 +675,13 @@ def rls_18_with_a_sign_flipped(theta, P, zeta_prev, eta):
 
 #: A small fixed batch: the paper's plant with d = 0..3 under p = 3, 20 steps.
 MUTATION_BATCH = testing.stack([testing.Draw(paper.plant(d), paper.config(3), paper.X0) for d in range(4)])
-ALL_CHECKS = {"18": check_covariance_18, "projection": check_projection, "12": check_beta_12, "eta": check_eta,
-              "32": check_lyapunov_32}
+ALL_CHECKS = {
+    "18": check_covariance_18,
+    "projection": check_projection,
+    "12": check_beta_12,
+    "eta": check_eta,
+    "32": check_lyapunov_32,
+}
 
 
 def mutant_runs(monkeypatch, name=None, mutant=None):
@@ -602,10 +698,13 @@ def test_checks_pass_on_the_mutation_batch_unmutated(monkeypatch):
             check(run)
 
 
-@pytest.mark.parametrize("name,mutant,caught_by", [
-    ("betas", betas_13_with_a_sign_flipped, ("12", "eta", "32")),
-    ("rls_update", rls_18_with_a_sign_flipped, ("18", "32")),
-])
+@pytest.mark.parametrize(
+    "name,mutant,caught_by",
+    [
+        ("betas", betas_13_with_a_sign_flipped, ("12", "eta", "32")),
+        ("rls_update", rls_18_with_a_sign_flipped, ("18", "32")),
+    ],
+)
 def test_checks_catch_a_sign_flipped_in_13_or_18(monkeypatch, name, mutant, caught_by):
     runs = mutant_runs(monkeypatch, name, mutant)
     for key in caught_by:

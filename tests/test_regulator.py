@@ -100,7 +100,9 @@ def test_rls_18_keeps_P_symmetric_and_adds_zeta_zeta_to_its_inverse(seed, p):
     A = rng.normal(size=(n, n))
     P = A @ A.T + 0.5 * np.eye(n)
     zeta, theta, eta = rng.normal(size=n) * 3, rng.normal(size=n), rng.normal()
-    theta_next, P_next = (np.asarray(v) for v in reg.rls_update(jnp.asarray(theta), jnp.asarray(P), jnp.asarray(zeta), eta))
+    theta_next, P_next = (
+        np.asarray(v) for v in reg.rls_update(jnp.asarray(theta), jnp.asarray(P), jnp.asarray(zeta), eta)
+    )
     assert np.array_equal(P_next, P_next.T)
     np.linalg.cholesky(P_next)  # positive definite
     np.testing.assert_allclose(np.linalg.inv(P_next), np.linalg.inv(P) + np.outer(zeta, zeta), rtol=1e-9, atol=1e-9)

@@ -221,7 +221,10 @@ def test_invalid_content_is_a_value_error(tmp_path):
         ({"outcome": np.array([0.0, 1.0]), "settle_step": np.zeros(2, np.int64)}, "integer dtype"),
         ({"outcome": np.array([0, 1]), "settle_step": np.array([-1, -1])}, "wherever the outcome is 'converged'"),
         ({"outcome": np.array([1, 1]), "settle_step": np.array([-2, -1])}, ">= -1"),
-        ({"outcome": np.array([1, 1]), "settle_step": np.array([-1, -1]), "draw": np.array([3, 3])}, "duplicates \\[3\\]"),
+        (
+            {"outcome": np.array([1, 1]), "settle_step": np.array([-1, -1]), "draw": np.array([3, 3])},
+            "duplicates \\[3\\]",
+        ),
         ({"outcome": np.array([1]), "settle_step": np.array([-1]), "cell": np.array([1])}, "'cell' must be in 0..0"),
         ({"outcome": np.array([1]), "settle_step": np.array([-1]), "peak_ratio": np.array([np.nan])}, "finite"),
         ({"outcome": np.array([1]), "settle_step": np.array([-1]), "__spec__": np.array([1])}, "reserved"),
@@ -286,7 +289,13 @@ def test_select_by_mask_and_indices_keeps_metadata_and_matching_trajectories():
     np.testing.assert_array_equal(picked.columns["phi"], res.columns["phi"][[11, 1]])
     assert picked.trajectories["draw"].tolist() == [1, 11]
     assert len(res.select([])) == 0
-    for bad, match in [([1, 1], "unique"), ([12], "0..11"), ([-1], "0..11"), (np.ones(3, bool), "shape"), ([0.5], "integer")]:
+    for bad, match in [
+        ([1, 1], "unique"),
+        ([12], "0..11"),
+        ([-1], "0..11"),
+        (np.ones(3, bool), "shape"),
+        ([0.5], "integer"),
+    ]:
         with pytest.raises(ValueError, match=match):
             res.select(bad)
 
@@ -314,11 +323,15 @@ def test_concat_restores_draw_order_from_shuffled_shards():
 
 
 def test_concat_without_draw_column_stacks_and_offsets_trajectories():
-    a = Results({"outcome": np.array([1, 1]), "settle_step": np.full(2, -1)},
-                trajectories={"x": np.array([[1.0], [2.0]]), "draw": np.array([0, 1])})
+    a = Results(
+        {"outcome": np.array([1, 1]), "settle_step": np.full(2, -1)},
+        trajectories={"x": np.array([[1.0], [2.0]]), "draw": np.array([0, 1])},
+    )
     b = Results({"outcome": np.array([2]), "settle_step": np.full(1, -1)})
-    c = Results({"outcome": np.array([3, 3]), "settle_step": np.full(2, -1)},
-                trajectories={"x": np.array([[5.0]]), "draw": np.array([1])})
+    c = Results(
+        {"outcome": np.array([3, 3]), "settle_step": np.full(2, -1)},
+        trajectories={"x": np.array([[5.0]]), "draw": np.array([1])},
+    )
     merged = Results.concat([a, b, c])
     assert merged.columns["outcome"].tolist() == [1, 1, 2, 3, 3]
     assert merged.trajectories["draw"].tolist() == [0, 1, 4]
@@ -335,7 +348,9 @@ def test_concat_rejects_duplicates_and_mismatches():
     fewer = Results({k: v for k, v in res.columns.items() if k != "tau"}, res.spec, res.metadata, res.grid_axes)
     with pytest.raises(ValueError, match="parts\\[1\\] has columns"):
         Results.concat([res.select([0]), fewer.select([1])])
-    narrow = Results({**res.columns, "outcome": res.columns["outcome"].astype(np.int64)}, res.spec, res.metadata, res.grid_axes)
+    narrow = Results(
+        {**res.columns, "outcome": res.columns["outcome"].astype(np.int64)}, res.spec, res.metadata, res.grid_axes
+    )
     with pytest.raises(ValueError, match="parts\\[1\\] has columns"):
         Results.concat([res.select([0]), narrow.select([1])])
     with pytest.raises(ValueError, match="grid axes"):
@@ -383,7 +398,12 @@ def test_wilson_is_vectorised_and_checks_its_input():
     assert (low[0, 0], high[0, 0]) == (0.0, 1.0) and (low[1, 0], high[1, 0]) == (0.0, 1.0)
     assert low[1, 1] == pytest.approx(wilson_by_hand(7, 10)[0], abs=1e-14)
     assert high[0, 1] == pytest.approx(wilson_by_hand(3, 10)[1], abs=1e-14)
-    for args, match in [((11, 10), "<= n"), ((-1, 10), "successes"), ((1.5, 10), "successes"), ((1, 10, 1.0), "confidence")]:
+    for args, match in [
+        ((11, 10), "<= n"),
+        ((-1, 10), "successes"),
+        ((1.5, 10), "successes"),
+        ((1, 10, 1.0), "confidence"),
+    ]:
         with pytest.raises(ValueError, match=match):
             wilson_interval(*args)
 
@@ -447,7 +467,9 @@ def test_summary_rates_match_hand_counts():
                 assert row[f"{name}_rate"] is None and (row[f"{name}_low"], row[f"{name}_high"]) == (0.0, 1.0)
             else:
                 assert row[f"{name}_rate"] == k / row["n"]
-                assert (row[f"{name}_low"], row[f"{name}_high"]) == pytest.approx(wilson_by_hand(k, row["n"]), abs=1e-14)
+                assert (row[f"{name}_low"], row[f"{name}_high"]) == pytest.approx(
+                    wilson_by_hand(k, row["n"]), abs=1e-14
+                )
     overall, cell0, cell3, cell5 = rows[0], rows[1], rows[4], rows[6]
     assert overall["settle_median"] == 25.0 and overall["settle_p90"] == pytest.approx(37.0)
     assert overall["peak_ratio_median"] == 2.0  # 1,1 2,2,2,2 4 9,9,9

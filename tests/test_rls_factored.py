@@ -96,14 +96,15 @@ def test_batch_layouts_agree():
     """
     rng = np.random.default_rng(2)
     B = 11
-    Us, ds = zip(*(rf.factors_from_covariance(random_spd(rng, N_MAX)) for _ in range(B)))
+    Us, ds = zip(*(rf.factors_from_covariance(random_spd(rng, N_MAX)) for _ in range(B)), strict=True)
     U, d, z = np.array(Us), np.array(ds), rng.normal(size=(B, N_MAX)) * 100.0
-    loop = [np.stack([np.asarray(x) for x in out], -1) for out in zip(*(update(U[b], d[b], z[b]) for b in range(B)))]
+    per_draw = (update(U[b], d[b], z[b]) for b in range(B))
+    loop = [np.stack([np.asarray(x) for x in out], -1) for out in zip(*per_draw, strict=True)]
     last = (np.moveaxis(U, 0, -1), d.T, z.T)
     vmapped = jax.jit(jax.vmap(rf.ud_update, in_axes=-1, out_axes=-1))(*last)
     trailing = update(*last)
     trailing_4 = update(*(a[..., :4] for a in last))
-    for a, b, c, c4 in zip(loop, vmapped, trailing, trailing_4):
+    for a, b, c, c4 in zip(loop, vmapped, trailing, trailing_4, strict=True):
         assert np.asarray(b).tobytes() == np.asarray(c).tobytes()
         np.testing.assert_array_max_ulp(np.asarray(c)[..., :4], np.asarray(c4), maxulp=4)
         np.testing.assert_array_max_ulp(a, np.asarray(c), maxulp=4)

@@ -38,7 +38,10 @@ def oracle(run, x0, theta_true, representable, rise_rtol=RISE_RTOL):
     # V (24) with P_k^-1 = P_{k-1}^-1 + zeta_{k-1} zeta_{k-1}' (k0 = 0): P itself turns singular in
     # floating point once zeta is huge, its inverse form does not.
     P_inv = np.linalg.inv(run["P"][0]) + np.concatenate(
-        [np.zeros((1, theta.shape[1], theta.shape[1])), np.cumsum(np.einsum("ki,kj->kij", run["zeta"], run["zeta"]), 0)[:-1]]
+        [
+            np.zeros((1, theta.shape[1], theta.shape[1])),
+            np.cumsum(np.einsum("ki,kj->kij", run["zeta"], run["zeta"]), 0)[:-1],
+        ]
     )
     V = np.einsum("ki,kij,kj->k", theta_true - theta, P_inv, theta_true - theta)
     rises = np.diff(V[ok]) > rise_rtol * V[ok][:-1]
@@ -72,8 +75,11 @@ def draws():
     params, start, history, _ = build_draws(plant, config, x0)
     settings = MetricSettings(TOL, BOUND)
     got = jax.device_get(
-        jax.jit(lambda *a: kernel.batch_metrics(*a, None, n_steps=STEPS, history_length=history, settings=settings,
-                                                scenario=jd.Scenario()))(params, start)
+        jax.jit(
+            lambda *a: kernel.batch_metrics(
+                *a, None, n_steps=STEPS, history_length=history, settings=settings, scenario=jd.Scenario()
+            )
+        )(params, start)
     )
     return plant, config, x0, got
 
@@ -99,8 +105,12 @@ def test_metrics_match_numpy_on_reference_trajectories(draws):
         if not representable:
             theta_true = np.zeros(p + 3)  # the oracle reports the Lyapunov metrics as undefined
         expected, nudged = (
-            oracle(reference.simulate(phi, g1, g2, d, p, start, STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i]),
-                   x0[i], theta_true, representable)
+            oracle(
+                reference.simulate(phi, g1, g2, d, p, start, STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i]),
+                x0[i],
+                theta_true,
+                representable,
+            )
             for start in (x0[i], np.nextafter(x0[i], np.inf))
         )
         assert bool(got["representable"][i]) == representable
@@ -130,8 +140,9 @@ def test_metrics_are_finite_even_for_diverging_draws(draws):
 def run_one(plant, config, x0, steps, bound=1e12, tol=TOL):
     params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
     settings = MetricSettings(tol, bound)
-    out = kernel.batch_metrics(params, start, None, n_steps=steps, history_length=history, settings=settings,
-                               scenario=jd.Scenario())
+    out = kernel.batch_metrics(
+        params, start, None, n_steps=steps, history_length=history, settings=settings, scenario=jd.Scenario()
+    )
     return {name: np.asarray(value)[0] for name, value in out.items()}
 
 
@@ -150,8 +161,13 @@ def test_constructed_cases_land_in_their_outcome():
 
 def test_non_finite_is_its_own_outcome():
     # gamma_min = 1e-300 with all psi reset makes beta_0 ~ 1e-300 and u overflow to inf within a few steps.
-    out = run_one(jd.DiscretePlant(1.0, -1.0, 0.0, 0), jd.RegulatorConfig(0, 1.0, 1e-300, theta0=[1.0, -1.0, -1.0]),
-                  1.0, 50, bound=np.inf)
+    out = run_one(
+        jd.DiscretePlant(1.0, -1.0, 0.0, 0),
+        jd.RegulatorConfig(0, 1.0, 1e-300, theta0=[1.0, -1.0, -1.0]),
+        1.0,
+        50,
+        bound=np.inf,
+    )
     assert metrics.OUTCOMES[out["outcome"]] == "non_finite"
     assert np.isfinite(out["peak_abs_x"]) and out["diverge_step"] >= 0
 
@@ -162,7 +178,7 @@ def test_x0_zero_stays_at_rest_and_counts_as_converged():
 
 
 def test_a_state_exactly_on_the_divergence_bound_has_not_diverged():
-    """"|x| beyond the bound: diverged" (README): |x| equal to the bound is still inside. With no input path
+    """ "|x| beyond the bound: diverged" (README): |x| equal to the bound is still inside. With no input path
     (gamma1 = gamma2 = 0) and adaptation held, x_k = 2^k exactly: x_10 = 1024 sits on a bound of 1024, x_11 is
     the first beyond it."""
     plant = jd.DiscretePlant(2.0, 0.0, 0.0, 0)

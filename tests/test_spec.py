@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import json
 import math
@@ -209,7 +210,7 @@ def test_fields_are_read_only_and_replace_revalidates():
     s = spec()
     with pytest.raises(TypeError):
         s.plant["a"] = 1.0
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         s.seed = 2
     assert s.replace(seed=4).seed == 4 and s.replace(seed=4) != s
     with pytest.raises(ValueError, match="seed"):
@@ -602,7 +603,7 @@ def test_continuous_form_matches_discretize(name):
     np.testing.assert_allclose(col["gamma2"], np.asarray(reference.gamma2), rtol=1e-12, atol=1e-15)
     if name == "base":  # the same computation compiled: bit for bit
         compiled = jax.jit(zoh)(col["a"], col["b"], col["tau"], s.T)
-        for k, v in zip(("phi", "gamma1", "gamma2", "d"), compiled):
+        for k, v in zip(("phi", "gamma1", "gamma2", "d"), compiled, strict=True):
             np.testing.assert_array_equal(col[k], np.asarray(v), err_msg=k)
 
 

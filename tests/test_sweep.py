@@ -62,8 +62,24 @@ def baseline():
 def test_columns_cover_every_draw_once_with_parameters_and_metrics(baseline):
     cols = baseline.columns
     np.testing.assert_array_equal(cols["draw"], np.arange(40))
-    for name in ("a", "b", "tau", "phi", "gamma1", "gamma2", "d", "p", "x0", "settle_step", "outcome", "peak_ratio",
-                 "n_projection", "n_lyapunov_increase", "final_theta_error", "representable"):
+    for name in (
+        "a",
+        "b",
+        "tau",
+        "phi",
+        "gamma1",
+        "gamma2",
+        "d",
+        "p",
+        "x0",
+        "settle_step",
+        "outcome",
+        "peak_ratio",
+        "n_projection",
+        "n_lyapunov_increase",
+        "final_theta_error",
+        "representable",
+    ):
         assert cols[name].shape == (40,), name
     plant = jd.discretize(cols["a"], cols["b"], cols["tau"], 0.1)
     np.testing.assert_allclose(cols["gamma1"], plant.gamma1, rtol=1e-11)
@@ -99,9 +115,12 @@ def test_keep_trajectories_are_those_of_the_kept_draws():
     np.testing.assert_array_equal(traj["draw"], [3, 17])
     cols = results.columns
     for row, i in enumerate((3, 17)):
-        one = jd.simulate(jd.DiscretePlant(cols["phi"][i], cols["gamma1"][i], cols["gamma2"][i], cols["d"][i]),
-                          jd.RegulatorConfig(int(cols["p"][i]), cols["phi_min"][i], cols["gamma_min"][i], P0=cols["P0"][i]),
-                          cols["x0"][i], 120)
+        one = jd.simulate(
+            jd.DiscretePlant(cols["phi"][i], cols["gamma1"][i], cols["gamma2"][i], cols["d"][i]),
+            jd.RegulatorConfig(int(cols["p"][i]), cols["phi_min"][i], cols["gamma_min"][i], P0=cols["P0"][i]),
+            cols["x0"][i],
+            120,
+        )
         np.testing.assert_allclose(traj["x"][row], one.x, rtol=1e-12, atol=1e-300)
 
 
@@ -135,10 +154,19 @@ def test_corrupt_or_foreign_chunk_is_recomputed(tmp_path, baseline):
     assert resumed.metadata["chunk_size"] == 7
 
 
-@pytest.mark.parametrize("n_draws, n_devices, expected", [
-    (1, 1, 64), (64, 1, 64), (65, 1, 128), (40, 2, 64), (300, 2, 192), (3000, 2, 768), (10**4, 2, 1024),
-    (10**6, 1, 1024),
-])
+@pytest.mark.parametrize(
+    "n_draws, n_devices, expected",
+    [
+        (1, 1, 64),
+        (64, 1, 64),
+        (65, 1, 128),
+        (40, 2, 64),
+        (300, 2, 192),
+        (3000, 2, 768),
+        (10**4, 2, 1024),
+        (10**6, 1, 1024),
+    ],
+)
 def test_default_chunk_is_whole_blocks_and_wastes_less_than_a_block_per_call(n_draws, n_devices, expected):
     chunk = sweep.default_chunk_size(n_draws, n_devices)
     assert chunk == expected and chunk % BLOCK == 0 and chunk <= sweep.DEFAULT_CHUNK
@@ -182,8 +210,13 @@ def test_merge_refuses_missing_draws(tmp_path):
 
 
 def cli(*args, **kwargs):
-    return subprocess.Popen([sys.executable, "-m", "jaxdelay", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxdelay", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
 
 
 def test_sweep_killed_mid_run_resumes_to_the_same_results(tmp_path):
@@ -218,8 +251,23 @@ def test_two_processes_on_the_distributed_runtime(tmp_path, baseline):
     config.write_text(SPEC)
     out, port = tmp_path / "run", free_port()
     runs = [
-        cli("sweep", config, "--out", out, "--chunk-size", 7, "--devices", 1, "--no-progress",
-            "--coordinator", f"127.0.0.1:{port}", "--num-processes", 2, "--process-id", index)
+        cli(
+            "sweep",
+            config,
+            "--out",
+            out,
+            "--chunk-size",
+            7,
+            "--devices",
+            1,
+            "--no-progress",
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            2,
+            "--process-id",
+            index,
+        )
         for index in (0, 1)
     ]
     for run in runs:
@@ -237,7 +285,8 @@ def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, caps
 
     config = tmp_path / "grid.toml"
     config.write_text(
-        SPEC.replace("n_draws = 40\n", "").replace("p = { integers = [1, 8] }", "")
+        SPEC.replace("n_draws = 40\n", "")
+        .replace("p = { integers = [1, 8] }", "")
         .replace("tau = { uniform = [0.0, 0.8] }", "delay_fraction = { uniform = [0.0, 1.0] }")
         + "\n[grid]\nreplicates = 4\np = [1, 2, 3]\nd = [0, 1, 2, 3]\n"
     )
@@ -257,9 +306,15 @@ def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, caps
 def test_a_second_sweep_with_the_same_shapes_does_not_compile_again(baseline):
     spec = small_spec(seed=99)  # other draws, same shapes as the baseline's spec
     jd.run_sweep(spec, chunk_size=7, devices=1, progress=False)
-    compiled = engine.sharded_metrics.cache_info().currsize, engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    compiled = (
+        engine.sharded_metrics.cache_info().currsize,
+        engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size(),
+    )
     jd.run_sweep(small_spec(seed=100), chunk_size=7, devices=1, progress=False)
-    again = engine.sharded_metrics.cache_info().currsize, engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size()
+    again = (
+        engine.sharded_metrics.cache_info().currsize,
+        engine.Engine(spec, 7, [jax.devices()[0]]).metrics._cache_size(),
+    )
     assert again == compiled
     # Another chunk size that needs the same number of blocks per call runs the same compiled kernel.
     jd.run_sweep(spec, chunk_size=BLOCK - 1, devices=1, progress=False)
@@ -285,9 +340,20 @@ def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
             assert len(entries()) > len(before), "the first run stores its compiled kernels"
         else:
             assert entries() == before, "the second run reuses them and stores nothing new"
-    assert_same_columns(load_results(tmp_path / "first" / "results.npz"), load_results(tmp_path / "second" / "results.npz"))
-    disabled = cli("sweep", config, "--out", tmp_path / "third", "--devices", 1, "--no-progress", "--no-compile-cache",
-                   env={**env, "JAXDELAY_CACHE_DIR": str(tmp_path / "unused")})
+    assert_same_columns(
+        load_results(tmp_path / "first" / "results.npz"), load_results(tmp_path / "second" / "results.npz")
+    )
+    disabled = cli(
+        "sweep",
+        config,
+        "--out",
+        tmp_path / "third",
+        "--devices",
+        1,
+        "--no-progress",
+        "--no-compile-cache",
+        env={**env, "JAXDELAY_CACHE_DIR": str(tmp_path / "unused")},
+    )
     _, stderr = disabled.communicate(timeout=300)
     assert disabled.returncode == 0, stderr
     assert not (tmp_path / "unused").exists()

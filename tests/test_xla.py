@@ -17,17 +17,26 @@ def test_this_test_process_runs_with_the_settings():
     assert f"--xla_backend_extra_options={THRESHOLD}" in os.environ["XLA_FLAGS"].split()
 
 
-@pytest.mark.parametrize("flags, expected", [
-    ("", f"--xla_backend_extra_options={THRESHOLD}"),
-    ("--xla_force_host_platform_device_count=2",
-     f"--xla_force_host_platform_device_count=2 --xla_backend_extra_options={THRESHOLD}"),
-    # the user's own threshold wins
-    ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0",
-     "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"),
-    # other backend options are kept: the threshold joins the map
-    ("--xla_backend_extra_options=xla_cpu_fold_all_constants=true",
-     f"--xla_backend_extra_options=xla_cpu_fold_all_constants=true,{THRESHOLD}"),
-])
+@pytest.mark.parametrize(
+    "flags, expected",
+    [
+        ("", f"--xla_backend_extra_options={THRESHOLD}"),
+        (
+            "--xla_force_host_platform_device_count=2",
+            f"--xla_force_host_platform_device_count=2 --xla_backend_extra_options={THRESHOLD}",
+        ),
+        # the user's own threshold wins
+        (
+            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0",
+            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0",
+        ),
+        # other backend options are kept: the threshold joins the map
+        (
+            "--xla_backend_extra_options=xla_cpu_fold_all_constants=true",
+            f"--xla_backend_extra_options=xla_cpu_fold_all_constants=true,{THRESHOLD}",
+        ),
+    ],
+)
 def test_the_threshold_is_added_only_where_the_user_has_none(flags, expected):
     assert _xla.with_threshold(flags) == expected
     assert _xla.with_threshold(expected) == expected  # idempotent: importing twice adds nothing
@@ -45,8 +54,10 @@ def test_opt_out_leaves_xla_flags_untouched():
 
 
 def test_importing_after_jax_computed_warns_and_changes_nothing():
-    code = ("import os, warnings, jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
-            "with warnings.catch_warnings(record=True) as caught:\n"
-            "    warnings.simplefilter('always'); import jaxdelay\n"
-            "print(os.environ.get('XLA_FLAGS')); print(any('imported after JAX' in str(w.message) for w in caught))")
+    code = (
+        "import os, warnings, jax.numpy as jnp; jnp.ones(2).block_until_ready()\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always'); import jaxdelay\n"
+        "print(os.environ.get('XLA_FLAGS')); print(any('imported after JAX' in str(w.message) for w in caught))"
+    )
     assert _import_in_subprocess(code).stdout.split() == ["None", "True"]

@@ -19,12 +19,21 @@ __all__ = ["OUTCOME_CONSTANTS", "Predicate", "parse_predicate"]
 
 
 _BINARY = {
-    ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply, ast.Div: np.true_divide,
-    ast.FloorDiv: np.floor_divide, ast.Mod: np.mod, ast.Pow: np.power,
+    ast.Add: np.add,
+    ast.Sub: np.subtract,
+    ast.Mult: np.multiply,
+    ast.Div: np.true_divide,
+    ast.FloorDiv: np.floor_divide,
+    ast.Mod: np.mod,
+    ast.Pow: np.power,
 }
 _COMPARE = {
-    ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge,
-    ast.Eq: operator.eq, ast.NotEq: operator.ne,
+    ast.Lt: operator.lt,
+    ast.LtE: operator.le,
+    ast.Gt: operator.gt,
+    ast.GtE: operator.ge,
+    ast.Eq: operator.eq,
+    ast.NotEq: operator.ne,
 }
 _UNARY = {ast.USub: np.negative, ast.UAdd: np.positive, ast.Not: np.logical_not}
 #: Names a predicate may use besides the columns: each outcome's index (``outcome == diverged``).
@@ -35,8 +44,12 @@ _MAX_DEPTH = 50
 
 def _describe(node: ast.AST) -> str:
     kinds = {
-        ast.Attribute: "attribute access", ast.Call: "function calls", ast.Subscript: "subscripts",
-        ast.Lambda: "lambdas", ast.IfExp: "conditional expressions", ast.NamedExpr: "assignments",
+        ast.Attribute: "attribute access",
+        ast.Call: "function calls",
+        ast.Subscript: "subscripts",
+        ast.Lambda: "lambdas",
+        ast.IfExp: "conditional expressions",
+        ast.NamedExpr: "assignments",
         ast.Starred: "starred expressions",
     }
     for kind, text in kinds.items():
@@ -170,11 +183,14 @@ def parse_predicate(text: str, names=None) -> Predicate:
             return None
         if isinstance(node, ast.Constant):
             raise ValueError(f"requirement {text!r}: only numbers are allowed as constants, got {node.value!r}")
-        raise ValueError(f"requirement {text!r}: {_describe(node)} are not allowed (only column names, numbers, "
-                         "arithmetic, comparisons and and/or/not)")
+        raise ValueError(
+            f"requirement {text!r}: {_describe(node)} are not allowed (only column names, numbers, "
+            "arithmetic, comparisons and and/or/not)"
+        )
 
     check(tree, 0)
     if not _boolean(tree.body):
-        raise ValueError(f"requirement {text!r} must be a comparison (or comparisons joined by and/or/not), "
-                         "not a number")
+        raise ValueError(
+            f"requirement {text!r} must be a comparison (or comparisons joined by and/or/not), not a number"
+        )
     return Predicate(text.strip(), tree, frozenset(used))

@@ -15,9 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Mapping
-from functools import partial
 
-import jax
 import numpy as np
 
 from jaxdelay.falsify.predicate import parse_predicate
@@ -60,8 +58,14 @@ def _fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | Non
     regulator = {k: values[k] for k in _REGULATOR_NAMES if k not in axes}
     if base.theta0 is not None:
         regulator["theta0"] = list(base.theta0)
-    mapping = {"seed": base.seed, "n_steps": base.n_steps, "T": base.T, "plant": plant, "regulator": regulator,
-               "metrics": dict(base.metrics)}
+    mapping = {
+        "seed": base.seed,
+        "n_steps": base.n_steps,
+        "T": base.T,
+        "plant": plant,
+        "regulator": regulator,
+        "metrics": dict(base.metrics),
+    }
     if "x0" not in axes:
         mapping["x0"] = values["x0"]
     if axes:
@@ -95,8 +99,13 @@ def _admits(name: str, v) -> bool:
 
 
 #: Settings whose paper default counts as simpler than any other value while shrinking.
-_DEFAULTS = {"phi_min": paper.PHI_MIN, "gamma_min": paper.GAMMA_MIN, "P0": paper.P0, "gamma2": 0.0,
-             "delay_fraction": 0.0}
+_DEFAULTS = {
+    "phi_min": paper.PHI_MIN,
+    "gamma_min": paper.GAMMA_MIN,
+    "P0": paper.P0,
+    "gamma2": 0.0,
+    "delay_fraction": 0.0,
+}
 
 
 def _float_candidates(name: str, v: float) -> list[float]:
@@ -229,8 +238,10 @@ def _as_predicate(requirement, column_types: Mapping[str, np.dtype]) -> tuple[Ca
             value = np.asarray(requirement(dict(columns)))
             n = len(next(iter(columns.values())))
             if value.shape not in ((n,), ()) or value.dtype != np.bool_:
-                raise ValueError(f"requirement {name} must return a boolean array of shape ({n},), got "
-                                 f"{value.dtype} of shape {value.shape}")
+                raise ValueError(
+                    f"requirement {name} must return a boolean array of shape ({n},), got "
+                    f"{value.dtype} of shape {value.shape}"
+                )
             return np.broadcast_to(value, (n,))
 
         # A first check on empty columns of the right names and dtypes, before anything runs; a callable
@@ -309,6 +320,7 @@ class _Shrinker:
 
             def score(case, names=tuple(names)):
                 return (sum(_simplicity(name, case[name]) for name in names), case["k0"])
+
         axes = {name: [c for c in candidates if _in_region(self.spec, name, c)] for name, candidates in axes.items()}
         return {k: v for k, v in axes.items() if len(v) > 1}, score
 
@@ -345,7 +357,7 @@ def _in_region(spec: SweepSpec, name: str, value) -> bool:
     setting = table[name]
     if not isinstance(setting, Mapping):
         return value == setting
-    (kind, args), = setting.items()
+    ((kind, args),) = setting.items()
     if kind == "choice":
         return value in args
     return args[0] <= value <= args[1]
@@ -358,8 +370,15 @@ def _simplicity(name: str, v) -> float:
     return float(_sig_digits(float(v)))
 
 
-def falsify(spec: SweepSpec, predicate, *, max_draws: int = 10_000, shrink: bool = True,
-            max_shrink_runs: int = 8, devices: int = 1) -> FalsifyResult:
+def falsify(
+    spec: SweepSpec,
+    predicate,
+    *,
+    max_draws: int = 10_000,
+    shrink: bool = True,
+    max_shrink_runs: int = 8,
+    devices: int = 1,
+) -> FalsifyResult:
     """Search a spec's region for draws that violate ``predicate``, and shrink the first one found.
 
     Args:
@@ -414,5 +433,6 @@ def falsify(spec: SweepSpec, predicate, *, max_draws: int = 10_000, shrink: bool
     metric_names = [k for k in row if k not in values and k not in ("draw", "cell")]
     counterexample = {**values, **{k: row[k] for k in metric_names}}
     counterexample["outcome_name"] = OUTCOMES[int(row["outcome"])]
-    return FalsifyResult(text, len(results), results, failures, first, counterexample, counterexample_spec, runs,
-                         reproduced)
+    return FalsifyResult(
+        text, len(results), results, failures, first, counterexample, counterexample_spec, runs, reproduced
+    )

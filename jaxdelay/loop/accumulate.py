@@ -91,15 +91,25 @@ def init(x0, scenario) -> Accumulator:
     """Accumulators of ``x0``'s shape: one per draw (``()`` for one draw, ``(B,)`` batch-last)."""
     zero_f, zero_i, false = jnp.zeros_like(x0), jnp.zeros(x0.shape, jnp.int64), jnp.zeros(x0.shape, bool)
     return Accumulator(
-        alive=~false, diverge_step=zero_i - 1, non_finite=false, last_violation=zero_i - 1,
-        peak_abs_x=zero_f, peak_abs_u=zero_f, final_abs_x=zero_f, n_projection=zero_i, n_lyapunov_increase=zero_i,
-        max_lyapunov_increase=zero_f, V_prev=zero_f, theta_error=zero_f,
+        alive=~false,
+        diverge_step=zero_i - 1,
+        non_finite=false,
+        last_violation=zero_i - 1,
+        peak_abs_x=zero_f,
+        peak_abs_u=zero_f,
+        final_abs_x=zero_f,
+        n_projection=zero_i,
+        n_lyapunov_increase=zero_i,
+        max_lyapunov_increase=zero_f,
+        V_prev=zero_f,
+        theta_error=zero_f,
         n_saturated=zero_i if scenario.saturation else None,
     )
 
 
-def update(acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings,
-           clipped=None) -> Accumulator:
+def update(
+    acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings, clipped=None
+) -> Accumulator:
     """Fold step k's values into the accumulator (a no-op once the draw has diverged); ``clipped``: whether the
     actuator clipped ``u_k`` (with saturation)."""
     abs_x = jnp.abs(info.x)

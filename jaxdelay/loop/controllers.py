@@ -46,7 +46,8 @@ theta; ``fixed_delay_rls`` places its 3 estimates at ``phi``, ``psi_{d_hat}``, `
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -244,12 +245,16 @@ def _fixed_init(params, start, stress, scenario, memory):
         P = (jnp.eye(3).reshape(3, 3, *batch_axes) + jnp.zeros_like(x0), start.P0[0, 0] * jnp.ones((3, *x0.shape)))
     else:
         P = start.P0[0, 0] * jnp.eye(3).reshape(3, 3, *batch_axes)
-    return FixedDelayState(theta=theta, P=P, regressor=jnp.zeros_like(guess), u_past=jnp.zeros((memory, *x0.shape), x0.dtype))
+    return FixedDelayState(
+        theta=theta, P=P, regressor=jnp.zeros_like(guess), u_past=jnp.zeros((memory, *x0.shape), x0.dtype)
+    )
 
 
 def _fixed_step(params, stress, scenario, state, x_seen, k):
     error = x_seen - reg.ordered_dot(state.theta, state.regressor)  # prediction error of the 3-parameter model
-    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](state.theta, state.P, state.regressor, error)  # (17) w/o L, (18)
+    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](
+        state.theta, state.P, state.regressor, error
+    )  # (17) w/o L, (18)
     adapt = k > params.k0
     phi_hat = jnp.maximum(theta_rls[0], params.phi_min)
     guarded_phi = phi_hat != theta_rls[0]
@@ -263,8 +268,13 @@ def _fixed_step(params, stress, scenario, state, x_seen, k):
     u = -phi_hat * z / jnp.maximum(denominator, floor)
     history = _shift(u, state.u_past)
     regressor = jnp.stack([x_seen, gather(history, stress.d_hat), gather(history, stress.d_hat + 1)])
-    info = ControlInfo(eta=z, eta_hat=z, theta_hat=_theta_coordinates(phi_hat, g1_hat, g2_hat, stress.d_hat, params.mask),
-                       V=jnp.zeros_like(z), projected=(adapt & guarded_phi) | guarded_den)
+    info = ControlInfo(
+        eta=z,
+        eta_hat=z,
+        theta_hat=_theta_coordinates(phi_hat, g1_hat, g2_hat, stress.d_hat, params.mask),
+        V=jnp.zeros_like(z),
+        projected=(adapt & guarded_phi) | guarded_den,
+    )
     return FixedDelayState(theta=theta, P=P, regressor=regressor, u_past=history), u, info
 
 

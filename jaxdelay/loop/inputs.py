@@ -60,9 +60,19 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, 
     """
     per_draw = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "k0")
     n_draws = max(np.size(columns[name]) for name in per_draw + (("P0",) if np.ndim(columns["P0"]) <= 1 else ()))
-    draws = {name: np.broadcast_to(np.asarray(columns[name]), (n_draws,)) for name in ("phi", "gamma1", "gamma2", "d", "x0")}
-    settings = padded_settings(n_draws, n, p=columns["p"], phi_min=columns["phi_min"], gamma_min=columns["gamma_min"],
-                               P0=columns["P0"], k0=columns["k0"], theta0=theta0)
+    draws = {
+        name: np.broadcast_to(np.asarray(columns[name]), (n_draws,)) for name in ("phi", "gamma1", "gamma2", "d", "x0")
+    }
+    settings = padded_settings(
+        n_draws,
+        n,
+        p=columns["p"],
+        phi_min=columns["phi_min"],
+        gamma_min=columns["gamma_min"],
+        P0=columns["P0"],
+        k0=columns["k0"],
+        theta0=theta0,
+    )
     params = DrawParams(
         phi=draws["phi"],
         gamma1=draws["gamma1"],
@@ -76,14 +86,18 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, 
         representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
     )
     start = Start(
-        x0=draws["x0"], P0=settings["P0"], P0_inv=settings["P0_inv"], theta0=settings["theta0"],
+        x0=draws["x0"],
+        P0=settings["P0"],
+        P0_inv=settings["P0_inv"],
+        theta0=settings["theta0"],
         factors0=_initial_factors(columns["P0"], settings["P0"]) if rls == "ud" else (),
     )
     return params, start
 
 
-def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | None = None,
-                history_length: int | None = None):
+def build_draws(
+    plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | None = None, history_length: int | None = None
+):
     """Checked, padded per-draw arrays: ``(DrawParams, Start, history_length, batch)``.
 
     ``batch`` is ``None`` when every input is a scalar (one draw). By default vectors are padded to
@@ -102,7 +116,13 @@ def build_draws(plant: DiscretePlant, config: RegulatorConfig, x0, *, n: int | N
         history_length = needed
     elif history_length < needed:
         raise ValueError(f"history_length = {history_length} cannot hold the inputs of d = {needed - 2}")
-    columns = {**fields, "p": config.p, "phi_min": config.phi_min, "gamma_min": config.gamma_min, "P0": config.P0,
-               "k0": config.k0}
+    columns = {
+        **fields,
+        "p": config.p,
+        "phi_min": config.phi_min,
+        "gamma_min": config.gamma_min,
+        "P0": config.P0,
+        "k0": config.k0,
+    }
     params, start = draw_inputs(columns, n=n, rls=config.rls, theta0=config.theta0)
     return params, start, history_length, batch

@@ -27,8 +27,9 @@ from jaxdelay.options import Scenario
 __all__ = ["batch_metrics", "initial_state", "plant_step", "rollout", "rollout_batch", "rollout_metrics", "step"]
 
 
-def initial_state(params: DrawParams, start: Start, stress: StressParams | None, scenario: Scenario,
-                  history_length: int) -> LoopState:
+def initial_state(
+    params: DrawParams, start: Start, stress: StressParams | None, scenario: Scenario, history_length: int
+) -> LoopState:
     """The state before step 0: the controller's initial state, a plant at ``x0`` with zero input history."""
     x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
     memory = max(history_length, params.mask.shape[0])
@@ -41,7 +42,9 @@ def initial_state(params: DrawParams, start: Start, stress: StressParams | None,
 def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
     """The plant (5): ``x_{k+1} = phi x_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``."""
     history = jnp.concatenate([u[None], plant.u_history[:-1]])  # [u_k, u_{k-1}, ...]
-    x_next = params.phi * plant.x + params.gamma1 * gather(history, params.d) + params.gamma2 * gather(history, params.d + 1)
+    x_next = (
+        params.phi * plant.x + params.gamma1 * gather(history, params.d) + params.gamma2 * gather(history, params.d + 1)
+    )
     return PlantState(x=x_next, u_history=history)
 
 
@@ -51,8 +54,9 @@ def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, st
     ``w`` is this step's standard normal (read only with noise); the clip flag is None without saturation."""
     x = state.plant.x
     x_seen = stresses.measured(x, stress, w, scenario)
-    controller, commanded, ci = CONTROLLERS[scenario.controller].step(params, stress, scenario, state.controller,
-                                                                      x_seen, state.k)
+    controller, commanded, ci = CONTROLLERS[scenario.controller].step(
+        params, stress, scenario, state.controller, x_seen, state.k
+    )
     u, clipped = stresses.actuated(commanded, stress, scenario)
     plant = plant_step(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
     info = StepInfo(x=x, u=u, eta=ci.eta, eta_hat=ci.eta_hat, theta_hat=ci.theta_hat, V=ci.V, projected=ci.projected)
@@ -64,17 +68,36 @@ def _noise(stress, scenario: Scenario, n_steps: int):
     return stresses.standard_normals(stress.noise_key, n_steps) if scenario.noise else None
 
 
-def rollout(params: DrawParams, start: Start, stress: StressParams | None, *, n_steps: int, history_length: int,
-            scenario: Scenario) -> StepInfo:
+def rollout(
+    params: DrawParams,
+    start: Start,
+    stress: StressParams | None,
+    *,
+    n_steps: int,
+    history_length: int,
+    scenario: Scenario,
+) -> StepInfo:
     """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis."""
     init = initial_state(params, start, stress, scenario, history_length)
-    _, info = jax.lax.scan(lambda state, w: step(params, stress, scenario, state, w)[:2], init,
-                           _noise(stress, scenario, n_steps), length=n_steps)
+    _, info = jax.lax.scan(
+        lambda state, w: step(params, stress, scenario, state, w)[:2],
+        init,
+        _noise(stress, scenario, n_steps),
+        length=n_steps,
+    )
     return info
 
 
-def rollout_metrics(params: DrawParams, start: Start, stress: StressParams | None, *, n_steps: int,
-                    history_length: int, settings: accumulate.MetricSettings, scenario: Scenario) -> dict[str, jax.Array]:
+def rollout_metrics(
+    params: DrawParams,
+    start: Start,
+    stress: StressParams | None,
+    *,
+    n_steps: int,
+    history_length: int,
+    settings: accumulate.MetricSettings,
+    scenario: Scenario,
+) -> dict[str, jax.Array]:
     """Run one draw for ``n_steps`` steps and return its metrics (``jaxdelay.loop.accumulate``), keeping no
     trajectory."""
     init = initial_state(params, start, stress, scenario, history_length)
@@ -86,20 +109,24 @@ def rollout_metrics(params: DrawParams, start: Start, stress: StressParams | Non
         advanced, info, clipped = step(params, stress, scenario, loop, w)
         return (advanced, accumulate.update(acc, info, loop.k, threshold, params, settings, clipped)), None
 
-    (_, acc), _ = jax.lax.scan(body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps),
-                               length=n_steps)
+    (_, acc), _ = jax.lax.scan(
+        body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps), length=n_steps
+    )
     return accumulate.finish(acc, x0, n_steps, params, scenario)
 
 
-def batch_metrics(params, start, stress, *, n_steps: int, history_length: int, settings: accumulate.MetricSettings,
-                  scenario: Scenario):
+def batch_metrics(
+    params, start, stress, *, n_steps: int, history_length: int, settings: accumulate.MetricSettings, scenario: Scenario
+):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep engine jits and shards it)."""
-    return batched(partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
-                           scenario=scenario))(params, start, stress)
+    return batched(
+        partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings, scenario=scenario)
+    )(params, start, stress)
 
 
 @partial(jax.jit, static_argnames=("n_steps", "history_length", "scenario"))
 def rollout_batch(params, start, stress, *, n_steps: int, history_length: int, scenario: Scenario) -> StepInfo:
     """``rollout`` over a leading draw axis, compiled once per shape and scenario; outputs ``(draws, steps, ...)``."""
     return batched(partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario))(
-        params, start, stress)
+        params, start, stress
+    )

@@ -44,8 +44,9 @@ class Trajectory(StepInfo):
     __slots__ = ()
 
 
-def _stress_values(n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous,
-                   delay_change_step, d_after):
+def _stress_values(
+    n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous, delay_change_step, d_after
+):
     """Checked per-draw stress values and which stresses are on: ``(values, flags)``."""
     values, flags = {}, {}
     if (delay_change_step is None) != (d_after is None):
@@ -57,8 +58,11 @@ def _stress_values(n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, 
     if np.any(np.asarray(noise_std) != 0):
         values["noise_std"] = _validate.non_negative("noise_std", noise_std)
         flags["noise"] = True
-        values["noise_key"] = np.asarray(jax.vmap(lambda j: jax.random.key_data(
-            jax.random.fold_in(jax.random.key(noise_seed), j)))(jnp.arange(n_draws)))
+        values["noise_key"] = np.asarray(
+            jax.vmap(lambda j: jax.random.key_data(jax.random.fold_in(jax.random.key(noise_seed), j)))(
+                jnp.arange(n_draws)
+            )
+        )
     if np.any(np.asarray(u_max) != np.inf):
         u = np.asarray(u_max, np.float64)
         if np.any(~(u > 0)):
@@ -68,7 +72,10 @@ def _stress_values(n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, 
     if np.any(np.asarray(drift) != 0):
         if continuous is None:
             raise ValueError("drift needs continuous = (a, b, tau, T), the plant (4) sampled to plant")
-        values.update({name: _validate.as_float_array(name, v) for name, v in zip(("a", "b", "tau", "T"), continuous)})
+        names = ("a", "b", "tau", "T")
+        if len(continuous) != len(names):
+            raise ValueError(f"continuous must be (a, b, tau, T), got {continuous!r}")
+        values.update({name: _validate.as_float_array(name, v) for name, v in zip(names, continuous, strict=True)})
         values["drift"] = _validate.as_float_array("drift", drift)
         flags["drift"] = True
     if controller == "fixed_delay_rls":
@@ -81,9 +88,22 @@ def _stress_values(n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, 
     return values, flags
 
 
-def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int, *, controller: str = "paper",
-             d_hat=None, noise_std=0.0, noise_seed: int = 0, u_max=np.inf, drift=0.0, continuous=None,
-             delay_change_step=None, d_after=None) -> Trajectory:
+def simulate(
+    plant: DiscretePlant,
+    config: RegulatorConfig,
+    x0,
+    n_steps: int,
+    *,
+    controller: str = "paper",
+    d_hat=None,
+    noise_std=0.0,
+    noise_seed: int = 0,
+    u_max=np.inf,
+    drift=0.0,
+    continuous=None,
+    delay_change_step=None,
+    d_after=None,
+) -> Trajectory:
     """Run a plant (or a batch of plants) in the closed loop for ``n_steps`` steps.
 
     Args:
@@ -124,13 +144,27 @@ def simulate(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int, *,
         history = max(history, int(np.max(_validate.non_negative_int("d_after", d_after))) + 2)
     params, start, history_length, batch = build_draws(plant, config, x0, history_length=history)
     n_draws = params.phi.shape[0]
-    values, flags = _stress_values(n_draws, controller, d_hat, np.broadcast_to(config.p, (n_draws,)), noise_std,
-                                   noise_seed, u_max, drift, continuous, delay_change_step, d_after)
+    values, flags = _stress_values(
+        n_draws,
+        controller,
+        d_hat,
+        np.broadcast_to(config.p, (n_draws,)),
+        noise_std,
+        noise_seed,
+        u_max,
+        drift,
+        continuous,
+        delay_change_step,
+        d_after,
+    )
     scenario = Scenario(controller=controller, options=config.options, **flags)
     stress = stress_params(n_draws, **values) if scenario.needs_stress_params else None
     with np.errstate(all="ignore"):
-        info = jax.device_get(kernel.rollout_batch(params, start, stress, n_steps=int(steps),
-                                                   history_length=history_length, scenario=scenario))
+        info = jax.device_get(
+            kernel.rollout_batch(
+                params, start, stress, n_steps=int(steps), history_length=history_length, scenario=scenario
+            )
+        )
     if batch is None:
         info = jax.tree.map(lambda a: a[0], info)
     return Trajectory(*info)

@@ -82,8 +82,19 @@ def noise_keys(seed: int, draw_key_id: int, indices) -> np.ndarray:
     return np.asarray(fold(jnp.asarray(indices, jnp.int64)))
 
 
-_STRESS_DEFAULTS = dict(d_hat=0, noise_std=0.0, noise_key=np.zeros(2, np.uint32), u_max=np.inf, drift=0.0, a=0.0,
-                        b=0.0, tau=0.0, T=1.0, change_step=NEVER, d_after=0)
+_STRESS_DEFAULTS = dict(
+    d_hat=0,
+    noise_std=0.0,
+    noise_key=np.zeros(2, np.uint32),
+    u_max=np.inf,
+    drift=0.0,
+    a=0.0,
+    b=0.0,
+    tau=0.0,
+    T=1.0,
+    change_step=NEVER,
+    d_after=0,
+)
 _INTEGER_FIELDS = ("d_hat", "change_step", "d_after")
 
 

@@ -100,8 +100,16 @@ class RegulatorConfig:
             n = self.p_max + 3
         elif n < self.p_max + 3:
             raise ValueError(f"padded length n = {n} is shorter than p_max + 3 = {self.p_max + 3}")
-        return padded_settings(n_draws, n, p=self.p, phi_min=self.phi_min, gamma_min=self.gamma_min, P0=self.P0,
-                               k0=self.k0, theta0=self.theta0)
+        return padded_settings(
+            n_draws,
+            n,
+            p=self.p,
+            phi_min=self.phi_min,
+            gamma_min=self.gamma_min,
+            P0=self.P0,
+            k0=self.k0,
+            theta0=self.theta0,
+        )
 
 
 def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, theta0=None) -> dict[str, np.ndarray]:

@@ -5,8 +5,21 @@ from __future__ import annotations
 from jaxdelay.model.config import PAPER_THETA0_PHI, PAPER_THETA0_PSI, RegulatorConfig
 from jaxdelay.model.plant import DiscretePlant
 
-__all__ = ["CASES", "GAMMA1", "GAMMA2", "GAMMA_MIN", "K0", "P0", "PHI", "PHI_MIN", "THETA0_PHI", "THETA0_PSI", "X0",
-           "config", "plant"]
+__all__ = [
+    "CASES",
+    "GAMMA1",
+    "GAMMA2",
+    "GAMMA_MIN",
+    "K0",
+    "P0",
+    "PHI",
+    "PHI_MIN",
+    "THETA0_PHI",
+    "THETA0_PSI",
+    "X0",
+    "config",
+    "plant",
+]
 
 #: Plant (45): ``x[k+1] = 1.05 x[k] + 1.0 u[k-d] + 1.1 u[k-d-1]``: unstable (phi > 1) with a
 #: sampled zero at -1.1, outside the unit circle.

@@ -106,9 +106,7 @@ def discretize(a, b, tau, T) -> DiscretePlant:
     plant = zoh(**fields)
     for name in ("phi", "gamma1", "gamma2"):
         if not np.all(np.isfinite(np.asarray(getattr(plant, name)))):
-            raise ValueError(
-                f"{name} overflows float64: a * T (phi = exp(a T), needs a * T < 709) or b is too large"
-            )
+            raise ValueError(f"{name} overflows float64: a * T (phi = exp(a T), needs a * T < 709) or b is too large")
     return plant
 
 

@@ -131,7 +131,8 @@ def betas(theta):
 
 
 def state_substitution(x, beta, zeta_prev):
-    """``x_k + sum_{i=1}^{p+1} beta_i u_{k-i}``: eta_k of (8) with ``beta_hat_{k-1}``, eta_hat_k of (9) with ``beta_hat_k``.
+    """``x_k + sum_{i=1}^{p+1} beta_i u_{k-i}``: eta_k of (8) with ``beta_hat_{k-1}``, eta_hat_k of (9) with
+    ``beta_hat_k``.
 
     ``zeta_prev = zeta_{k-1} = [x_{k-1}, u_{k-1}, u_{k-2}, ...]`` holds ``u_{k-i}`` at index ``i``.
     """

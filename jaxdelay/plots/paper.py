@@ -67,8 +67,8 @@ def settings_title(*, p, d, x0, P0, theta0, phi_min, gamma_min) -> str:
     ``d`` is one delay or a sequence (shown as ``d = 0..5`` when consecutive); ``theta0 = None`` is the
     paper's ``[0.1, 0.4, ..., 0.4]``; a scalar ``P0`` is shown as ``P0 I``.
 
-    >>> settings_title(p=5, d=range(6), x0=2.0, P0=5.0, theta0=None, phi_min=0.5, gamma_min=0.01)
-    '$p$ = 5, $d$ = 0..5, $x_0$ = 2, $P_0$ = 5 I, $\\hat\\theta_0$ = [0.1, 0.4, ..., 0.4], $\\phi_{min}$ = 0.5, $\\gamma_{min}$ = 0.01'
+    >>> settings_title(p=5, d=range(6), x0=2.0, P0=5.0, theta0=None, phi_min=0.5, gamma_min=0.01)  # doctest: +ELLIPSIS
+    '$p$ = 5, $d$ = 0..5, $x_0$ = 2, $P_0$ = 5 I, $\\hat\\theta_0$ = [0.1, 0.4, ..., 0.4], ...'
     """
     delays = _fmt_delays(d).replace("d =", "$d$ =")
     return (

@@ -46,10 +46,15 @@ _RATE_CONFIDENCE = 0.95
 # from 0), "rate" (linear on [0, 1]) or "ratio" (log). "failure_rate" is 1 - converged_rate.
 _HEATMAP = {
     "settle_median": (
-        "step", "Median settling step", "settling step (median over converged draws)", "no converged draw"
+        "step",
+        "Median settling step",
+        "settling step (median over converged draws)",
+        "no converged draw",
     ),
     "settle_p90": (
-        "step", "90th-percentile settling step", "settling step (90th percentile over converged draws)",
+        "step",
+        "90th-percentile settling step",
+        "settling step (90th percentile over converged draws)",
         "no converged draw",
     ),
     "converged_rate": ("rate", "Converged rate", "converged (fraction of draws)", "no draws"),
@@ -58,10 +63,15 @@ _HEATMAP = {
     "diverged_rate": ("rate", "Diverged rate", "diverged (fraction of draws)", "no draws"),
     "non_finite_rate": ("rate", "Non-finite rate", "non-finite (fraction of draws)", "no draws"),
     "peak_ratio_median": (
-        "ratio", "Median peak ratio", r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (median, log scale)", "no peak_ratio data"
+        "ratio",
+        "Median peak ratio",
+        r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (median, log scale)",
+        "no peak_ratio data",
     ),
     "peak_ratio_p90": (
-        "ratio", "90th-percentile peak ratio", r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (90th percentile, log scale)",
+        "ratio",
+        "90th-percentile peak ratio",
+        r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (90th percentile, log scale)",
         "no peak_ratio data",
     ),
 }
@@ -103,9 +113,9 @@ def _bound_segments(yvals, xvals, x: str, y: str):
     p, d = (yy, xx) if y == "p" else (xx, yy)
     beyond = d > p
     segments = []
-    for i, j in zip(*np.nonzero(beyond[:, 1:] != beyond[:, :-1])):
+    for i, j in zip(*np.nonzero(beyond[:, 1:] != beyond[:, :-1]), strict=True):
         segments.append([(j + 0.5, i - 0.5), (j + 0.5, i + 0.5)])
-    for i, j in zip(*np.nonzero(beyond[1:, :] != beyond[:-1, :])):
+    for i, j in zip(*np.nonzero(beyond[1:, :] != beyond[:-1, :]), strict=True):
         segments.append([(j - 0.5, i + 0.5), (j + 0.5, i + 0.5)])
     sides = ""
     if np.all(np.diff(ys) > 0) and np.all(np.diff(xs) > 0):
@@ -117,7 +127,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     """One summary value per cell of two grid axes of a sweep, as a heatmap.
 
     Args:
-        results: a ``jaxdelay.results.Results`` on a grid of at least two axes.
+        results: a ``jaxdelay.study.results.Results`` on a grid of at least two axes.
         value: one of ``HEATMAP_VALUES``: ``"settle_median"``, ``"settle_p90"`` (settling step of the
             converged draws), ``"converged_rate"``, ``"failure_rate"`` (1 - converged rate),
             ``"not_settled_rate"``, ``"diverged_rate"``, ``"non_finite_rate"`` (fractions of draws, colour
@@ -181,20 +191,47 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     partial = kind == "step" and np.any(np.isfinite(values) & (converged < counts))
     if annotate:
         size = 9 if max(nx, ny) <= 10 else 7.5 if max(nx, ny) <= 12 else 6.5
-        for i, j in zip(*np.nonzero(np.isfinite(values))):
+        for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
             color = _text_color(cmap(norm(float(shown[i, j]))))
             # A settling quantile of a few converged draws says little: show how many it is taken over.
             below = kind == "step" and converged[i, j] < counts[i, j]
-            ax.text(j, i + (0.1 if below else 0.0), _fmt_cell(float(values[i, j]), kind), ha="center",
-                    va="center", fontsize=size, zorder=4, color=color, gid="cell-value")
+            ax.text(
+                j,
+                i + (0.1 if below else 0.0),
+                _fmt_cell(float(values[i, j]), kind),
+                ha="center",
+                va="center",
+                fontsize=size,
+                zorder=4,
+                color=color,
+                gid="cell-value",
+            )
             if below:
-                ax.text(j, i - 0.22, f"{converged[i, j]}/{counts[i, j]}", ha="center", va="center",
-                        fontsize=size - 2, zorder=4, color=color, gid="cell-count")
+                ax.text(
+                    j,
+                    i - 0.22,
+                    f"{converged[i, j]}/{counts[i, j]}",
+                    ha="center",
+                    va="center",
+                    fontsize=size - 2,
+                    zorder=4,
+                    color=color,
+                    gid="cell-count",
+                )
 
     handles = []
     if annotate and partial:
-        handles.append(Line2D([], [], ls="none", marker="$k/n$", markersize=14, color="0.25",
-                              label="small figures: converged draws / draws in the cell, where not all converged"))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                ls="none",
+                marker="$k/n$",
+                markersize=14,
+                color="0.25",
+                label="small figures: converged draws / draws in the cell, where not all converged",
+            )
+        )
     if np.any(~np.isfinite(values)):
         handles.append(Patch(label=f"no value: {missing_reason} in the cell", **_MISSING_STYLE))
     if {x, y} == {"p", "d"}:
@@ -202,8 +239,15 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         if segments:
             ax.add_collection(LineCollection(segments, colors=_BOUND_COLOR, linewidths=2.5, zorder=3, capstyle="round"))
             where = f"cells {sides} the line" if sides else "cells on the far side of the line"
-            handles.append(Line2D([], [], color=_BOUND_COLOR, lw=2.5,
-                                  label=f"d = p, the bound: {where} have d > p (delay beyond the bound)"))
+            handles.append(
+                Line2D(
+                    [],
+                    [],
+                    color=_BOUND_COLOR,
+                    lw=2.5,
+                    label=f"d = p, the bound: {where} have d > p (delay beyond the bound)",
+                )
+            )
     if handles:
         fig.legend(handles=handles, loc="outside lower center", fontsize=8, frameon=False, handlelength=2.5)
 
@@ -219,17 +263,17 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
 
 
 def plot_outcome_rates(results, *, by=None, title=None):
-    """The share of each outcome (``jaxdelay.metrics.OUTCOMES``) per value of one grouping, as stacked bars.
+    """The share of each outcome (``jaxdelay.loop.metrics.OUTCOMES``) per value of one grouping, as stacked bars.
 
     Args:
-        results: a ``jaxdelay.results.Results``.
+        results: a ``jaxdelay.study.results.Results``.
         by: ``"p - d"`` (the delay bound minus the plant delay, per draw; offered when there are ``p``
             and ``d`` columns, and the default then; negative = delay beyond the bound, shaded), a grid
             axis name, or ``"p"`` / ``"d"``. Default: ``"p - d"`` if available, else the first grid axis.
         title: figure title (suptitle).
 
     Counts come from the per-draw columns. The converged share (the bottom of each bar) carries its
-    Wilson 95% interval (``jaxdelay.stats.wilson_interval``) and each bar is labelled with its number of
+    Wilson 95% interval (``jaxdelay.study.stats.wilson_interval``) and each bar is labelled with its number of
     draws.
 
     Returns:
@@ -254,14 +298,30 @@ def plot_outcome_rates(results, *, by=None, title=None):
         bottom += rates[:, o]
     low, high = wilson_interval(counts[:, 0], n, _RATE_CONFIDENCE)
     conv = rates[:, 0]
-    interval = ax.errorbar(xs, conv, yerr=np.stack([conv - low, high - conv]), fmt="none", ecolor="black",
-                           elinewidth=1.0, capsize=3, zorder=3,
-                           label=f"converged: Wilson {100 * _RATE_CONFIDENCE:g}% interval")
+    interval = ax.errorbar(
+        xs,
+        conv,
+        yerr=np.stack([conv - low, high - conv]),
+        fmt="none",
+        ecolor="black",
+        elinewidth=1.0,
+        capsize=3,
+        zorder=3,
+        label=f"converged: Wilson {100 * _RATE_CONFIDENCE:g}% interval",
+    )
     handles.insert(len(OUTCOMES), interval)
     many = groups.size > 16
-    for xi, ni in zip(xs, n):
-        ax.text(xi, 1.015, f"n={ni}", ha="center", va="bottom", fontsize=7 if many else 8,
-                rotation=90 if many else 0, gid="group-n")
+    for xi, ni in zip(xs, n, strict=True):
+        ax.text(
+            xi,
+            1.015,
+            f"n={ni}",
+            ha="center",
+            va="bottom",
+            fontsize=7 if many else 8,
+            rotation=90 if many else 0,
+            gid="group-n",
+        )
     ax.set_xlim(-0.6, groups.size - 0.4)
     ax.set_ylim(0.0, 1.13 if many else 1.08)
     ax.set_yticks(np.linspace(0.0, 1.0, 6))

@@ -45,7 +45,9 @@ def use_cpu_devices(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as err:  # the backend is already up
         if len(jax.local_devices()) != n:
-            raise ValueError(f"cannot set {n} CPU devices: JAX has already started with {len(jax.local_devices())}") from err
+            raise ValueError(
+                f"cannot set {n} CPU devices: JAX has already started with {len(jax.local_devices())}"
+            ) from err
 
 
 def enable_compilation_cache(path=None) -> Path:
@@ -59,12 +61,15 @@ def enable_compilation_cache(path=None) -> Path:
     """
     if path is None:
         path = os.environ.get("JAXDELAY_CACHE_DIR") or (
-            Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxdelay" / "xla")
+            Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxdelay" / "xla"
+        )
     path = Path(path).expanduser()
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"cannot create the compilation cache directory {str(path)!r}: {err.strerror or err}") from None
+        raise ValueError(
+            f"cannot create the compilation cache directory {str(path)!r}: {err.strerror or err}"
+        ) from None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

@@ -28,8 +28,15 @@ from jaxdelay.options import Options, Scenario
 from jaxdelay.study.schema import QUANTITY_ID
 from jaxdelay.study.spec import SweepSpec
 
-__all__ = ["TRAJECTORY_FIELDS", "X0_NUDGE", "Engine", "assumption_broken", "column_dtypes", "outcome_class",
-           "sharded_metrics"]
+__all__ = [
+    "TRAJECTORY_FIELDS",
+    "X0_NUDGE",
+    "Engine",
+    "assumption_broken",
+    "column_dtypes",
+    "outcome_class",
+    "sharded_metrics",
+]
 
 #: The relative change of x0 in the rounding-sensitivity re-run: far below any physical meaning.
 X0_NUDGE = 1e-12
@@ -73,8 +80,9 @@ def sharded_metrics(n_steps: int, history_length: int, settings: MetricSettings,
     """The metrics kernel of ``scenario``, jitted and sharded over ``devices``; one per static configuration,
     so repeated sweeps with the same shapes (a falsifier's shrinking, a benchmark's repeats) do not trace
     again. Its arguments are ``(DrawParams, Start, StressParams or None)`` with a leading draw axis."""
-    per_device = partial(kernel.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings,
-                         scenario=scenario)
+    per_device = partial(
+        kernel.batch_metrics, n_steps=n_steps, history_length=history_length, settings=settings, scenario=scenario
+    )
     mesh = Mesh(np.array(devices), ("draws",))
     # No collectives, so the varying-across-devices type check (which trips over the scan's constant initial
     # carry) is off.
@@ -167,8 +175,11 @@ class Engine:
         """Full trajectories of a few draws, re-run from their keys (the same draws the sweep ran)."""
         indices = np.asarray(indices)
         _, inputs = self.draws(indices)
-        info = jax.device_get(kernel.rollout_batch(*inputs, n_steps=self.spec.n_steps,
-                                                   history_length=self.history_length, scenario=self.scenario))
+        info = jax.device_get(
+            kernel.rollout_batch(
+                *inputs, n_steps=self.spec.n_steps, history_length=self.history_length, scenario=self.scenario
+            )
+        )
         return {"draw": indices.astype(np.int64), **{name: getattr(info, name) for name in TRAJECTORY_FIELDS}}
 
     def stress_params(self, columns: dict, indices):
@@ -176,7 +187,9 @@ class Engine:
         spec, c = self.spec, columns
         d_hat = spec.d_hat
         values = {"d_hat": c["p"] if d_hat in (None, "p") else d_hat, "T": spec.T}
-        values.update({name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c})
+        values.update(
+            {name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c}
+        )
         if "delay_change_step" in c:
             values["change_step"] = c["delay_change_step"]
         if "noise_std" in c:
@@ -192,8 +205,16 @@ def column_dtypes(spec: SweepSpec) -> dict[str, np.dtype]:
     columns = jax.eval_shape(spec.sample, jax.ShapeDtypeStruct((1,), np.int64))
     example = {name: np.ones(1, c.dtype) for name, c in columns.items()}  # values only shape the trace
     inputs = engine.inputs(example, indices, engine.scenario)
-    metrics = jax.eval_shape(partial(kernel.batch_metrics, n_steps=1, history_length=engine.history_length,
-                                     settings=engine.settings, scenario=engine.scenario), *inputs)
+    metrics = jax.eval_shape(
+        partial(
+            kernel.batch_metrics,
+            n_steps=1,
+            history_length=engine.history_length,
+            settings=engine.settings,
+            scenario=engine.scenario,
+        ),
+        *inputs,
+    )
     dtypes = {"draw": np.dtype(np.int64), **{k: np.dtype(v.dtype) for k, v in {**columns, **metrics}.items()}}
     if engine.labels_assumptions:
         dtypes["assumption_broken"] = np.dtype(bool)

@@ -244,11 +244,16 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     else:
         d_hat = whole("d_hat", d_hat, 0) if not isinstance(d_hat, str) else d_hat
         if isinstance(d_hat, str) or d_hat > draws.smallest("p"):
-            raise ValueError(f"d_hat must be \"p\" or a whole number in [0, smallest p = {draws.smallest('p')}], "
-                             f"got {d_hat!r}")
+            raise ValueError(
+                f'd_hat must be "p" or a whole number in [0, smallest p = {draws.smallest("p")}], got {d_hat!r}'
+            )
     if ("delay_change_step" in draws) != ("d_after" in draws):
-        given, missing = ("delay_change_step", "d_after") if "delay_change_step" in draws else ("d_after", "delay_change_step")
-        raise ValueError(f"{draws.where(given)} needs stress.{missing}: the delay becomes d_after at step delay_change_step")
+        given, missing = (
+            ("delay_change_step", "d_after") if "delay_change_step" in draws else ("d_after", "delay_change_step")
+        )
+        raise ValueError(
+            f"{draws.where(given)} needs stress.{missing}: the delay becomes d_after at step delay_change_step"
+        )
     if "drift" in draws and form != "continuous":
         raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
     return controller, d_hat
@@ -332,8 +337,9 @@ class ParsedSpec(NamedTuple):
     scenario: Scenario  # the static kernel choices
 
 
-def parse_spec(*, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sensitivity, grid, controller, d_hat,
-               stress) -> ParsedSpec:
+def parse_spec(
+    *, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sensitivity, grid, controller, d_hat, stress
+) -> ParsedSpec:
     """Check the fields of a ``SweepSpec`` (``None`` = absent) and return their canonical form."""
     seed_ = whole("seed", 0 if seed is None else seed, 0, 2**63 - 1)
     n_steps_ = whole("n_steps", 500 if n_steps is None else n_steps, 1)
@@ -355,8 +361,7 @@ def parse_spec(*, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sens
         raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
     if form == "continuous" and draws.largest("a") * T_ >= 709.0:
         raise ValueError(
-            f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows "
-            "(need a * T < 709)"
+            f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows (need a * T < 709)"
         )
     tau_p = _delay_bound(draws, regulator_, form, T_)
     for name, default in REGULATOR_DEFAULTS.items():
@@ -366,8 +371,14 @@ def parse_spec(*, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sens
     n_cells = math.prod(len(axis.params) for axis in draws.axes.values())
     n_draws_, replicates = _draw_count(n_draws, None if grid is None else grid_, n_cells)
     options = Options(**{name: choices.get(name, allowed[0]) for name, allowed in REGULATOR_CHOICES.items()})
-    scenario = Scenario(controller=controller_, options=options, noise="noise_std" in draws,
-                        saturation="u_max" in draws, drift="drift" in draws, delay_change="d_after" in draws)
+    scenario = Scenario(
+        controller=controller_,
+        options=options,
+        noise="noise_std" in draws,
+        saturation="u_max" in draws,
+        drift="drift" in draws,
+        delay_change="d_after" in draws,
+    )
 
     # The canonical fields, quantities in QUANTITIES order.
     draws.dists = {n: draws.dists[n] for n in QUANTITIES if n in draws.dists}
@@ -396,6 +407,9 @@ def parse_spec(*, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sens
     if grid is not None:
         canonical["grid"] = {"replicates": replicates, **{n: axis.params for n, axis in draws.axes.items()}}
     # Present only when not the defaults, so that older specs keep their fingerprints.
-    canonical.update(controller=None if controller_ == CONTROLLERS[0] else controller_, d_hat=d_hat_,
-                     stress=section("stress") or None)
+    canonical.update(
+        controller=None if controller_ == CONTROLLERS[0] else controller_,
+        d_hat=d_hat_,
+        stress=section("stress") or None,
+    )
     return ParsedSpec(canonical, draws, form, replicates, scenario)

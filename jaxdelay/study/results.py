@@ -15,6 +15,7 @@ import json
 import os
 import secrets
 import zipfile
+
 import numpy as np
 
 from jaxdelay.loop.metrics import OUTCOMES
@@ -172,7 +173,9 @@ class Results:
             n_cells = int(np.prod(_grid_shape(self.grid_axes)))
             cell = self.columns["cell"]
             if np.any((cell < 0) | (cell >= n_cells)):
-                raise ValueError(f"column 'cell' must be in 0..{n_cells - 1} for grid shape {_grid_shape(self.grid_axes)}")
+                raise ValueError(
+                    f"column 'cell' must be in 0..{n_cells - 1} for grid shape {_grid_shape(self.grid_axes)}"
+                )
 
     def _check_trajectories(self, trajectories):
         if trajectories is None:
@@ -198,7 +201,9 @@ class Results:
         _check_unique("trajectory 'draw'", draw)
         known = self.columns["draw"] if "draw" in self.columns else np.arange(len(self))
         if not np.all(np.isin(draw, known)):
-            raise ValueError(f"trajectory 'draw' names draws not in the columns: {np.setdiff1d(draw, known)[:10].tolist()}")
+            raise ValueError(
+                f"trajectory 'draw' names draws not in the columns: {np.setdiff1d(draw, known)[:10].tolist()}"
+            )
         return out
 
     # --- basic access ---------------------------------------------------------------------------------
@@ -259,7 +264,9 @@ class Results:
                 raise ValueError(f"row indices must be in 0..{n - 1}, got {mask_or_indices!r}")
             _check_unique("row indices", idx)
         else:
-            raise ValueError(f"select needs a boolean mask or 1-D integer row indices, got {sel.dtype} of shape {sel.shape}")
+            raise ValueError(
+                f"select needs a boolean mask or 1-D integer row indices, got {sel.dtype} of shape {sel.shape}"
+            )
 
         columns = {name: col[idx] for name, col in self.columns.items()}
         trajectories = None
@@ -309,7 +316,9 @@ class Results:
             ref = _layout(with_traj[0][1].trajectories, trailing=True)
             for i, p in with_traj:
                 if _layout(p.trajectories, trailing=True) != ref:
-                    raise ValueError(f"parts[{i}] has trajectories {_layout(p.trajectories, trailing=True)}, expected {ref}")
+                    raise ValueError(
+                        f"parts[{i}] has trajectories {_layout(p.trajectories, trailing=True)}, expected {ref}"
+                    )
             offsets = np.cumsum([0] + [len(p) for p in parts])
             trajectories = {name: np.concatenate([p.trajectories[name] for _, p in with_traj]) for name in ref}
             if "draw" not in columns:  # identity = row, which moves by the rows of the parts before
@@ -339,7 +348,9 @@ class Results:
         if self.trajectories is not None:
             arrays.update({_TRAJ_PREFIX + name: arr for name, arr in self.trajectories.items()})
         texts = (_FORMAT, self.spec, self.metadata, [[name, list(values)] for name, values in self.grid_axes])
-        arrays.update({key: np.array(json.dumps(obj, allow_nan=False)) for key, obj in zip(_RESERVED, texts, strict=True)})
+        arrays.update(
+            {key: np.array(json.dumps(obj, allow_nan=False)) for key, obj in zip(_RESERVED, texts, strict=True)}
+        )
 
         directory = os.path.dirname(os.path.abspath(path))
         tmp = os.path.join(directory, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")

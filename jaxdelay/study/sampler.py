@@ -46,7 +46,7 @@ def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict
     axes = sources.axes
     if axes:
         where = jnp.unravel_index(cell, tuple(len(axis.params) for axis in axes.values()))
-        for (name, axis), j in zip(axes.items(), where):
+        for (name, axis), j in zip(axes.items(), where, strict=True):
             v[name] = jnp.asarray(axis.params, jnp.int64 if axis.integer else jnp.float64)[j]
     for name, dist in sources.dists.items():
         v[name] = sample_quantity(dist, jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
@@ -70,5 +70,8 @@ def compiled_sampler(spec):
     compiled, also when called eagerly: XLA rewrites some float expressions (``(d + f) T / T`` to ``d + f``,
     ``tau - d T`` to a fused multiply-add), so an op-by-op evaluation could differ from a jitted one in the
     last bits."""
-    return jax.jit(jax.vmap(partial(draw, seed=spec.seed, replicates=spec.replicates, sources=spec.sources,
-                                    form=spec.form, T=spec.T)))
+    return jax.jit(
+        jax.vmap(
+            partial(draw, seed=spec.seed, replicates=spec.replicates, sources=spec.sources, form=spec.form, T=spec.T)
+        )
+    )

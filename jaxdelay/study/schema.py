@@ -112,8 +112,21 @@ STRESS_QUANTITIES = tuple(n for n, q in QUANTITIES.items() if q.section == "stre
 
 #: The keys each table of a spec may hold ("" is the top level).
 SECTION_KEYS = {
-    "": ("seed", "n_steps", "T", "n_draws", "x0", "plant", "regulator", "metrics", "sensitivity", "grid",
-         "controller", "d_hat", "stress"),
+    "": (
+        "seed",
+        "n_steps",
+        "T",
+        "n_draws",
+        "x0",
+        "plant",
+        "regulator",
+        "metrics",
+        "sensitivity",
+        "grid",
+        "controller",
+        "d_hat",
+        "stress",
+    ),
     "stress": STRESS_QUANTITIES,
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
     "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls"),

@@ -26,8 +26,16 @@ import numpy as np
 from jaxdelay.study.results import Results, load_results
 from jaxdelay.study.spec import SweepSpec
 
-__all__ = ["MANIFEST", "chunk_path", "manifest_chunk_size", "merge", "open_manifest", "read_chunk", "shard_path",
-           "write_chunk"]
+__all__ = [
+    "MANIFEST",
+    "chunk_path",
+    "manifest_chunk_size",
+    "merge",
+    "open_manifest",
+    "read_chunk",
+    "shard_path",
+    "write_chunk",
+]
 
 MANIFEST = "sweep.json"
 _MANIFEST_WAIT_S = 120  # how long processes 1.. wait for process 0 to create the manifest
@@ -47,8 +55,12 @@ def shard_path(out: Path, process: int) -> Path:
 def open_manifest(out: Path, spec: SweepSpec, chunk_size: int, resume: bool, process_index: int) -> None:
     """Create ``out/sweep.json`` (process 0), or check it against this run (resume, other processes)."""
     # Draws come from jax.random: a different jax could draw differently, so a resume must use the same one.
-    manifest = {"fingerprint": spec.fingerprint(), "chunk_size": chunk_size, "jax_version": jax.__version__,
-                "spec": spec.to_dict()}
+    manifest = {
+        "fingerprint": spec.fingerprint(),
+        "chunk_size": chunk_size,
+        "jax_version": jax.__version__,
+        "spec": spec.to_dict(),
+    }
     path = out / MANIFEST
     if process_index > 0:  # process 0 writes it; the others wait for it and check they run the same sweep
         deadline = time.monotonic() + _MANIFEST_WAIT_S
@@ -95,7 +107,9 @@ def _check_manifest(path: Path, manifest: dict) -> None:
             "draws may differ, so it cannot be resumed; start a new out"
         )
     if existing.get("chunk_size") != manifest["chunk_size"]:
-        raise ValueError(f"{out} was run with chunk_size = {existing.get('chunk_size')}; resume with the same chunk size")
+        raise ValueError(
+            f"{out} was run with chunk_size = {existing.get('chunk_size')}; resume with the same chunk size"
+        )
 
 
 def read_chunk(path: Path, chunk: int, draws: np.ndarray, fingerprint: str) -> Results | None:
@@ -107,8 +121,11 @@ def read_chunk(path: Path, chunk: int, draws: np.ndarray, fingerprint: str) -> R
     except ValueError as err:
         print(f"jaxdelay: recomputing chunk {chunk}: {err}", file=sys.stderr)
         return None
-    if (part.metadata.get("fingerprint") != fingerprint or part.metadata.get("chunk") != chunk
-            or not np.array_equal(part.columns.get("draw"), draws)):
+    if (
+        part.metadata.get("fingerprint") != fingerprint
+        or part.metadata.get("chunk") != chunk
+        or not np.array_equal(part.columns.get("draw"), draws)
+    ):
         print(f"jaxdelay: recomputing chunk {chunk}: {path} belongs to another sweep or chunk", file=sys.stderr)
         return None
     return part
@@ -116,9 +133,12 @@ def read_chunk(path: Path, chunk: int, draws: np.ndarray, fingerprint: str) -> R
 
 def write_chunk(out: Path, spec: SweepSpec, chunk: int, chunk_size: int, columns: dict) -> None:
     """Write one finished chunk's columns atomically (``Results.save``)."""
-    Results(columns, spec=spec.to_dict(), grid_axes=spec.grid_axes,
-            metadata={"fingerprint": spec.fingerprint(), "chunk": chunk, "chunk_size": chunk_size},
-            ).save(chunk_path(out, chunk))
+    Results(
+        columns,
+        spec=spec.to_dict(),
+        grid_axes=spec.grid_axes,
+        metadata={"fingerprint": spec.fingerprint(), "chunk": chunk, "chunk_size": chunk_size},
+    ).save(chunk_path(out, chunk))
 
 
 def merge(out) -> Results:
@@ -142,6 +162,8 @@ def merge(out) -> Results:
     n_draws = merged.metadata["n_draws"]
     missing = np.setdiff1d(np.arange(n_draws), merged.columns["draw"])
     if missing.size:
-        raise ValueError(f"{missing.size} of {n_draws} draws are missing from the shards (first: {missing[:5].tolist()})")
+        raise ValueError(
+            f"{missing.size} of {n_draws} draws are missing from the shards (first: {missing[:5].tolist()})"
+        )
     merged.save(out / "results.npz")
     return merged

@@ -15,8 +15,16 @@ import numpy as np
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.study.stats import quantile, wilson_interval
 
-__all__ = ["CELL_VALUES", "SUMMARY_KEYS", "CellGrid", "Summary", "cell_grid", "group_keys", "outcome_counts",
-           "summarize"]
+__all__ = [
+    "CELL_VALUES",
+    "SUMMARY_KEYS",
+    "CellGrid",
+    "Summary",
+    "cell_grid",
+    "group_keys",
+    "outcome_counts",
+    "summarize",
+]
 
 _QUANTILE_KEYS = ("settle_median", "settle_p90", "peak_ratio_median", "peak_ratio_p90")
 #: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
@@ -73,9 +81,13 @@ def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: floa
     if "sensitive" in columns:  # a sweep with [sensitivity]: the rate is over all the cell's draws
         k = int(np.count_nonzero(columns["sensitive"][idx]))
         low, high = wilson_interval(k, n, confidence)
-        row.update(sensitive_count=k, sensitive_rate=float(k / n) if n else None, sensitive_low=low,
-                   sensitive_high=high,
-                   sensitivity_checked_count=int(np.count_nonzero(columns["sensitivity_checked"][idx])))
+        row.update(
+            sensitive_count=k,
+            sensitive_rate=float(k / n) if n else None,
+            sensitive_low=low,
+            sensitive_high=high,
+            sensitivity_checked_count=int(np.count_nonzero(columns["sensitivity_checked"][idx])),
+        )
     return row
 
 
@@ -133,7 +145,9 @@ class Summary:
 
 def _rate(row: dict, name: str) -> str:
     rate = row[f"{name}_rate"]
-    return "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{name}_low']:.1f}, {100 * row[f'{name}_high']:.1f}]"
+    return (
+        "-" if rate is None else f"{100 * rate:.1f}% [{100 * row[f'{name}_low']:.1f}, {100 * row[f'{name}_high']:.1f}]"
+    )
 
 
 def _fmt(value, spec: str) -> str:
@@ -144,8 +158,17 @@ def _fmt(value, spec: str) -> str:
 
 #: The per-cell values ``cell_grid`` can lay on two grid axes: ``Summary`` row values, and
 #: ``"failure_rate"`` = 1 - converged rate.
-CELL_VALUES = ("settle_median", "settle_p90", "converged_rate", "failure_rate", "not_settled_rate", "diverged_rate",
-               "non_finite_rate", "peak_ratio_median", "peak_ratio_p90")
+CELL_VALUES = (
+    "settle_median",
+    "settle_p90",
+    "converged_rate",
+    "failure_rate",
+    "not_settled_rate",
+    "diverged_rate",
+    "non_finite_rate",
+    "peak_ratio_median",
+    "peak_ratio_p90",
+)
 
 
 class CellGrid(NamedTuple):

@@ -9,7 +9,7 @@ sweep continues with ``resume=True``.
 from __future__ import annotations
 
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import jax
@@ -94,7 +94,8 @@ def run_sweep(
     devices_ = local_devices(devices)
     if chunk_size is None:
         chunk_size = (manifest_chunk_size(Path(out)) if out is not None and resume else None) or default_chunk_size(
-            spec.n_draws, len(devices_) * process_count)
+            spec.n_draws, len(devices_) * process_count
+        )
     chunk_size = check_positive_int("chunk_size", chunk_size)
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
@@ -112,8 +113,10 @@ def run_sweep(
         open_manifest(out, spec, chunk_size, resume, process_index)
 
     start = time.perf_counter()
-    columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0],
-                           sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine))
+    columns = _ColumnStore(
+        _chunk_draws(mine[0], chunk_size, spec.n_draws)[0],
+        sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine),
+    )
     todo = []
     for chunk in mine:
         part = None
@@ -123,8 +126,14 @@ def run_sweep(
             todo.append(chunk)
         else:
             columns.place(part.columns)
-    bar = tqdm(total=columns.size, unit="draw", disable=not progress, smoothing=0.1, dynamic_ncols=True,
-               initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo))
+    bar = tqdm(
+        total=columns.size,
+        unit="draw",
+        disable=not progress,
+        smoothing=0.1,
+        dynamic_ncols=True,
+        initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo),
+    )
     per_call = len(engine.devices)
     for first in range(0, len(todo), per_call):
         group = todo[first : first + per_call]
@@ -148,8 +157,9 @@ def run_sweep(
     if keep.size:
         mine_keep = keep[np.isin(keep, results.columns["draw"])]
         if mine_keep.size:
-            results = Results(results.columns, results.spec, results.metadata, results.grid_axes,
-                              engine.trajectories(mine_keep))
+            results = Results(
+                results.columns, results.spec, results.metadata, results.grid_axes, engine.trajectories(mine_keep)
+            )
     if out is not None:
         results.save(out / "results.npz" if process_count == 1 else shard_path(out, process_index))
     return results
@@ -194,5 +204,5 @@ def _metadata(spec: SweepSpec, engine: Engine, chunk_size: int, process_count: i
         "chunk_size": chunk_size,
         "process_count": process_count,
         "wall_time_s": round(wall_time, 3),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }

@@ -7,5 +7,14 @@ over a spec's region is ``jaxdelay.falsify``.
 from jaxdelay.testing.strategies import Draw, batches, draws, in_assumptions, plants, regulator_configs, stack
 from jaxdelay.testing.trace import KernelTrace, kernel_trace
 
-__all__ = ["Draw", "KernelTrace", "batches", "draws", "in_assumptions", "kernel_trace", "plants",
-           "regulator_configs", "stack"]
+__all__ = [
+    "Draw",
+    "KernelTrace",
+    "batches",
+    "draws",
+    "in_assumptions",
+    "kernel_trace",
+    "plants",
+    "regulator_configs",
+    "stack",
+]

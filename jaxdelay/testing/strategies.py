@@ -94,7 +94,7 @@ def plants(
         d: the delay in steps: an int, a strategy, or ``None`` for ``integers(0, max_d)``.
         form: ``"discrete"`` (``phi, gamma1, gamma2`` drawn directly), ``"continuous"`` (``a, b, tau, T`` drawn
             so that the sampled plant has the requested ``phi`` and gain, then sampled by ZOH as
-            ``discretize`` and the sweeps do (``jaxdelay.plant.zoh``, compiled once):
+            ``discretize`` and the sweeps do (``jaxdelay.model.plant.zoh``, compiled once):
             ``tau = (d + fraction) T``, so ``gamma1, gamma2`` have the sign of ``b`` and their split is set by
             the fraction) or ``"either"``.
         assumptions: ``True``: Assumption 2 (``phi >= phi_min``) and 3 (``gamma1 + gamma2 >= gamma_min``)
@@ -122,8 +122,17 @@ def plants(
         A strategy of ``DiscretePlant(phi, gamma1, gamma2, d)`` with Python ``float`` / ``int`` fields.
     """
     _, st = _hypothesis()
-    draw_plant = _plant_drawer(form=form, assumptions=assumptions, phi_min=phi_min, gamma_min=gamma_min, phi=phi,
-                               gain=gain, unstable_zero=unstable_zero, nonnegative_gammas=nonnegative_gammas, T=T)
+    draw_plant = _plant_drawer(
+        form=form,
+        assumptions=assumptions,
+        phi_min=phi_min,
+        gamma_min=gamma_min,
+        phi=phi,
+        gain=gain,
+        unstable_zero=unstable_zero,
+        nonnegative_gammas=nonnegative_gammas,
+        T=T,
+    )
     d_strategy = _strategy(st, d, st.integers(0, max_d))
 
     @st.composite
@@ -222,7 +231,11 @@ def regulator_configs(*, p=None, phi_min=None, gamma_min=None, P0=None, k0=0, ma
     k0_s = _strategy(st, k0, st.integers(0, 5))
     return st.builds(
         lambda p_, a, b, c, k: RegulatorConfig(p=int(p_), phi_min=float(a), gamma_min=float(b), P0=float(c), k0=int(k)),
-        p_s, phi_min_s, gamma_min_s, P0_s, k0_s,
+        p_s,
+        phi_min_s,
+        gamma_min_s,
+        P0_s,
+        k0_s,
     )
 
 
@@ -272,8 +285,15 @@ def draws(
         within, beyond = st.integers(0, config.p), st.integers(config.p + 1, config.p + max_excess)
         d_s = {"within": within, "beyond": beyond, "any": st.one_of(within, beyond)}[delay]
         draw_plant = _plant_drawer(
-            form=form, assumptions=assumptions, phi_min=config.phi_min, gamma_min=config.gamma_min, phi=phi,
-            gain=gain, unstable_zero=unstable_zero, nonnegative_gammas=nonnegative_gammas, T=T,
+            form=form,
+            assumptions=assumptions,
+            phi_min=config.phi_min,
+            gamma_min=config.gamma_min,
+            phi=phi,
+            gain=gain,
+            unstable_zero=unstable_zero,
+            nonnegative_gammas=nonnegative_gammas,
+            T=T,
         )
         plant = draw_plant(draw, d_s)
         return Draw(plant, config, float(draw(x0_s)))
@@ -292,8 +312,12 @@ def stack(cases) -> Draw:
     if any(c.config.theta0 is not None or np.ndim(c.config.P0) != 0 for c in cases):
         raise ValueError("stack needs configs with theta0=None and a scalar P0")
     plant = DiscretePlant(*(np.array([getattr(c.plant, f) for c in cases]) for f in DiscretePlant._fields))
-    plant = plant._replace(phi=plant.phi.astype(np.float64), gamma1=plant.gamma1.astype(np.float64),
-                           gamma2=plant.gamma2.astype(np.float64), d=plant.d.astype(np.int64))
+    plant = plant._replace(
+        phi=plant.phi.astype(np.float64),
+        gamma1=plant.gamma1.astype(np.float64),
+        gamma2=plant.gamma2.astype(np.float64),
+        d=plant.d.astype(np.int64),
+    )
     fields = {f: np.array([getattr(c.config, f) for c in cases]) for f in ("p", "phi_min", "gamma_min", "P0", "k0")}
     return Draw(plant, RegulatorConfig(**fields), np.array([float(c.x0) for c in cases]))
 

@@ -68,8 +68,15 @@ def _trace_batch(params, start, *, n_steps, history_length, scenario):
     return batched(one)(params, start)
 
 
-def kernel_trace(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int, *, n: int | None = None,
-                 history_length: int | None = None) -> KernelTrace:
+def kernel_trace(
+    plant: DiscretePlant,
+    config: RegulatorConfig,
+    x0,
+    n_steps: int,
+    *,
+    n: int | None = None,
+    history_length: int | None = None,
+) -> KernelTrace:
     """Run the JAX kernel like ``simulate`` (the paper's regulator) and keep its state at every step.
 
     ``n`` (padded vector length, ``>= p_max + 3``) and ``history_length`` (``>= max d + 2``) default to the
@@ -85,8 +92,17 @@ def kernel_trace(plant: DiscretePlant, config: RegulatorConfig, x0, n_steps: int
         info, state = jax.device_get(
             _trace_batch(params, start, n_steps=int(n_steps), history_length=history_length, scenario=scenario)
         )
-    fields = (Trajectory(*info), state.beta, state.P, state.P_inv, state.zeta, np.asarray(params.mask),
-              np.asarray(params.theta_true), np.asarray(params.representable), np.asarray(start.P0))
+    fields = (
+        Trajectory(*info),
+        state.beta,
+        state.P,
+        state.P_inv,
+        state.zeta,
+        np.asarray(params.mask),
+        np.asarray(params.theta_true),
+        np.asarray(params.representable),
+        np.asarray(start.P0),
+    )
     if batch is None:
         fields = jax.tree.map(lambda field: np.asarray(field)[0], fields)
     return KernelTrace(*fields)
