@@ -75,10 +75,14 @@ def test_oracle_matches_numpy_on_random_plants():
         assert np.all(np.abs(traj.x[int(plant.d) + 2 :]) < 1e-10 * abs(x0))
 
 
+@pytest.mark.parametrize("rls", ["covariance", "ud"])
 @pytest.mark.parametrize("p, d", [(5, 0), (5, 2), (5, 5), (10, 7)])
-def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
+def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d, rls):
+    """Either form of (18) (rls = "ud" carries Bierman's factors of the 3 x 3 covariance, equal in exact
+    arithmetic) against the textbook covariance loop."""
     # Well conditioned: the paper's plant, its initial state, 60 steps (the estimates converge, nothing overflows).
-    traj = jd.simulate(jd.paper.plant(d), jd.paper.config(p), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
+    config = jd.RegulatorConfig(p, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, rls=rls)
+    traj = jd.simulate(jd.paper.plant(d), config, jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
     xs, us = numpy_fixed_delay_rls(
         jd.paper.PHI,
         jd.paper.GAMMA1,
@@ -101,6 +105,21 @@ def test_fixed_delay_rls_with_the_true_delay_matches_a_numpy_loop(p, d):
     assert set(support) <= {0, 1 + d, 2 + d}
 
 
+def test_fixed_delay_rls_in_ud_form_runs_its_own_arithmetic():
+    runs = [
+        jd.simulate(
+            jd.paper.plant(3),
+            jd.RegulatorConfig(5, 0.5, 0.01, rls=rls),
+            jd.paper.X0,
+            60,
+            controller="fixed_delay_rls",
+            d_hat=3,
+        )
+        for rls in ("covariance", "ud")
+    ]
+    assert not np.array_equal(runs[0].x, runs[1].x), "the U-D form must actually run (it rounds differently)"
+
+
 def test_fixed_delay_rls_with_a_wrong_guess_matches_numpy_too():
     traj = jd.simulate(jd.paper.plant(3), jd.paper.config(5), jd.paper.X0, 40, controller="fixed_delay_rls", d_hat=0)
     xs, us = numpy_fixed_delay_rls(
@@ -116,33 +135,6 @@ def test_fixed_delay_rls_with_a_wrong_guess_matches_numpy_too():
     )
     finite = np.abs(xs) < 1e6
     np.testing.assert_allclose(traj.x[finite], xs[finite], rtol=1e-9, atol=1e-10)
-
-
-@pytest.mark.parametrize("d", [0, 3, 5])
-def test_fixed_delay_rls_in_ud_form_matches_the_covariance_numpy_loop(d):
-    """rls = "ud" carries Bierman's factors of the 3 x 3 covariance: equal to (18) in exact arithmetic."""
-    config = jd.RegulatorConfig(5, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, rls="ud")
-    traj = jd.simulate(jd.paper.plant(d), config, jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d)
-    xs, us = numpy_fixed_delay_rls(
-        jd.paper.PHI,
-        jd.paper.GAMMA1,
-        jd.paper.GAMMA2,
-        d,
-        d,
-        jd.paper.X0,
-        60,
-        phi_min=jd.paper.PHI_MIN,
-        gamma_min=jd.paper.GAMMA_MIN,
-    )
-    scale = np.maximum(1.0, np.abs(xs))
-    np.testing.assert_allclose(traj.x / scale, xs / scale, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(
-        traj.u / np.maximum(1.0, np.abs(us)), us / np.maximum(1.0, np.abs(us)), rtol=0, atol=1e-10
-    )
-    covariance = jd.simulate(
-        jd.paper.plant(d), jd.paper.config(5), jd.paper.X0, 60, controller="fixed_delay_rls", d_hat=d
-    )
-    assert not np.array_equal(traj.x, covariance.x), "the U-D form must actually run (it rounds differently)"
 
 
 def small_spec(**changes):

@@ -12,6 +12,8 @@ from jaxdelay import paper, reference
 from jaxdelay.loop import kernel
 from jaxdelay.loop.batching import BLOCK
 
+from truth import true_theta
+
 # Past a large transient this regulator's outcome can hinge on rounding (issue 2: one float64 draw
 # converged in one evaluation order and diverged in another). Kernel and reference are therefore
 # compared only while |x| < TRANSIENT_CUTOFF * |x0|; the analyses measure what happens beyond.
@@ -24,18 +26,6 @@ def reference_horizon(ref, x0):
     metric projection is NaN where the covariance form has lost definiteness, see ``reference``)."""
     small = (np.abs(ref["x"]) < TRANSIENT_CUTOFF * abs(x0)) & np.all(np.isfinite(ref["theta_hat"]), axis=1)
     return small.size if small.all() else int(np.argmin(small))
-
-
-def true_theta(phi, gamma1, gamma2, d, p):
-    """(6)-(7): ``[phi, psi_0 .. psi_{p+1}]`` with psi_d = gamma1, psi_{d+1} = gamma2; None where d > p (no such
-    form, unless gamma2 = 0 and d = p + 1)."""
-    psi = np.zeros(p + 2)
-    for index, gain in ((d, gamma1), (d + 1, gamma2)):
-        if index <= p + 1:
-            psi[index] = gain
-        elif gain != 0.0:
-            return None
-    return np.r_[phi, psi]
 
 
 def reference_V(ref, truth, k0=0):

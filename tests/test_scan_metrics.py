@@ -10,21 +10,11 @@ from jaxdelay.loop import kernel, metrics
 from jaxdelay.loop.accumulate import MetricSettings
 from jaxdelay.loop.inputs import build_draws
 
+from truth import true_theta
+
 TOL, BOUND, STEPS = 1e-3, 1e6, 200
 # The documented rule (README, "Per-draw columns"): V rose when it grew by more than 1e-9 relative.
 RISE_RTOL = 1e-9
-
-
-def true_theta(phi, gamma1, gamma2, d, p):
-    """(6)-(7) for delay bound p: ``[phi, psi_0 .. psi_{p+1}]`` with psi_d = gamma1, psi_{d+1} = gamma2;
-    ``None`` when the plant is not of that form (a nonzero psi past p + 1)."""
-    psi = np.zeros(p + 2)
-    for index, gain in ((d, gamma1), (d + 1, gamma2)):
-        if index <= p + 1:
-            psi[index] = gain
-        elif gain != 0.0:
-            return None
-    return np.r_[phi, psi]
 
 
 def oracle(run, x0, theta_true, representable, rise_rtol=RISE_RTOL):
