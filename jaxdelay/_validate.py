@@ -58,21 +58,31 @@ def non_negative_int(name: str, value) -> np.ndarray:
     return arr
 
 
+def common_length(arrays: dict[str, np.ndarray], others: str) -> int | None:
+    """The first-axis length that every array of ``arrays`` (display name -> array) shares, ``None`` for none.
+
+    A ``ValueError`` names the first array whose length differs: ``"{name} has 3 draws but other {others}
+    have 2"``.
+    """
+    size = None
+    for name, arr in arrays.items():
+        if size is None:
+            size = arr.shape[0]
+        elif arr.shape[0] != size:
+            raise ValueError(f"{name} has {arr.shape[0]} draws but other {others} have {size}")
+    return size
+
+
 def batch_size(fields: dict[str, np.ndarray]) -> int | None:
     """The common leading length of the batched (1-D) fields, ``None`` when all are scalars.
 
     Scalars broadcast; every non-scalar field must be 1-D with the same length.
     """
-    size = None
-    for name, arr in fields.items():
-        if arr.ndim == 0:
-            continue
+    batched = {name: arr for name, arr in fields.items() if arr.ndim != 0}
+    for name, arr in batched.items():
         if arr.ndim != 1:
             raise ValueError(f"{name} must be a scalar or a 1-D array of draws, got shape {arr.shape}")
-        if size is None:
-            size = arr.shape[0]
-        elif arr.shape[0] != size:
-            raise ValueError(f"{name} has {arr.shape[0]} draws but other fields have {size}")
+    size = common_length(batched, "fields")
     if size == 0:
         raise ValueError("a batch needs at least one draw, got arrays of length 0")
     return size

@@ -18,6 +18,7 @@ import zipfile
 
 import numpy as np
 
+from jaxdelay._validate import common_length
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.study.summary import SUMMARY_KEYS, Summary, summarize
 
@@ -106,7 +107,7 @@ class Results:
     def _check_columns(columns) -> dict[str, np.ndarray]:
         if not isinstance(columns, dict):
             raise ValueError(f"columns must be a dict of name -> 1-D array, got {type(columns).__name__}")
-        out, length = {}, None
+        out = {}
         for name, col in columns.items():
             if not isinstance(name, str) or not name:
                 raise ValueError(f"column names must be non-empty strings, got {name!r}")
@@ -116,11 +117,8 @@ class Results:
             _check_array(f"column {name!r}", arr)
             if arr.ndim != 1:
                 raise ValueError(f"column {name!r} must be 1-D (one value per draw), got shape {arr.shape}")
-            if length is None:
-                length = arr.shape[0]
-            elif arr.shape[0] != length:
-                raise ValueError(f"column {name!r} has {arr.shape[0]} draws but other columns have {length}")
             out[name] = arr
+        common_length({f"column {name!r}": arr for name, arr in out.items()}, "columns")
         missing = [name for name in _REQUIRED if name not in out]
         if missing:
             raise ValueError(f"columns must include {list(_REQUIRED)}, missing {missing}")
@@ -182,7 +180,7 @@ class Results:
             return None
         if not isinstance(trajectories, dict) or "draw" not in trajectories:
             raise ValueError("trajectories must be None or a dict of name -> array including 'draw'")
-        out, k = {}, None
+        out = {}
         for name, value in trajectories.items():
             if not isinstance(name, str) or not name:
                 raise ValueError(f"trajectory names must be non-empty strings, got {name!r}")
@@ -190,11 +188,8 @@ class Results:
             _check_array(f"trajectory {name!r}", arr)
             if arr.ndim == 0:
                 raise ValueError(f"trajectory {name!r} must have a leading draw axis, got a scalar")
-            if k is None:
-                k = arr.shape[0]
-            elif arr.shape[0] != k:
-                raise ValueError(f"trajectory {name!r} has {arr.shape[0]} draws but other trajectories have {k}")
             out[name] = arr
+        common_length({f"trajectory {name!r}": arr for name, arr in out.items()}, "trajectories")
         draw = out["draw"]
         if draw.ndim != 1 or not _is_int(draw):
             raise ValueError(f"trajectory 'draw' must be a 1-D integer array, got {draw.dtype} of shape {draw.shape}")
