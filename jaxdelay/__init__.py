@@ -26,6 +26,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxdelay import reference  # noqa: E402
 from jaxdelay._version import __version__ as __version__  # noqa: E402
+from jaxdelay.falsify.worst import WorstCaseResult, worst_case  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402
@@ -49,6 +50,7 @@ __all__ = [
     "Summary",
     "SweepSpec",
     "Trajectory",
+    "WorstCaseResult",
     "default_spec",
     "delay_bound_steps",
     "discretize",
@@ -60,4 +62,5 @@ __all__ = [
     "run_sweep",
     "simulate",
     "use_cpu_devices",
+    "worst_case",
 ]

@@ -6,6 +6,7 @@ Commands:
     show    print the summary of saved results.
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
+    worst   search a spec's box for its worst plants by gradient ascent through the closed loop.
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -405,9 +406,77 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
     return 1 if result.found else 0
 
 
+# --- jaxdelay worst -------------------------------------------------------------------------------------
+
+
+def _add_worst(subparsers) -> None:
+    from jaxdelay.falsify.worst import OBJECTIVES
+
+    cmd = subparsers.add_parser(
+        "worst",
+        help="search a spec's box for its worst plants by gradient ascent through the closed loop",
+        description=(
+            "Run a random batch of CONFIG.toml's draws, climb the objective from the worst of them by projected "
+            "gradient ascent (optax's Adam) on every real quantity the spec draws from a range, holding d, p and "
+            "k0, and re-run each plant found through the engine and the numpy reference to confirm it. Prints "
+            "the worst plants with both values and a spec that reproduces the worst. Exit code 0 when the "
+            "search ran, 2 for a bad spec or argument."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cmd.add_argument("config", type=Path, help="sweep spec (TOML): the box to search")
+    cmd.add_argument("--objective", choices=tuple(OBJECTIVES), default="log_peak_ratio", help="what to maximise")
+    cmd.add_argument(
+        "--budget", type=_whole_number_at_least(2), default=2000, help="simulations: random draws plus ascent steps"
+    )
+    cmd.add_argument("--starts", type=_whole_number_at_least(1), default=16, help="worst random draws to climb from")
+    cmd.add_argument("--report", type=_whole_number_at_least(1), default=5, help="plants to confirm and print")
+    cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_jax_arguments(cmd, devices_help="CPU devices for the random batch and the re-runs (default: one)")
+    cmd.set_defaults(run=_run_worst)
+
+
+def _run_worst(args, out: TextIO, err: TextIO) -> int:
+    from tqdm.auto import tqdm
+
+    from jaxdelay.falsify.worst import worst_case
+    from jaxdelay.study.spec import SweepSpec
+
+    _start_jax(args, default_devices=None)
+    try:
+        text = args.config.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
+    spec = SweepSpec.from_toml_text(text, str(args.config))
+    bar = None
+
+    def progress(iteration, n_iterations, worst):
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=n_iterations, desc="ascent steps", unit="step", file=err, disable=args.no_progress)
+        bar.update(1)
+        bar.set_postfix_str(f"worst {args.objective} {worst:.4g}")
+
+    try:
+        result = worst_case(
+            spec,
+            args.objective,
+            args.budget,
+            n_starts=args.starts,
+            n_report=args.report,
+            devices=args.devices or 1,
+            progress=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    print(result.report(), file=out)
+    return 0
+
+
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify, _add_worst)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,20 @@
-"""Looking for the plants that break a requirement: the falsifier (``shrink``) and its expressions (``predicate``)."""
+"""Looking for the plants that break a requirement: the falsifier (``shrink``), its expressions (``predicate``) and
+the worst-case search by gradient ascent through the closed loop (``worst``; needs optax, the ``search`` extra)."""
 
 from jaxdelay.falsify.predicate import OUTCOME_CONSTANTS, Predicate, parse_predicate
 from jaxdelay.falsify.shrink import FalsifyResult, falsify, spec_toml
+from jaxdelay.falsify.worst import OBJECTIVES, WorstCaseResult, WorstPlant, objective_gradient, worst_case
 
-__all__ = ["OUTCOME_CONSTANTS", "FalsifyResult", "Predicate", "falsify", "parse_predicate", "spec_toml"]
+__all__ = [
+    "OBJECTIVES",
+    "OUTCOME_CONSTANTS",
+    "FalsifyResult",
+    "Predicate",
+    "WorstCaseResult",
+    "WorstPlant",
+    "falsify",
+    "objective_gradient",
+    "parse_predicate",
+    "spec_toml",
+    "worst_case",
+]

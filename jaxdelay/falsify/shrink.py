@@ -4,7 +4,8 @@ shrink the first to a simpler one that still breaks it.
 ``falsify(spec, predicate)`` evaluates the predicate (a requirement every draw must meet) on the per-draw
 columns (a safe expression such as ``"settle_step >= 0 and peak_ratio < 1e3"``, see
 ``jaxdelay.falsify.predicate.parse_predicate``, or a callable), returns the draws that violate it, and shrinks
-the first violation (smaller ``d``, ``p`` and ``|x0|``, parameters with fewer significant digits) by re-running
+the first violation (smaller ``d`` and ``p``, ``x0`` and the parameters with fewer significant digits, ``|x0|``
+kept at the spec's magnitude: ``x0_scale``) by re-running
 small fixed-value specs through the same engine. ``spec_toml`` writes the single-draw spec that reproduces
 the counterexample. ``jaxdelay falsify CONFIG.toml --require EXPR`` is its command line (exit code 1 when a
 counterexample exists, 0 when none does, 2 for a bad spec or requirement).
@@ -27,14 +28,25 @@ from jaxdelay.study.schema import QUANTITIES
 from jaxdelay.study.spec import SweepSpec
 from jaxdelay.study.sweep import run_sweep
 
-__all__ = ["FalsifyResult", "falsify", "spec_toml"]
+__all__ = [
+    "REGULATOR_NAMES",
+    "FalsifyResult",
+    "falsify",
+    "fixed_spec",
+    "plant_names",
+    "sample_region",
+    "spec_toml",
+    "x0_scale",
+]
 
 
-#: The per-draw settings a fixed-value spec needs, per plant form (``theta0`` travels separately).
-_REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
+#: The per-draw regulator settings a fixed-value spec needs (``theta0`` travels separately).
+REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
 
 
-def _plant_names(spec: SweepSpec) -> tuple[str, ...]:
+def plant_names(spec: SweepSpec) -> tuple[str, ...]:
+    """The plant quantities a fixed-value spec of ``spec``'s plant form gives: discrete ``phi, gamma1, gamma2,
+    d``, continuous ``a, b, tau`` or ``a, b, d, delay_fraction``."""
     if spec.form == "discrete":
         return ("phi", "gamma1", "gamma2", "d")
     if "tau" in spec.plant:
@@ -50,12 +62,12 @@ def _row(columns: Mapping[str, np.ndarray], i: int) -> dict:
     return {name: col[i].item() for name, col in columns.items()}
 
 
-def _fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | None = None) -> SweepSpec:
-    """A spec with every quantity fixed at ``values``, except ``axes`` (name -> candidate list) as a grid."""
+def fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | None = None) -> SweepSpec:
+    """A spec of ``base``'s form, horizon, metrics and ``theta0`` with every quantity fixed at ``values``
+    (``plant_names``, ``x0`` and ``REGULATOR_NAMES``), except ``axes`` (name -> candidate list) as a grid."""
     axes = dict(axes or {})
-    plant_names = _plant_names(base)
-    plant = {k: values[k] for k in plant_names if k not in axes}
-    regulator = {k: values[k] for k in _REGULATOR_NAMES if k not in axes}
+    plant = {k: values[k] for k in plant_names(base) if k not in axes}
+    regulator = {k: values[k] for k in REGULATOR_NAMES if k not in axes}
     if base.theta0 is not None:
         regulator["theta0"] = list(base.theta0)
     mapping = {
@@ -125,16 +137,34 @@ def _int_candidates(v: int, limit: int = 12) -> list[int]:
     return sorted(k for k in keep if 0 <= k <= v)
 
 
-def _x0_candidates(v: float) -> list[float]:
-    """Smaller or rounder initial states of the same sign, and v itself."""
+def x0_scale(spec: SweepSpec) -> float:
+    """The magnitude of the initial states a spec draws: the largest ``|x0|`` it can draw.
+
+    Shrinking keeps ``|x0|`` at this scale because the regulator is not scale invariant on its own: scaling
+    ``x0`` by ``c`` gives the same closed loop, scaled by ``c``, as keeping ``x0`` and multiplying ``P0`` by
+    ``c^2`` (u, eta and zeta of (6)-(9) scale by ``c``, so (17)-(18) are unchanged with ``P0 / c^2``;
+    tests/test_falsify.py checks it). A failure "shrunk" to ``x0 = 1e-3`` on a spec of unit states is a failure
+    with ``P0`` a million times the spec's, which the spec never draws.
+    """
+    sources = spec.sources
+    return float(max(abs(sources.smallest("x0")), abs(sources.largest("x0"))))
+
+
+def _x0_candidates(v: float, scale: float) -> list[float]:
+    """Rounder initial states of the same sign at the spec's magnitude, and v itself: v to one or two
+    significant digits, and 1, 2 or 5 times a power of ten between |v| and ``scale``; never a smaller state
+    (see ``x0_scale``)."""
     sign = -1.0 if v < 0 else 1.0
-    magnitude = abs(v)
-    out = {v, 0.0}
-    for m in (1e-3, 1e-2, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 100.0):
-        if m < magnitude:
-            out.add(sign * m)
-    out.update(_rounded(v, 2))
-    return sorted(out, key=lambda c: (abs(c), _sig_digits(c)))
+    out = {v, *_rounded(v, 2)}
+    if scale > abs(v) > 0:
+        for exponent in range(math.floor(math.log10(abs(v))), math.floor(math.log10(scale)) + 1):
+            out.update(sign * m * 10.0**exponent for m in (1.0, 2.0, 5.0) if abs(v) < m * 10.0**exponent <= scale)
+    return sorted(out, key=lambda c: (_sig_digits(c), _scale_distance(c, scale)))
+
+
+def _scale_distance(x0: float, scale: float) -> float:
+    """How far ``|x0|`` is from the spec's magnitude, in decades (0 at the scale; ``inf`` for ``x0 = 0``)."""
+    return abs(math.log10(abs(x0) / scale)) if x0 != 0 and scale > 0 else math.inf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,7 +208,7 @@ class FalsifyResult:
         """The counterexample's parameters alone (what ``counterexample_spec`` fixes)."""
         if self.counterexample_spec is None:
             return None
-        names = (*_plant_names(self.counterexample_spec), "x0", *_REGULATOR_NAMES)
+        names = (*plant_names(self.counterexample_spec), "x0", *REGULATOR_NAMES)
         return {k: self.counterexample[k] for k in names}
 
     def report(self) -> str:
@@ -257,15 +287,15 @@ def _as_predicate(requirement, column_types: Mapping[str, np.dtype]) -> tuple[Ca
     raise ValueError(f"requirement must be a string expression or a callable, got {type(requirement).__name__}")
 
 
-def _region(spec: SweepSpec, max_draws: int) -> SweepSpec:
-    """``spec``, or a smaller sample of the same region when it has more than ``max_draws`` draws."""
-    if spec.n_draws <= max_draws:
-        return spec
+def sample_region(spec: SweepSpec, n_draws: int, name: str = "max_draws") -> SweepSpec:
+    """``n_draws`` draws of ``spec``'s region: without a grid its first ``n_draws`` draws (draw i depends only on
+    the seed and i, so they are the same draws, however many the spec has), with a grid ``n_draws // n_cells``
+    replicates of every cell (``name`` is the argument a too small ``n_draws`` is reported as)."""
     if not spec.grid_axes:
-        return spec.replace(n_draws=max_draws)  # the same first draws: draw i depends only on (seed, i)
-    replicates = max_draws // spec.n_cells
+        return spec.replace(n_draws=n_draws)
+    replicates = n_draws // spec.n_cells
     if replicates < 1:
-        raise ValueError(f"max_draws = {max_draws} is smaller than the spec's {spec.n_cells} grid cells")
+        raise ValueError(f"{name} = {n_draws} is smaller than the spec's {spec.n_cells} grid cells")
     mapping = spec.to_dict()
     mapping.pop("n_draws")
     mapping["grid"] = {**mapping["grid"], "replicates": replicates}
@@ -278,14 +308,15 @@ class _Shrinker:
     def __init__(self, spec: SweepSpec, predicate, devices: int, max_runs: int):
         self.spec, self.predicate, self.devices, self.max_runs = spec, predicate, devices, max_runs
         self.runs = 0
-        self.plant_names = _plant_names(spec)
+        self.plant_names = plant_names(spec)
+        self.x0_scale = x0_scale(spec)
 
     def _try(self, values: dict, axes: dict, score) -> tuple[dict, dict] | None:
         """Run the grid of ``axes`` around ``values``; the best-scoring violating candidate, or None."""
         if self.runs >= self.max_runs:
             return None
         self.runs += 1
-        results = _run(_fixed_spec(self.spec, values, axes), self.devices)
+        results = _run(fixed_spec(self.spec, values, axes), self.devices)
         failing = np.flatnonzero(~self.predicate(results.columns))
         if failing.size == 0:
             return None
@@ -297,8 +328,8 @@ class _Shrinker:
 
     def _group(self, group: str, values: dict, row: dict):
         """The candidate axes of one group of parameters, and the score (lower is simpler) of a case."""
-        if group == "delay":  # delay and bound jointly (d + p smallest), with x0 toward zero and round numbers
-            axes = {"x0": _x0_candidates(values["x0"])}
+        if group == "delay":  # delay and bound jointly (d + p smallest), with x0 rounder at the spec's magnitude
+            axes = {"x0": _x0_candidates(values["x0"], self.x0_scale)}
             if "d" in values:
                 axes["d"] = _int_candidates(int(values["d"]))
             else:  # tau: the same sub-sample fraction, fewer whole steps
@@ -308,7 +339,8 @@ class _Shrinker:
                 axes["p"] = _int_candidates(int(values["p"]))
 
             def score(case):
-                return (case["d"] + case["p"], case["p"], abs(case["x0"]), _sig_digits(case["x0"]))
+                x0 = case["x0"]
+                return (case["d"] + case["p"], case["p"], _sig_digits(x0), _scale_distance(x0, self.x0_scale))
         else:
             if group == "plant":  # the plant's real parameters (and k0): defaults, zero, fewer digits
                 names = [n for n in self.plant_names if n != "d"]
@@ -391,7 +423,8 @@ def falsify(
             (the same draws, since draw i depends only on the seed and i); with a grid,
             ``max_draws // n_cells`` replicates of every cell.
         shrink: shrink the lowest-index violating draw: fixed-value specs with grids of simpler candidates
-            (``d`` and ``p`` down to 0 jointly with ``|x0|`` toward 0 and round numbers, then the plant's
+            (``d`` and ``p`` down to 0 jointly with ``x0`` rounder at the spec's magnitude, never smaller: see
+            ``x0_scale``; then the plant's
             and the regulator's real parameters toward the paper's defaults and fewer significant digits)
             are run through the same engine, keeping the simplest candidate that still violates, until a
             pass changes nothing or ``max_shrink_runs`` runs are spent. The counterexample's own single-draw
@@ -412,20 +445,20 @@ def falsify(
     if isinstance(max_shrink_runs, bool) or not isinstance(max_shrink_runs, (int, np.integer)) or max_shrink_runs < 0:
         raise ValueError(f"max_shrink_runs must be a whole number >= 0, got {max_shrink_runs!r}")
     predicate, text = _as_predicate(predicate, column_dtypes(spec))
-    region = _region(spec, int(max_draws))
+    region = spec if spec.n_draws <= max_draws else sample_region(spec, int(max_draws))
     results = _run(region, devices)
     holds = predicate(results.columns)
     failures = results.select(~holds)
     if len(failures) == 0:
         return FalsifyResult(text, len(results), results, failures, None, None, None, 0, True)
     first = _row(failures.columns, int(np.argmin(failures.columns["draw"])))
-    values = {k: first[k] for k in (*_plant_names(region), "x0", *_REGULATOR_NAMES)}
+    values = {k: first[k] for k in (*plant_names(region), "x0", *REGULATOR_NAMES)}
     row, runs = first, 0
     if shrink and max_shrink_runs > 0:
         shrinker = _Shrinker(region, predicate, devices, int(max_shrink_runs))
         values, row = shrinker.shrink(values, first)
         runs = shrinker.runs
-    counterexample_spec = _fixed_spec(region, values)
+    counterexample_spec = fixed_spec(region, values)
     check = _run(counterexample_spec, devices)
     reproduced = not bool(predicate(check.columns)[0])
     if reproduced:

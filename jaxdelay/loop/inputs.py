@@ -3,22 +3,25 @@
 ``draw_inputs`` builds them from per-draw columns whose values are already checked (a sweep's sampled
 columns: the spec has validated their ranges); ``build_draws`` checks a ``DiscretePlant``, a
 ``RegulatorConfig`` and ``x0`` first, as ``simulate`` needs. Both pad vectors to one length ``n`` and keep
-one plant input-history length, so that a sweep's chunks all share one compiled kernel.
+one plant input-history length, so that a sweep's chunks all share one compiled kernel. ``with_values``
+replaces the real-valued columns of inputs built so, traceably: the path along which the worst-case search
+(``jaxdelay.falsify.worst``) differentiates the kernel's metrics.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxdelay import _validate
 from jaxdelay.loop.state import DrawParams, Start
 from jaxdelay.model import regulator as reg
 from jaxdelay.model import rls_ud
-from jaxdelay.model.config import RegulatorConfig, padded_settings
+from jaxdelay.model.config import RegulatorConfig, padded_settings, scalar_covariance
 from jaxdelay.model.plant import DiscretePlant
 
-__all__ = ["build_draws", "check_plant", "draw_inputs"]
+__all__ = ["build_draws", "check_plant", "draw_inputs", "with_values"]
 
 
 def check_plant(plant: DiscretePlant) -> dict[str, np.ndarray]:
@@ -93,6 +96,35 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, 
         factors0=_initial_factors(columns["P0"], settings["P0"]) if rls == "ud" else (),
     )
     return params, start
+
+
+def with_values(params: DrawParams, start: Start, columns) -> tuple[DrawParams, Start]:
+    """``draw_inputs``' result with the per-draw values of ``columns`` put in, traceable and differentiable in
+    the real ones: ``phi, gamma1, gamma2, x0, phi_min, gamma_min`` and a scalar ``P0`` per draw (each of shape
+    ``(B,)``); ``d`` is set as given (it moves ``theta_true``); the whole-number structure (``p``, so the mask,
+    ``k0``, ``theta0``) stays that of ``params`` and ``start``.
+
+    Equal bit for bit to ``draw_inputs`` on the same columns (tests/test_worst.py): the same ``true_theta``,
+    ``representable`` and ``scalar_covariance`` produce every field that depends on a value.
+    """
+    n = params.mask.shape[1]
+    d = jnp.asarray(columns["d"], jnp.int64)
+    p = jnp.asarray(columns["p"], jnp.int64)
+    P0, P0_inv = scalar_covariance(jnp.asarray(columns["P0"], jnp.float64), params.mask, jnp)
+    params = params._replace(
+        phi=columns["phi"],
+        gamma1=columns["gamma1"],
+        gamma2=columns["gamma2"],
+        d=d,
+        phi_min=columns["phi_min"],
+        gamma_min=columns["gamma_min"],
+        theta_true=jax.vmap(reg.true_theta, in_axes=(0, 0, 0, 0, None))(
+            columns["phi"], columns["gamma1"], columns["gamma2"], d, n
+        ),
+        representable=reg.representable(columns["gamma2"], d, p),
+    )
+    factors0 = (start.factors0[0], jnp.diagonal(P0, axis1=1, axis2=2)) if start.factors0 else ()
+    return params, start._replace(x0=columns["x0"], P0=P0, P0_inv=P0_inv, factors0=factors0)
 
 
 def build_draws(

@@ -97,9 +97,15 @@ def rollout_metrics(
     history_length: int,
     settings: accumulate.MetricSettings,
     scenario: Scenario,
+    checkpoint: bool = False,
 ) -> dict[str, jax.Array]:
     """Run one draw for ``n_steps`` steps and return its metrics (``jaxdelay.loop.accumulate``), keeping no
-    trajectory."""
+    trajectory.
+
+    ``checkpoint`` wraps the scan body in ``jax.checkpoint``: reverse-mode differentiation then stores only
+    the carry of each step and recomputes the step's intermediates on the way back, so the memory of a
+    gradient grows with the horizon by one carry per step (the worst-case search, ``jaxdelay.falsify.worst``).
+    It changes nothing without differentiation."""
     init = initial_state(params, start, stress, scenario, history_length)
     x0 = start.x0
     threshold = accumulate.settle_threshold(x0, settings)
@@ -109,6 +115,9 @@ def rollout_metrics(
         advanced, info, clipped = step(params, stress, scenario, loop, w)
         return (advanced, accumulate.update(acc, info, loop.k, threshold, params, settings, clipped)), None
 
+    if checkpoint:
+        # prevent_cse=False: the scan already keeps XLA from merging the recomputation with the forward pass.
+        body = jax.checkpoint(body, prevent_cse=False)
     (_, acc), _ = jax.lax.scan(
         body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps), length=n_steps
     )
@@ -116,11 +125,26 @@ def rollout_metrics(
 
 
 def batch_metrics(
-    params, start, stress, *, n_steps: int, history_length: int, settings: accumulate.MetricSettings, scenario: Scenario
+    params,
+    start,
+    stress,
+    *,
+    n_steps: int,
+    history_length: int,
+    settings: accumulate.MetricSettings,
+    scenario: Scenario,
+    checkpoint: bool = False,
 ):
     """``rollout_metrics`` over a leading draw axis (not jitted: the sweep engine jits and shards it)."""
     return batched(
-        partial(rollout_metrics, n_steps=n_steps, history_length=history_length, settings=settings, scenario=scenario)
+        partial(
+            rollout_metrics,
+            n_steps=n_steps,
+            history_length=history_length,
+            settings=settings,
+            scenario=scenario,
+            checkpoint=checkpoint,
+        )
     )(params, start, stress)
 
 

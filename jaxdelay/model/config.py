@@ -9,7 +9,7 @@ import numpy as np
 from jaxdelay import _validate
 from jaxdelay.options import Options
 
-__all__ = ["PAPER_THETA0_PHI", "PAPER_THETA0_PSI", "RegulatorConfig", "padded_settings"]
+__all__ = ["PAPER_THETA0_PHI", "PAPER_THETA0_PSI", "RegulatorConfig", "padded_settings", "scalar_covariance"]
 
 # The paper's initial estimate (Section 4): phi_hat_0 = 0.1 and every psi_hat_0 = 0.4.
 PAPER_THETA0_PHI = 0.1
@@ -135,9 +135,7 @@ def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, thet
         theta0 = np.broadcast_to(np.pad(theta0, (0, n - theta0.size)), (n_draws, n))
     P0 = np.asarray(P0, dtype=np.float64)
     if P0.ndim <= 1:
-        scale = np.where(mask > 0, np.broadcast_to(P0, (n_draws,))[:, None], 1.0)
-        P0 = scale[:, :, None] * np.eye(n)[None]
-        P0_inv = (1.0 / scale)[:, :, None] * np.eye(n)[None]
+        P0, P0_inv = scalar_covariance(np.broadcast_to(P0, (n_draws,)), mask)
     else:
         block = np.eye(n)
         # Symmetric to rounding was checked; the kernel needs it exactly (it reads P along either axis).
@@ -155,6 +153,19 @@ def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, thet
         "P0": np.ascontiguousarray(P0),
         "P0_inv": np.ascontiguousarray(P0_inv),
     }
+
+
+def scalar_covariance(P0, mask, xp=np):
+    """``P0 I`` on each draw's own block and the identity on the padding, and its inverse, for one scalar
+    ``P0`` per draw (shape ``(B,)``, ``mask`` ``(B, n)``): ``(P0, P0_inv)`` of shape ``(B, n, n)``.
+
+    ``xp`` is ``numpy`` (``padded_settings``, on the host) or ``jax.numpy`` (traceable and differentiable in
+    ``P0``: the worst-case search, ``jaxdelay.loop.inputs.with_values``); both give the same bits, since every
+    entry is ``P0`` times 1 or 0, or one correctly rounded division.
+    """
+    scale = xp.where(mask > 0, P0[:, None], 1.0)
+    eye = xp.eye(mask.shape[1])[None]
+    return scale[:, :, None] * eye, (1.0 / scale)[:, :, None] * eye
 
 
 def _check_covariance(P0: np.ndarray, single_p: int | None) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 from jaxdelay.model.plant import zoh
 from jaxdelay.study.schema import QUANTITY_ID, STRESS_QUANTITIES, Distribution
 
-__all__ = ["compiled_sampler", "draw", "sample_quantity"]
+__all__ = ["compiled_sampler", "derived", "draw", "sample_quantity"]
 
 
 def sample_quantity(dist: Distribution, key):
@@ -53,15 +53,27 @@ def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict
     names = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0", "cell")
     names += tuple(n for n in STRESS_QUANTITIES if n in v)
     if form == "continuous":
-        if "delay_fraction" in v:
-            v["tau"] = (v["d"].astype(jnp.float64) + v["delay_fraction"]) * T
-            names += ("a", "b", "tau", "delay_fraction")
-        else:
-            names += ("a", "b", "tau")
-        plant = zoh(v["a"], v["b"], v["tau"], T)
-        v.update(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=plant.d)
+        names += ("a", "b", "tau", "delay_fraction") if "delay_fraction" in v else ("a", "b", "tau")
+    v = derived(v, form=form, T=T)
     v["cell"] = cell
     return {name: v[name] for name in names}
+
+
+def derived(values: dict, *, form: str, T: float) -> dict:
+    """A draw's quantity values with the columns that follow from them: in the continuous form ``tau``
+    (``(d + delay_fraction) T`` when the delay is given that way) and the sampled plant (5) by ``zoh``.
+
+    Pure, traceable and elementwise (any array shape), and differentiable in ``a``, ``b``, ``tau`` and
+    ``delay_fraction`` (``d`` stays whole: it is re-derived from ``tau`` by a floor). ``draw`` and the
+    worst-case search (``jaxdelay.falsify.worst``) share it, so a searched plant is sampled as a drawn one.
+    """
+    v = dict(values)
+    if form == "continuous":
+        if "delay_fraction" in v:
+            v["tau"] = (v["d"].astype(jnp.float64) + v["delay_fraction"]) * T
+        plant = zoh(v["a"], v["b"], v["tau"], T)
+        v.update(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=plant.d)
+    return v
 
 
 @functools.lru_cache(maxsize=16)
