@@ -75,7 +75,8 @@ def test_planted_failure_is_shrunk_to_a_simpler_one_that_still_fails(planted):
     assert planted.shrink_runs >= 1 and planted.reproduced
     assert small["outcome_name"] != "converged"
     assert small["d"] + small["p"] < first["d"] + first["p"] and small["d"] > small["p"]
-    assert abs(small["x0"]) <= abs(first["x0"])
+    # x0 rounder but not smaller (beyond rounding to one digit): a tiny x0 is a huge P0 (shrink.x0_scale).
+    assert abs(small["x0"]) >= abs(first["x0"]) / 2
     for name in ("phi", "gamma1", "gamma2", "x0"):  # rounder: at most two significant digits (first has 16)
         assert float(f"{small[name]:.1e}") == small[name], (name, small[name])
     # The reported spec reproduces it through the engine, on its own.
@@ -284,3 +285,49 @@ def test_shrinking_stays_inside_the_spec_region():
     assert small["p"] == 3, "p is fixed by the spec"
     assert 0.0 <= small["tau"] <= 0.9 and 5.0 <= small["b"] <= 20.0 and 1.0 <= small["x0"] <= 5.0
     assert small["a"] == 0.5 and small["d"] > small["p"]
+
+
+#: A valve-like box (T = 20 ms, p = 17): the paper's theta_hat_0 fits it badly, and most draws fail.
+VALVE = """
+seed = 0
+n_draws = 64
+n_steps = 400
+T = 0.02
+x0 = { uniform = [-1.0, 1.0] }
+
+[plant]
+a = { uniform = [0.0, 1.0] }
+b = { uniform = [1.0, 10.0] }
+tau = { uniform = [0.0, 0.35] }
+
+[regulator]
+tau_p = 0.35
+"""
+
+
+def test_shrinking_keeps_x0_at_the_spec_magnitude_on_a_valve_box():
+    """Shrinking toward small states ended at x0 = 0.001 here (u about 1e-7), a failure only because the loop is
+    not scale invariant; the counterexample must keep the spec's unit magnitude."""
+    result = falsify.falsify(SweepSpec.from_toml_text(VALVE), "outcome == converged", max_shrink_runs=4)
+    assert result.found and result.reproduced and result.shrink_runs >= 1
+    small = result.counterexample
+    assert small["p"] == 17 and small["outcome_name"] != "converged"
+    assert shrink.x0_scale(result.counterexample_spec) == abs(small["x0"])
+    assert 0.5 <= abs(small["x0"]) <= 1.0, small["x0"]
+    assert float(f"{small['x0']:.0e}") == small["x0"]  # and rounder: one significant digit
+
+
+def test_scaling_x0_by_c_is_scaling_P0_by_c_squared():
+    """Why a tiny x0 is no simpler (shrink.x0_scale): (x0 c, P0 / c^2) runs the loop of (x0, P0) scaled by c.
+    With c a power of two every product and quotient of (6)-(18) scales exactly, so the trajectories are equal
+    bit for bit after scaling."""
+    c = 2.0**-10
+    plant = jd.discretize(0.5, 10.0, np.array([0.05, 0.23, 0.41]), 0.1)
+    config = jd.RegulatorConfig(p=5, phi_min=0.05, gamma_min=0.01, P0=5.0)
+    small = jd.RegulatorConfig(p=5, phi_min=0.05, gamma_min=0.01, P0=5.0 / c**2)
+    base = jd.simulate(plant, config, x0=2.0, n_steps=200)
+    scaled = jd.simulate(plant, small, x0=2.0 * c, n_steps=200)
+    np.testing.assert_array_equal(scaled.x, base.x * c)
+    np.testing.assert_array_equal(scaled.theta_hat, base.theta_hat)
+    shrunk_x0 = jd.simulate(plant, config, x0=2.0 * c, n_steps=200)  # the same x0 with the spec's P0: another loop
+    assert not np.allclose(shrunk_x0.x, base.x * c, rtol=1e-3)

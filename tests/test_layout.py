@@ -68,6 +68,12 @@ def imported(path: Path) -> list[tuple[str, int]]:
 
 ALL = list(modules())
 
+#: The modules that may import the oracle, and why: none of them computes a result with it.
+ORACLE_USERS = {
+    "jaxdelay": "re-exports it",
+    "jaxdelay.falsify.worst": "re-runs every plant the search found through it, to confirm the kernel's value",
+}
+
 
 def test_every_module_has_a_layer():
     for dotted, _ in ALL:
@@ -83,8 +89,8 @@ def test_every_module_has_a_layer():
 def test_no_module_imports_from_a_layer_above_it(dotted, path):
     own = layer(dotted)
     for target, line in imported(path):
-        if target == "jaxdelay.reference":  # the oracle: only the package root re-exports it
-            assert dotted == "jaxdelay", f"{path}:{line}: {dotted} uses the oracle it is tested against"
+        if target == "jaxdelay.reference":  # the oracle: no module computes with it
+            assert dotted in ORACLE_USERS, f"{path}:{line}: {dotted} uses the oracle it is tested against"
             continue
         assert layer(target) <= own, f"{path}:{line}: {dotted} (layer {own}) imports {target} (layer {layer(target)})"
 

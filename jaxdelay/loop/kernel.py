@@ -105,7 +105,8 @@ def rollout_metrics(
     ``checkpoint`` wraps the scan body in ``jax.checkpoint``: reverse-mode differentiation then stores only
     the carry of each step and recomputes the step's intermediates on the way back, so the memory of a
     gradient grows with the horizon by one carry per step (the worst-case search, ``jaxdelay.falsify.worst``).
-    It changes nothing without differentiation."""
+    The equations are the same; XLA fuses the recomputed step its own way, which moves values in the last
+    bits (4e-15 relative measured in tests/test_worst.py). The sweep never sets it."""
     init = initial_state(params, start, stress, scenario, history_length)
     x0 = start.x0
     threshold = accumulate.settle_threshold(x0, settings)
