@@ -6,7 +6,6 @@ Commands:
     show    print the summary of saved results.
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
-    worst   search a spec's box for its worst plants by gradient ascent through the closed loop.
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -443,11 +442,7 @@ def _run_worst(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay.study.spec import SweepSpec
 
     _start_jax(args, default_devices=None)
-    try:
-        text = args.config.read_bytes().decode("utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
-    spec = SweepSpec.from_toml_text(text, str(args.config))
+    spec = SweepSpec.from_toml(args.config)
     bar = None
 
     def progress(iteration, n_iterations, worst):
