@@ -6,6 +6,7 @@ Commands:
     show    print the summary of saved results.
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
+    worst   search a spec's box for its worst plants by gradient ascent through the kernel.
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -357,9 +358,9 @@ def _add_falsify(subparsers) -> None:
         description=(
             "Run the draws of CONFIG.toml through the sweep engine, check the requirement on every draw's "
             "parameter and metric columns, and shrink the first draw that violates it to a simpler one that "
-            "still does (smaller d, p and |x0|, rounder parameters). Prints the minimal counterexample and a spec "
-            "that reproduces it. Exit code 0: every draw satisfies the requirement; 1: a counterexample was "
-            "found; 2: a bad spec or requirement."
+            "still does (smaller d and p, x0 rounded at the spec's magnitude, rounder parameters). Prints the "
+            "minimal counterexample and a spec that reproduces it. Exit code 0: every draw satisfies the "
+            "requirement; 1: a counterexample was found; 2: a bad spec or requirement."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
