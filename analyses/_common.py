@@ -1,7 +1,9 @@
 """Helpers shared by the analyses scripts: command line, output files, sweeps, statistics and heatmaps.
 
 Every script is run as ``python analyses/NAME.py [--quick] [--out DIR]``; this module is imported from the
-script's own folder (``sys.path[0]``), so it needs no installation beyond jaxdelay itself.
+script's own folder (``sys.path[0]``), so it needs no installation beyond jaxdelay itself. A ``--quick`` run
+writes to ``analyses/quick/`` (git-ignored), never to the published ``analyses/figures/``, and its figures
+say so in their title.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from jaxdelay.study import stats  # noqa: E402
 
 #: Where the figures and the JSON of numbers go by default (the README shows the PNGs from here).
 DEFAULT_OUT = Path(__file__).resolve().parent / "figures"
+#: Where a ``--quick`` run writes by default (git-ignored): a smoke test must not replace the published outputs.
+QUICK_OUT = Path(__file__).resolve().parent / "quick"
+#: The first line of every quick figure's title.
+QUICK_MARK = "QUICK RUN (--quick): a small smoke-test version, not the published numbers"
 DPI = 120
 CONVERGED = jd.OUTCOMES.index("converged")
 
@@ -53,9 +59,19 @@ PAPER_REGULATOR = {"phi_min": jd.paper.PHI_MIN, "gamma_min": jd.paper.GAMMA_MIN,
 def parse_args(description: str, argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a small version (seconds) for the smoke test")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory for the figures and the JSON")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"directory for the figures and the JSON (default: {DEFAULT_OUT}; with --quick {QUICK_OUT})",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = QUICK_OUT if args.quick else DEFAULT_OUT
+    elif args.quick and args.out.resolve() == DEFAULT_OUT:
+        parser.error(f"--quick never writes to the published {DEFAULT_OUT}; omit --out (quick runs go to {QUICK_OUT})")
+    return args
 
 
 class Run:
@@ -79,7 +95,10 @@ class Run:
         print(f"# {self.command}  (jaxdelay {jd.__version__})", flush=True)
 
     def figure(self, fig: Figure, filename: str) -> Path:
-        """Save ``fig`` as ``out/filename`` at the report's resolution."""
+        """Save ``fig`` as ``out/filename`` at the report's resolution; a quick run's title starts with
+        ``QUICK_MARK``."""
+        if self.args.quick:
+            fig.suptitle(f"{QUICK_MARK}\n{fig.get_suptitle()}".strip(), fontsize=10)
         path = plots.save(fig, self.out / filename, dpi=DPI)
         self.figures.append(filename)
         print(f"wrote {path}", flush=True)

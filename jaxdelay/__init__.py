@@ -29,7 +29,7 @@ from jaxdelay._version import __version__ as __version__  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402
-from jaxdelay.model.config import RegulatorConfig  # noqa: E402
+from jaxdelay.model.config import NominalTheta0, RegulatorConfig  # noqa: E402
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
 from jaxdelay.options import Options, Scenario  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
@@ -42,6 +42,7 @@ from jaxdelay.study.sweep import run_sweep  # noqa: E402
 __all__ = [
     "OUTCOMES",
     "DiscretePlant",
+    "NominalTheta0",
     "Options",
     "RegulatorConfig",
     "Results",

@@ -6,6 +6,7 @@ Commands:
     show    print the summary of saved results.
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
+    sobol   Sobol' sensitivity indices of failure and settling time over a spec's distributions (SALib).
 
 Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
 errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
@@ -405,9 +406,71 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
     return 1 if result.found else 0
 
 
+# --- jaxdelay sobol ---------------------------------------------------------------------------------------
+
+
+def _power_of_two(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a power of 2 >= 4, got {text!r}") from None
+    if value < 4 or value & (value - 1):
+        raise argparse.ArgumentTypeError(f"must be a power of 2 >= 4, got {text!r}")
+    return value
+
+
+def _add_sobol(subparsers) -> None:
+    cmd = subparsers.add_parser(
+        "sobol",
+        help="global sensitivity indices (Sobol' S1 and ST) of failure and settling time over a spec's distributions",
+        description=(
+            "Take every quantity of CONFIG.toml that has a distribution as a factor, run SALib's Saltelli sample "
+            "of them (N (D + 2) draws for D factors; the spec's n_draws is not used) through the sweep engine, "
+            "and print Sobol' first-order and total indices, with bootstrap intervals, of the failure indicator "
+            "(not converged) and of log10(1 + settle step) (censored at the horizon where not converged). "
+            "Writes DIR/sobol.json and the bar chart DIR/sobol.png. Needs SALib: pip install 'jaxdelay[gsa]'."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cmd.add_argument("config", type=Path, help="sweep spec (TOML) without [grid] or [sensitivity]")
+    cmd.add_argument("--n", type=_power_of_two, default=1024, help="SALib's base sample size N, a power of 2")
+    cmd.add_argument("--seed", type=_whole_number_at_least(0), default=None, help="sample seed (default: the spec's)")
+    cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sobol"), help="output directory")
+    _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
+    cmd.set_defaults(run=_run_sobol)
+
+
+def _run_sobol(args, out: TextIO, err: TextIO) -> int:
+    import json
+
+    from jaxdelay import plots
+    from jaxdelay.study import sobol
+    from jaxdelay.study.spec import SweepSpec
+
+    spec = SweepSpec.from_toml(args.config)
+    sobol.problem(spec)  # a spec without factors is refused before JAX starts
+    _start_jax(args, default_devices=os.cpu_count() or 1)
+    try:
+        result = sobol.sobol(spec, args.n, seed=args.seed)
+    except ModuleNotFoundError as exc:
+        print(f"jaxdelay sobol: error: {exc}", file=err)
+        return 1
+    print(result.table(), file=out)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "sobol.json").write_text(json.dumps(result.to_dict(), indent=1) + "\n")
+        fig, _ = plots.plot_sobol(result)
+        plots.save(fig, args.out / "sobol.png")
+    except OSError as exc:
+        print(f"jaxdelay sobol: error: cannot write to --out {str(args.out)!r}: {exc.strerror or exc}", file=err)
+        return 1
+    print(f"wrote {args.out / 'sobol.json'}\nwrote {args.out / 'sobol.png'}", file=out)
+    return 0
+
+
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify, _add_sobol)
 
 
 def build_parser() -> argparse.ArgumentParser:

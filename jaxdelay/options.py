@@ -9,7 +9,8 @@ traces and compiles its own kernel, and a choice that is off is not in the compi
 
 Combinations without a meaning are errors, not silent no-ops: the metric projection replaces the paper's
 L, which only the paper's regulator has; the U-D form replaces (18), which the paper's regulator and
-``fixed_delay_rls`` run and the ``oracle`` does not (``CONTROLLER_OPTIONS``).
+``fixed_delay_rls`` run and the ``oracle`` does not (``CONTROLLER_OPTIONS``); whether the initial estimate
+passes through L belongs to the two that have an estimate to start from.
 """
 
 from __future__ import annotations
@@ -38,7 +39,11 @@ RLS_FORMS = ("covariance", "ud")
 #: What closes the loop (``jaxdelay.loop.controllers``); the first is the default.
 CONTROLLERS = ("paper", "oracle", "fixed_delay_rls")
 #: Which of ``Options``' fields each controller has; another field at a non-default value is an error.
-CONTROLLER_OPTIONS = {"paper": ("projection", "rls"), "oracle": (), "fixed_delay_rls": ("rls",)}
+CONTROLLER_OPTIONS = {
+    "paper": ("projection", "rls", "project_theta0"),
+    "oracle": (),
+    "fixed_delay_rls": ("rls", "project_theta0"),
+}
 #: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift and
 #: a delay change; each is compiled in only when a scenario has it.
 STRESSES = ("noise", "saturation", "drift", "delay_change")
@@ -46,19 +51,29 @@ STRESSES = ("noise", "saturation", "drift", "delay_change")
 
 @dataclasses.dataclass(frozen=True)
 class Options:
-    """The regulator's static choices: which projection L and which form of RLS (18).
+    """The regulator's static choices: which projection L, which form of RLS (18), and whether L acts on the
+    initial estimate.
 
     Attributes:
         projection: one of ``PROJECTIONS``.
         rls: one of ``RLS_FORMS``.
+        project_theta0: ``True`` (default): ``theta_hat_0 = L[theta0]``, so the estimate lies in L's set (the
+            one Lemma 1 and Remark 2 assume, ``phi_hat > phi_min``) at every step, the first included.
+            ``False``: ``theta_hat_k = theta0`` for ``k <= k0`` and L only for ``k > k0``, (17) read literally.
+            The two differ only when ``theta0`` is outside the set: the paper's ``[0.1, 0.4, ..., 0.4]`` with
+            ``phi_min >= 0.1`` (a choice the paper leaves open: it gives neither ``phi_min`` nor a rule for an
+            infeasible start). ``fixed_delay_rls`` applies its guard ``phi_hat >= phi_min`` likewise.
     """
 
     projection: str = PROJECTIONS[0]
     rls: str = RLS_FORMS[0]
+    project_theta0: bool = True
 
     def __post_init__(self):
         _validate.choice("projection", self.projection, PROJECTIONS)
         _validate.choice("rls", self.rls, RLS_FORMS)
+        if not isinstance(self.project_theta0, bool):
+            raise ValueError(f"project_theta0 must be True or False, got {self.project_theta0!r}")
 
     def changed(self) -> tuple[str, ...]:
         """The fields that differ from their defaults."""

@@ -170,14 +170,19 @@ def simulate(
     gamma_min,
     P0=5.0,
     theta0=None,
+    nominal=None,
     k0=0,
     projection="paper",
     rls="covariance",
+    project_theta0=True,
 ):
     """Run the closed loop of one draw for ``n_steps`` steps.
 
     ``projection`` (``"paper"`` or ``"metric"``) and ``rls`` (``"covariance"`` or ``"ud"``) as in
     ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
+    ``nominal = (a, b, T)`` (instead of ``theta0``) starts from the nominal plant ``xdot = a x + b u``:
+    ``phi_hat = exp(a T)`` and every psi entry ``b int_0^T exp(a s) ds / (p + 2)``. ``project_theta0=False``
+    starts from ``theta0`` itself, L acting only for ``k > k0`` as (17) writes it.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
     ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``),
@@ -185,9 +190,14 @@ def simulate(
     ``projected`` (L changed the RLS estimate at step k).
     """
     _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
+    _check_start(theta0, nominal, project_theta0)
     n = p + 3
     P = P0 * np.eye(n) if np.ndim(P0) == 0 else np.array(P0, dtype=np.float64)
-    if theta0 is None:
+    if nominal is not None:
+        a, b, T = nominal
+        gain = b * T if a == 0 else b * np.expm1(a * T) / a  # int_0^T b exp(a s) ds
+        theta0 = [np.exp(a * T)] + [gain / (p + 2)] * (p + 2)
+    elif theta0 is None:
         theta0 = [THETA0_PHI] + [THETA0_PSI] * (p + 2)
     if rls == "ud":
         U, dd = factorize(P)
@@ -199,7 +209,7 @@ def simulate(
             else project_metric(theta, P, phi_min, gamma_min)
         )
 
-    theta_hat = L(theta0, P)
+    theta_hat = L(theta0, P) if project_theta0 else np.array(theta0, dtype=np.float64)
     beta = betas(theta_hat)
     u_past = {}  # u_past[j] = u_j; inputs before step 0 are zero
     x = float(x0)
@@ -243,6 +253,16 @@ def simulate(
             out[name].append(value)
         x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
     return {name: np.array(values) for name, values in out.items()}
+
+
+def _check_start(theta0, nominal, project_theta0):
+    if nominal is not None:
+        if theta0 is not None:
+            raise ValueError("give theta0 or nominal, not both")
+        if np.shape(nominal) != (3,) or not np.all(np.isfinite(nominal)) or not (nominal[1] > 0 and nominal[2] > 0):
+            raise ValueError(f"nominal must be (a, b, T), finite, with b > 0 and T > 0, got {nominal!r}")
+    if not isinstance(project_theta0, bool):
+        raise ValueError(f"project_theta0 must be True or False, got {project_theta0!r}")
 
 
 def _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls):

@@ -1,17 +1,27 @@
-"""Smoke test of the analyses scripts: each runs with --quick into a temporary directory, writes the figures
-it lists and a JSON of numbers that are sane and consistent with each other."""
+"""Smoke test of the analyses scripts: each runs with --quick into its default directory, analyses/quick/,
+writes the figures it lists and a JSON of numbers that are sane and consistent with each other, and leaves
+the published analyses/figures/ byte for byte as it was."""
 
 from __future__ import annotations
 
+import argparse
+import hashlib
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from matplotlib.figure import Figure
 
 ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
+PUBLISHED = ANALYSES / "figures"
+QUICK = ANALYSES / "quick"
+sys.path.insert(0, str(ANALYSES))
+import _common  # noqa: E402
+
 SCRIPTS = (
     "paper_section4",
     "mismatch_heatmap",
@@ -23,22 +33,54 @@ SCRIPTS = (
 )
 
 
+def published() -> dict[str, str]:
+    """sha256 of every file under analyses/figures/, by name."""
+    return {str(p.relative_to(PUBLISHED)): hashlib.sha256(p.read_bytes()).hexdigest() for p in PUBLISHED.rglob("*")}
+
+
 @pytest.fixture(scope="module")
-def outputs(tmp_path_factory):
-    """Run every script once with --quick; return {name: (out dir, parsed JSON, stdout)}."""
+def outputs():
+    """Run every script once with --quick and no --out (a fresh analyses/quick/); return {name: (out dir,
+    parsed JSON, stdout)} and the published files' hashes from before and after."""
+    before = published()
+    shutil.rmtree(QUICK, ignore_errors=True)  # the quick runs' own git-ignored directory, so nothing is stale
     out = {}
     for name in SCRIPTS:
-        d = tmp_path_factory.mktemp(name)
         proc = subprocess.run(
-            [sys.executable, str(ANALYSES / f"{name}.py"), "--quick", "--out", str(d)],
+            [sys.executable, str(ANALYSES / f"{name}.py"), "--quick"],
             capture_output=True,
             text=True,
             timeout=300,
             cwd=ANALYSES.parent,
         )
         assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-        out[name] = (d, json.loads((d / f"{name}.json").read_text()), proc.stdout)
-    return out
+        out[name] = (QUICK, json.loads((QUICK / f"{name}.json").read_text()), proc.stdout)
+    return out, before, published()
+
+
+def test_quick_runs_leave_the_published_figures_unchanged(outputs):
+    _, before, after = outputs
+    assert before, "analyses/figures/ holds the published figures"
+    assert after == before
+
+
+def test_quick_figures_say_quick_in_their_title(tmp_path):
+    def run(quick):
+        return _common.Run("title_test", argparse.Namespace(quick=quick, out=tmp_path, seed=0))
+
+    marked, plain = Figure(), Figure()
+    marked.suptitle("a figure")
+    run(True).figure(marked, "marked.png")
+    run(False).figure(plain, "plain.png")
+    assert marked.get_suptitle() == f"{_common.QUICK_MARK}\na figure" and "QUICK" in _common.QUICK_MARK
+    assert plain.get_suptitle() == ""
+
+
+def test_quick_defaults_to_its_own_directory_and_refuses_the_published_one():
+    assert _common.parse_args("x", ["--quick"]).out == QUICK
+    assert _common.parse_args("x", []).out == PUBLISHED
+    with pytest.raises(SystemExit):
+        _common.parse_args("x", ["--quick", "--out", str(PUBLISHED)])
 
 
 def check_rate(r):
@@ -52,7 +94,7 @@ def check_rate(r):
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_script_writes_its_figures_and_json(outputs, name):
-    d, data, stdout = outputs[name]
+    d, data, stdout = outputs[0][name]
     assert data["script"] == name and data["quick"] is True
     assert data["figures"], "every script draws something"
     for fig in data["figures"]:
@@ -66,7 +108,7 @@ def test_script_writes_its_figures_and_json(outputs, name):
 
 
 def test_paper_section4_numbers_are_consistent(outputs):
-    _, data, _ = outputs["paper_section4"]
+    _, data, _ = outputs[0]["paper_section4"]
     nums = data["numbers"]
     rows = nums["cases"]
     assert [(r["p"], r["d"]) for r in rows] == [(5, d) for d in range(6)] + [(10, d) for d in range(5, 11)]
@@ -87,7 +129,7 @@ def test_paper_section4_numbers_are_consistent(outputs):
 
 
 def test_mismatch_heatmap_numbers_are_consistent(outputs):
-    _, data, _ = outputs["mismatch_heatmap"]
+    _, data, _ = outputs[0]["mismatch_heatmap"]
     nums = data["numbers"]
     setup, cells = nums["setup"], nums["cells"]
     assert len(cells) == len(setup["p"]) * len(setup["d"])
@@ -109,7 +151,7 @@ def test_mismatch_heatmap_numbers_are_consistent(outputs):
 
 
 def test_failure_regions_numbers_are_consistent(outputs):
-    _, data, _ = outputs["failure_regions"]
+    _, data, _ = outputs[0]["failure_regions"]
     nums = data["numbers"]
     for key in ("A_regions", "B_regions", "D2_regions", "D3_regions"):
         for region in nums[key].values():
@@ -126,7 +168,7 @@ def test_failure_regions_numbers_are_consistent(outputs):
 
 
 def test_lyapunov_numbers_are_consistent(outputs):
-    _, data, _ = outputs["lyapunov"]
+    _, data, _ = outputs[0]["lyapunov"]
     nums = data["numbers"]
     n = nums["census_setup"]["n_draws"]
     rise = nums["draws_with_a_rise"]
@@ -152,7 +194,7 @@ def test_lyapunov_numbers_are_consistent(outputs):
 
 
 def test_projection_fix_numbers_are_consistent(outputs):
-    _, data, _ = outputs["projection_fix"]
+    _, data, _ = outputs[0]["projection_fix"]
     nums = data["numbers"]
     for projection in ("paper", "metric"):
         for row in nums["per_p"][projection]:

@@ -22,6 +22,7 @@ from jaxdelay.falsify.predicate import parse_predicate
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.model import paper
 from jaxdelay.study.engine import column_dtypes
+from jaxdelay.study.parse import thaw
 from jaxdelay.study.results import Results
 from jaxdelay.study.schema import QUANTITIES
 from jaxdelay.study.spec import SweepSpec
@@ -32,6 +33,8 @@ __all__ = ["FalsifyResult", "falsify", "spec_toml"]
 
 #: The per-draw settings a fixed-value spec needs, per plant form (``theta0`` travels separately).
 _REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
+#: The regulator's settings that are the same for every draw, copied from the region as they are.
+_REGULATOR_FIXED = ("theta0", "projection", "rls", "project_theta0")
 
 
 def _plant_names(spec: SweepSpec) -> tuple[str, ...]:
@@ -56,8 +59,7 @@ def _fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | Non
     plant_names = _plant_names(base)
     plant = {k: values[k] for k in plant_names if k not in axes}
     regulator = {k: values[k] for k in _REGULATOR_NAMES if k not in axes}
-    if base.theta0 is not None:
-        regulator["theta0"] = list(base.theta0)
+    regulator.update({k: thaw(base.regulator[k]) for k in _REGULATOR_FIXED if k in base.regulator})
     mapping = {
         "seed": base.seed,
         "n_steps": base.n_steps,
@@ -304,7 +306,7 @@ class _Shrinker:
             else:  # tau: the same sub-sample fraction, fewer whole steps
                 steps = _int_candidates(int(row["d"]))
                 axes["tau"] = sorted({max(0.0, values["tau"] - k * self.spec.T) for k in steps})
-            if self.spec.theta0 is None:  # a fixed theta0 vector fixes p
+            if not isinstance(self.spec.theta0, tuple):  # a fixed theta0 vector fixes p
                 axes["p"] = _int_candidates(int(values["p"]))
 
             def score(case):

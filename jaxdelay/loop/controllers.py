@@ -34,8 +34,9 @@ two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, th
     ``phi_hat >= phi_min`` ((19), Assumption 2) and a denominator ``phi_hat gamma1_hat + gamma2_hat >=
     min(phi_min, 1) gamma_min``, the smallest value Assumptions 2-3 allow for nonnegative gains (the sign
     knowledge L (21) uses). ``projected`` in its output means a guard acted. Its initial estimate is the
-    paper's theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]``, its covariance ``P0 I_3``, and it adapts
-    for ``k > k0``, as the paper's regulator does.
+    paper's theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]`` (its phi guarded unless
+    ``project_theta0 = False``), its covariance ``P0 I_3``, and it adapts for ``k > k0``, as the paper's
+    regulator does.
 
 ``ControlInfo`` feeds the metrics: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state
 ``z_k`` for the others; ``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true
@@ -115,9 +116,12 @@ def _where(condition, new, old):
 
 def regulator_init(params, start, scenario) -> RegulatorState:
     """The paper's regulator before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too, in P0's
-    metric for projection="metric")."""
+    metric for projection="metric"), or theta0 itself with ``options.project_theta0 = False`` ((17) read
+    literally: L for k > k0 only)."""
     options = scenario.options
-    theta_hat, _ = _PROJECTIONS[options.projection](start.theta0, start.P0, params)
+    theta_hat = start.theta0
+    if options.project_theta0:
+        theta_hat, _ = _PROJECTIONS[options.projection](theta_hat, start.P0, params)
     return RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),
@@ -238,7 +242,9 @@ def _fixed_init(params, start, stress, scenario, memory):
     x0 = jnp.asarray(start.x0, start.theta0.dtype)
     theta0 = start.theta0
     guess = jnp.stack([theta0[0], gather(theta0, stress.d_hat + 1), gather(theta0, stress.d_hat + 2)])
-    theta = guess.at[0].set(jnp.maximum(guess[0], params.phi_min))  # (19), as L acts on the paper's theta0
+    theta = guess
+    if scenario.options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
+        theta = guess.at[0].set(jnp.maximum(guess[0], params.phi_min))
     # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
     batch_axes = (1,) * x0.ndim
     if scenario.options.rls == "ud":

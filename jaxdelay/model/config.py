@@ -2,18 +2,85 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from jaxdelay import _validate
+from jaxdelay.model.plant import zoh
 from jaxdelay.options import Options
 
-__all__ = ["PAPER_THETA0_PHI", "PAPER_THETA0_PSI", "RegulatorConfig", "padded_settings"]
+__all__ = [
+    "PAPER_THETA0_PHI",
+    "PAPER_THETA0_PSI",
+    "NominalTheta0",
+    "RegulatorConfig",
+    "check_nominal",
+    "padded_settings",
+]
 
 # The paper's initial estimate (Section 4): phi_hat_0 = 0.1 and every psi_hat_0 = 0.4.
 PAPER_THETA0_PHI = 0.1
 PAPER_THETA0_PSI = 0.4
+
+
+def check_nominal(a, b, T, where: str = "theta0") -> tuple[float, float, float, float, float]:
+    """``(a, b, T, phi, gamma)`` of a nominal plant ``xdot = a x + b u`` sampled with period ``T``, checked.
+
+    ``phi = exp(a T)`` and ``gamma = gamma1 + gamma2`` by exact ZOH with no delay (``jaxdelay.model.plant.zoh``
+    with ``tau = 0``: ``gamma2 = 0``). ``a`` must be finite, ``b > 0`` and ``T > 0``, and both must fit float64;
+    a ``ValueError`` names ``{where}.a`` (``.b``, ``.T``) otherwise. ``b > 0`` because L (21)-(22) keeps every
+    ``psi_hat_j >= 0``: the sign of the gain is what the regulator is told (Assumption 3), so a nominal model
+    of the other sign contradicts it.
+    """
+    values = {}
+    for name, value, what in (("a", a, "a finite real number"), ("b", b, "> 0"), ("T", T, "> 0")):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{where}.{name} must be {what}, got {value!r}")
+        values[name] = float(value)
+        if not math.isfinite(values[name]) or (name != "a" and not values[name] > 0):
+            raise ValueError(f"{where}.{name} must be {what}, got {value!r}")
+    a, b, T = values["a"], values["b"], values["T"]
+    if a * T >= 709.0:
+        raise ValueError(f"{where}.a: a * T = {a * T} overflows phi = exp(a T) (need a * T < 709)")
+    with np.errstate(over="ignore"):  # an overflow is reported below, naming the field
+        plant = zoh(a, b, 0.0, T, xp=np)  # on the host: a spec or config is built before JAX's devices are chosen
+    phi, gamma = float(plant.phi), float(plant.gamma1) + float(plant.gamma2)
+    if not math.isfinite(gamma):
+        raise ValueError(f"{where}.b = {b!r}: the nominal gamma1 + gamma2 overflows float64")
+    return a, b, T, phi, gamma
+
+
+@dataclass(frozen=True)
+class NominalTheta0:
+    """An initial estimate from a nominal plant ``xdot = a x + b u`` sampled with period ``T`` (no delay):
+    ``phi_hat_0 = exp(a T)`` and the nominal ``gamma1 + gamma2`` (exact ZOH, ``jaxdelay.model.plant.zoh`` with
+    ``tau = 0``) spread evenly over the ``p + 2`` entries ``psi_hat_0 .. psi_hat_{p+1}``, as (22) spreads
+    ``gamma_min``: the delay is unknown, so no entry is preferred. Built for each draw's own ``p``.
+
+    The paper's ``[0.1, 0.4, ..., 0.4]`` (``theta0=None``) fits its own example's scale (phi = 1.05,
+    gamma1 + gamma2 = 2.1, p = 5: psi summing to 2.8); elsewhere it can be far off (at T = 20 ms and p = 17 the
+    psi entries sum to 7.6 where ``b T`` is about 0.1). A nominal model puts the start where the plant is.
+
+    Attributes:
+        a: nominal ``a`` (finite).
+        b: nominal ``b``, ``> 0`` (``check_nominal``).
+        T: the sampling period of the loop, ``> 0``.
+        phi: ``phi_hat_0 = exp(a T)`` (derived).
+        gamma: the nominal ``gamma1 + gamma2 = b int_0^T exp(a s) ds`` (derived); each ``psi_hat_0`` entry is
+            ``gamma / (p + 2)``.
+    """
+
+    a: float
+    b: float
+    T: float
+    phi: float = field(init=False)
+    gamma: float = field(init=False)
+
+    def __post_init__(self):
+        for name, value in zip(("a", "b", "T", "phi", "gamma"), check_nominal(self.a, self.b, self.T), strict=True):
+            object.__setattr__(self, name, value)
 
 
 @dataclass(frozen=True)
@@ -30,16 +97,19 @@ class RegulatorConfig:
         P0: initial covariance of (18): a scalar ``> 0`` (meaning ``P0 * I``), one such scalar per
             draw, or a symmetric positive-definite ``(p + 3, p + 3)`` matrix (single ``p`` only).
         theta0: initial estimate ``[phi_hat_0, psi_hat_0 .. psi_hat_{p+1}]``, finite, length ``p + 3``
-            (single ``p`` only); ``None`` means the paper's ``[0.1, 0.4, ..., 0.4]``. It passes
-            through L before the first step, as every estimate does.
+            (single ``p`` only); ``None`` means the paper's ``[0.1, 0.4, ..., 0.4]``, which fits the paper's
+            example's scale only; a ``NominalTheta0(a, b, T)`` builds it from a nominal plant for each draw's p.
         k0: the step up to which adaptation is held (17)-(18), a whole number ``>= 0``.
         projection: ``"paper"`` (default): L as the paper writes it, (19), (21), (22), clipping each
             component; ``"metric"``: the projection onto the same feasible set in the ``P_k^-1`` metric, which
             makes (27) true so that V (24) cannot rise (beyond the paper; ``jaxdelay.model.metric_projection``).
         rls: ``"covariance"`` (default): (18) as written; ``"ud"``: Bierman's U-D factorized form, equal in
             exact arithmetic and positive definite by construction (``jaxdelay.model.rls_ud``).
+        project_theta0: ``True`` (default): the regulator starts from ``L[theta0]``; ``False``: from ``theta0``
+            itself, L acting only for ``k > k0`` as (17) writes it (``jaxdelay.options.Options``).
 
-    ``projection`` and ``rls`` are one choice for every draw: each combination compiles its own kernel.
+    ``projection``, ``rls`` and ``project_theta0`` are one choice for every draw: each combination compiles its
+    own kernel.
     """
 
     p: object
@@ -50,9 +120,10 @@ class RegulatorConfig:
     k0: object = 0
     projection: str = "paper"
     rls: str = "covariance"
+    project_theta0: bool = True
 
     def __post_init__(self):
-        Options(self.projection, self.rls)  # checks both strings
+        Options(self.projection, self.rls, self.project_theta0)  # checks the static choices
         p = _validate.non_negative_int("p", self.p)
         fields = {
             "p": p,
@@ -67,7 +138,7 @@ class RegulatorConfig:
         else:
             _check_covariance(P0, single_p)
         _validate.batch_size(fields)
-        if self.theta0 is not None:
+        if self.theta0 is not None and not isinstance(self.theta0, NominalTheta0):
             theta0 = _validate.as_float_array("theta0", self.theta0)
             if single_p is None:
                 raise ValueError("theta0 as a vector needs a single p (got one p per draw); use theta0=None")
@@ -79,7 +150,7 @@ class RegulatorConfig:
     @property
     def options(self) -> Options:
         """The static kernel choices of this config."""
-        return Options(projection=self.projection, rls=self.rls)
+        return Options(projection=self.projection, rls=self.rls, project_theta0=self.project_theta0)
 
     def per_draw_fields(self) -> dict[str, np.ndarray]:
         """The settings that may hold one value per draw, by name, as arrays (for batch-size checks)."""
@@ -116,7 +187,8 @@ def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, thet
     """Per-draw regulator settings as float64/int64 arrays, vectors padded to ``n``, from checked values.
 
     Each scalar setting is one value or one per draw; ``P0`` a scalar, one scalar per draw, or a matrix
-    (one ``p`` for every draw); ``theta0`` ``None`` (the paper's ``[0.1, 0.4, ..., 0.4]``) or one vector.
+    (one ``p`` for every draw); ``theta0`` ``None`` (the paper's ``[0.1, 0.4, ..., 0.4]``), a
+    ``NominalTheta0`` (its vector for each draw's ``p``) or one vector.
     No checks here: ``RegulatorConfig`` and the sweep spec have made them.
 
     Returns ``p, phi_min, gamma_min, k0`` of shape ``(n_draws,)``, ``mask`` and ``theta0`` of shape
@@ -130,6 +202,8 @@ def padded_settings(n_draws: int, n: int, *, p, phi_min, gamma_min, P0, k0, thet
     mask = (index[None, :] < (p[:, None] + 3)).astype(np.float64)
     if theta0 is None:
         theta0 = np.where(index == 0, PAPER_THETA0_PHI, PAPER_THETA0_PSI)[None, :] * mask
+    elif isinstance(theta0, NominalTheta0):
+        theta0 = np.where(index == 0, theta0.phi, (theta0.gamma / (p + 2))[:, None]) * mask
     else:
         theta0 = np.asarray(theta0, dtype=np.float64)
         theta0 = np.broadcast_to(np.pad(theta0, (0, n - theta0.size)), (n_draws, n))

@@ -55,24 +55,28 @@ def _snapped_floor(ratio, xp=jnp):
 _EXPREL_SERIES_BELOW = 1e-5
 
 
-def _exprel(z):
+def _exprel(z, xp=jnp):
     """expm1(z) / z, equal to 1 at z = 0, accurate (and smooth) for every z: no cancellation as z -> 0."""
-    small = jnp.abs(z) < _EXPREL_SERIES_BELOW
-    safe = jnp.where(small, 1.0, z)
-    return jnp.where(small, 1.0 + z * (0.5 + z / 6.0), jnp.expm1(safe) / safe)
+    small = xp.abs(z) < _EXPREL_SERIES_BELOW
+    safe = xp.where(small, 1.0, z)
+    return xp.where(small, 1.0 + z * (0.5 + z / 6.0), xp.expm1(safe) / safe)
 
 
-def zoh(a, b, tau, T) -> DiscretePlant:
-    """Exact zero-order-hold sampling of (4); pure and traceable, no input checks (see ``discretize``)."""
-    a, b, tau, T = (jnp.asarray(v, dtype=jnp.float64) for v in (a, b, tau, T))
-    d = _snapped_floor(tau / T)
-    eps = jnp.clip(tau - d * T, 0.0, T)
+def zoh(a, b, tau, T, xp=jnp) -> DiscretePlant:
+    """Exact zero-order-hold sampling of (4); pure and traceable, no input checks (see ``discretize``).
+
+    ``xp`` is ``jax.numpy`` (traceable; the sweeps and ``discretize``) or ``numpy`` (host side: starts no
+    JAX backend, for settings built before devices are chosen, such as ``NominalTheta0``).
+    """
+    a, b, tau, T = (xp.asarray(v, dtype=xp.float64) for v in (a, b, tau, T))
+    d = _snapped_floor(tau / T, xp)
+    eps = xp.clip(tau - d * T, 0.0, T)
     held = T - eps  # how long u[k-d] acts within the interval
     # int_0^h exp(a s) ds = h * exprel(a h): exact at a = 0 and free of cancellation as a -> 0.
-    gamma1 = b * held * _exprel(a * held)
+    gamma1 = b * held * _exprel(a * held, xp)
     # int_(T-eps)^T exp(a s) ds = exp(a (T-eps)) * int_0^eps exp(a s) ds, again without cancellation.
-    gamma2 = b * jnp.exp(a * held) * eps * _exprel(a * eps)
-    return DiscretePlant(jnp.exp(a * T), gamma1, gamma2, d.astype(jnp.int64))
+    gamma2 = b * xp.exp(a * held) * eps * _exprel(a * eps, xp)
+    return DiscretePlant(xp.exp(a * T), gamma1, gamma2, d.astype(xp.int64))
 
 
 def discretize(a, b, tau, T) -> DiscretePlant:

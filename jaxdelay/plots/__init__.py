@@ -1,10 +1,12 @@
-"""Figures: the paper's Figs. 2-7 (``jaxdelay.plots.paper``) and a sweep's summaries (``jaxdelay.plots.sweep``).
+"""Figures: the paper's Figs. 2-7 (``jaxdelay.plots.paper``), a sweep's summaries (``jaxdelay.plots.sweep``) and
+Sobol' indices (``jaxdelay.plots.sobol``).
 
 Drawing only: every function returns ``(fig, axes)`` of a fresh ``matplotlib.figure.Figure`` and takes its
 numbers from the layers below (trajectories, ``jaxdelay.study.summary``).
 """
 
 from jaxdelay.plots.paper import plot_eta, plot_inputs, plot_states, save, settings_title, transient_window
+from jaxdelay.plots.sobol import plot_sobol
 from jaxdelay.plots.sweep import HEATMAP_VALUES, plot_grid_heatmap, plot_outcome_rates
 
 __all__ = [
@@ -13,6 +15,7 @@ __all__ = [
     "plot_grid_heatmap",
     "plot_inputs",
     "plot_outcome_rates",
+    "plot_sobol",
     "plot_states",
     "save",
     "settings_title",

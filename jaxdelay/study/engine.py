@@ -10,6 +10,7 @@ Draws are independent: each device runs its slice with no communication (``jax.s
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from functools import partial
 
@@ -24,7 +25,7 @@ from jaxdelay.loop.accumulate import DIVERGED, MetricSettings
 from jaxdelay.loop.batching import BLOCK
 from jaxdelay.loop.inputs import draw_inputs
 from jaxdelay.loop.stresses import noise_keys, stress_params
-from jaxdelay.options import Options, Scenario
+from jaxdelay.options import Scenario
 from jaxdelay.study.schema import QUANTITY_ID
 from jaxdelay.study.spec import SweepSpec
 
@@ -106,6 +107,7 @@ class Engine:
         #: Draws per kernel call (every device's chunk padded to whole blocks).
         self.call_size = -(-chunk_size // BLOCK) * BLOCK * len(self.devices)
         self.n = spec.p_max + 3
+        self.theta0 = spec.theta0  # built once (a nominal theta0 samples its plant)
         self.history_length = spec.history_length
         self.scenario = spec.scenario
         self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound)
@@ -114,7 +116,9 @@ class Engine:
         self.other_scenario = None
         if spec.sensitivity_threshold is not None and self.scenario.uses_rls:
             options = self.scenario.options
-            self.other_scenario = self.scenario.replace(options=Options(options.projection, _OTHER_RLS[options.rls]))
+            self.other_scenario = self.scenario.replace(
+                options=dataclasses.replace(options, rls=_OTHER_RLS[options.rls])
+            )
             self.metrics_other_rls = self._compiled(self.other_scenario)
 
     def _compiled(self, scenario: Scenario):
@@ -125,26 +129,37 @@ class Engine:
         """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress."""
         return self.scenario.controller != "paper" or bool(self.scenario.stresses)
 
+    def sample(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """The sampled columns (numpy) of these draw indices."""
+        return jax.device_get(self.spec.sample(jnp.asarray(indices, dtype=jnp.int64)))
+
     def draws(self, indices: np.ndarray):
         """Sampled columns (numpy) and the kernel's inputs ``(params, start, stress)`` for these draw indices."""
-        columns = jax.device_get(self.spec.sample(jnp.asarray(indices, dtype=jnp.int64)))
+        columns = self.sample(indices)
         return columns, self.inputs(columns, indices, self.scenario)
 
     def inputs(self, columns: dict, indices, scenario: Scenario):
         """The kernel's padded inputs ``(params, start, stress)`` for sampled columns, for ``scenario``'s kernel
         (``stress`` is None when it needs none)."""
-        params, start = draw_inputs(columns, n=self.n, rls=scenario.options.rls, theta0=self.spec.theta0)
+        params, start = draw_inputs(columns, n=self.n, rls=scenario.options.rls, theta0=self.theta0)
         stress = self.stress_params(columns, indices) if scenario.needs_stress_params else None
         return params, start, stress
 
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws."""
-        columns, inputs = self.draws(indices)
-        metric_columns = jax.device_get(self.metrics(*inputs))
+        out = self.run_columns(self.sample(indices), indices)
+        if self.spec.sensitivity_threshold is not None:
+            out.update(self.sensitivity(indices, out))
+        return out
+
+    def run_columns(self, columns: dict, indices: np.ndarray) -> dict[str, np.ndarray]:
+        """Columns (parameters and metrics) for ``self.call_size`` draws whose sampled columns are given: the
+        spec's own draws (``run``) or draws chosen elsewhere (``jaxdelay.study.sobol``, through
+        ``jaxdelay.study.sampler.compiled_given``). ``indices`` number them (the ``draw`` column, noise
+        streams); no rounding-sensitivity re-runs here (they re-sample by index)."""
+        metric_columns = jax.device_get(self.metrics(*self.inputs(columns, indices, self.scenario)))
         if self.labels_assumptions:
             metric_columns["assumption_broken"] = assumption_broken(columns, metric_columns, self.spec.n_steps)
-        if self.spec.sensitivity_threshold is not None:
-            metric_columns.update(self.sensitivity(indices, metric_columns))
         return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
 
     def sensitivity(self, indices: np.ndarray, metric_columns: dict) -> dict[str, np.ndarray]:

@@ -16,6 +16,7 @@ from types import MappingProxyType
 from typing import NamedTuple
 
 from jaxdelay import _validate
+from jaxdelay.model.config import check_nominal
 from jaxdelay.model.plant import delay_bound_steps
 from jaxdelay.options import CONTROLLERS, Options, Scenario
 from jaxdelay.study.schema import (
@@ -218,9 +219,13 @@ def _delay_bound(draws: Draws, regulator: Mapping, form: str, T: float) -> float
     return tau_p
 
 
-def _theta0(draws: Draws, regulator: Mapping) -> list[float] | None:
+def _theta0(draws: Draws, regulator: Mapping, T: float) -> list[float] | dict | None:
+    """The canonical ``regulator.theta0``: absent, a list of ``p + 3`` numbers (a fixed p), or
+    ``{"nominal": {"a": A, "b": B}}`` (``jaxdelay.model.config.NominalTheta0`` with the spec's T, any p)."""
     if "theta0" not in regulator:
         return None
+    if isinstance(regulator["theta0"], Mapping):
+        return {"nominal": _nominal(regulator["theta0"], T)}
     if draws.smallest("p") != draws.largest("p"):
         raise ValueError(
             f"regulator.theta0 needs a fixed p (one value, or regulator.tau_p), but {draws.where('p')} "
@@ -231,6 +236,20 @@ def _theta0(draws: Draws, regulator: Mapping) -> list[float] | None:
     if len(theta0) != p + 3:
         raise ValueError(f"regulator.theta0 must have p + 3 = {p + 3} entries, got {len(theta0)}")
     return theta0
+
+
+def _nominal(value: Mapping, T: float) -> dict[str, float]:
+    key = "regulator.theta0"
+    if list(value) != ["nominal"] or not isinstance(value["nominal"], Mapping):
+        raise ValueError(f"{key} must be a list of p + 3 numbers or {{ nominal = {{ a = A, b = B }} }}, got {value!r}")
+    nominal = value["nominal"]
+    if sorted(nominal) != ["a", "b"]:
+        raise ValueError(
+            f"{key}.nominal takes exactly a and b (the nominal plant xdot = a x + b u, sampled with the spec's T), "
+            f"got {dict(nominal)!r}"
+        )
+    a, b, *_ = check_nominal(nominal["a"], nominal["b"], T, where=f"{key}.nominal")
+    return {"a": a, "b": b}
 
 
 def _controller(controller, d_hat, draws: Draws, form: str):
@@ -270,14 +289,21 @@ def _metrics(metrics: Mapping) -> dict[str, float]:
     return {"settle_tol": settle_tol, "divergence_bound": bound}
 
 
-def _choices(regulator: Mapping) -> dict[str, str]:
-    """The regulator's string options that differ from their defaults (the defaults are left implicit)."""
+def _choices(regulator: Mapping) -> dict:
+    """The regulator's static options (``Options`` fields) that differ from their defaults (the defaults are
+    left implicit)."""
     out = {}
     for name, allowed in REGULATOR_CHOICES.items():
         if name in regulator:
             value = _validate.choice(f"regulator.{name}", regulator[name], allowed)
             if value != allowed[0]:
                 out[name] = value
+    if "project_theta0" in regulator:
+        value = regulator["project_theta0"]
+        if not isinstance(value, bool):
+            raise ValueError(f"regulator.project_theta0 must be true or false, got {value!r}")
+        if not value:
+            out["project_theta0"] = False
     return out
 
 
@@ -367,10 +393,10 @@ def parse_spec(
     for name, default in REGULATOR_DEFAULTS.items():
         if name not in draws:
             draws.dists[name] = parse_quantity(QUANTITIES[name], QUANTITIES[name].key, default)
-    theta0 = _theta0(draws, regulator_)
+    theta0 = _theta0(draws, regulator_, T_)
     n_cells = math.prod(len(axis.params) for axis in draws.axes.values())
     n_draws_, replicates = _draw_count(n_draws, None if grid is None else grid_, n_cells)
-    options = Options(**{name: choices.get(name, allowed[0]) for name, allowed in REGULATOR_CHOICES.items()})
+    options = Options(**choices)
     scenario = Scenario(
         controller=controller_,
         options=options,

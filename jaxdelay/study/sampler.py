@@ -18,7 +18,7 @@ import numpy as np
 from jaxdelay.model.plant import zoh
 from jaxdelay.study.schema import QUANTITY_ID, STRESS_QUANTITIES, Distribution
 
-__all__ = ["compiled_sampler", "draw", "sample_quantity"]
+__all__ = ["columns", "compiled_given", "compiled_sampler", "draw", "given", "sample_quantity"]
 
 
 def sample_quantity(dist: Distribution, key):
@@ -50,6 +50,20 @@ def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict
             v[name] = jnp.asarray(axis.params, jnp.int64 if axis.integer else jnp.float64)[j]
     for name, dist in sources.dists.items():
         v[name] = sample_quantity(dist, jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
+    return columns(v, cell, form=form, T=T)
+
+
+def given(values: dict, *, sources, form: str, T: float) -> dict:
+    """The columns of one draw whose random quantities take ``values`` (name -> scalar, every random quantity
+    of ``sources``, in its dtype) and whose fixed ones their spec values: the path for draws chosen outside
+    the sampler (``jaxdelay.study.sobol``), through the same ``columns``. No grid: ``cell`` is 0."""
+    v = {name: values[name] if dist.random else sample_quantity(dist, None) for name, dist in sources.dists.items()}
+    return columns(v, jnp.zeros((), jnp.int64), form=form, T=T)
+
+
+def columns(v: dict, cell, *, form: str, T: float) -> dict:
+    """A draw's columns from the values of its quantities ``v``: the plant (5) by ZOH in the continuous form
+    (``tau`` from ``d + delay_fraction`` when given so), in the documented order (``SweepSpec.sample``)."""
     names = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0", "cell")
     names += tuple(n for n in STRESS_QUANTITIES if n in v)
     if form == "continuous":
@@ -62,6 +76,13 @@ def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict
         v.update(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=plant.d)
     v["cell"] = cell
     return {name: v[name] for name in names}
+
+
+@functools.lru_cache(maxsize=16)
+def compiled_given(spec):
+    """``given`` for a ``SweepSpec``, vmapped over a leading draw axis of ``values`` and compiled (as
+    ``compiled_sampler``, so that the plant's ZOH rounds as the sweep's does)."""
+    return jax.jit(jax.vmap(partial(given, sources=spec.sources, form=spec.form, T=spec.T)))
 
 
 @functools.lru_cache(maxsize=16)

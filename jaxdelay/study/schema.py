@@ -129,7 +129,7 @@ SECTION_KEYS = {
     ),
     "stress": STRESS_QUANTITIES,
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
-    "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls"),
+    "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls", "project_theta0"),
     "metrics": ("settle_tol", "divergence_bound"),
     "sensitivity": ("peak_ratio_above",),
     "grid": ("replicates", *QUANTITIES),

@@ -23,11 +23,17 @@ Plant forms
     gamma2, d``. The regulator's ``p`` is given directly or as ``tau_p`` (``p = delay_bound_steps(tau_p,
     T)``, Assumption 1), in which case no delay may exceed ``tau_p``.
 
-Regulator options (fixed strings, not sampled; the same for every draw)
-    ``projection = "paper" | "metric"`` and ``rls = "covariance" | "ud"`` in ``[regulator]``, as in
-    ``RegulatorConfig`` (``jaxdelay.options``). Canonical form and fingerprint hold them only when they differ from the
-    defaults ``"paper"`` and ``"covariance"``, so the specs written before they existed keep their
-    fingerprints (and their sweeps stay resumable).
+Regulator options (fixed, not sampled; the same for every draw)
+    ``projection = "paper" | "metric"``, ``rls = "covariance" | "ud"`` and ``project_theta0 = true | false``
+    in ``[regulator]``, as in ``RegulatorConfig`` (``jaxdelay.options``). Canonical form and fingerprint hold
+    them only when they differ from the defaults ``"paper"``, ``"covariance"`` and ``true``, so the specs
+    written before they existed keep their fingerprints (and their sweeps stay resumable).
+
+Initial estimate
+    ``regulator.theta0``: absent (the paper's ``[0.1, 0.4, ..., 0.4]``, which fits only its own example's
+    scale), a list of ``p + 3`` numbers (a fixed p), or ``{ nominal = { a = A, b = B } }``: ``phi_hat_0 =
+    exp(A T)`` and the nominal ``gamma1 + gamma2`` (exact ZOH, no delay) spread evenly over each draw's own
+    ``p + 2`` psi entries (``jaxdelay.model.config.NominalTheta0``).
 
 Rounding sensitivity
     ``[sensitivity]`` with ``peak_ratio_above = r`` (> 0): draws whose ``peak_ratio`` exceeds ``r`` are
@@ -70,6 +76,7 @@ from importlib import resources
 import jax
 import jax.numpy as jnp
 
+from jaxdelay.model.config import NominalTheta0
 from jaxdelay.model.plant import delay_bound_steps
 from jaxdelay.options import Options, Scenario
 from jaxdelay.study.parse import Draws, freeze, parse_spec, table, thaw
@@ -217,9 +224,13 @@ class SweepSpec:
         return int(delay_bound_steps(tau_max, self.T))
 
     @property
-    def theta0(self) -> tuple[float, ...] | None:
-        """The fixed initial estimate, or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
-        return self.regulator.get("theta0")
+    def theta0(self) -> tuple[float, ...] | NominalTheta0 | None:
+        """The initial estimate: a fixed vector, a ``NominalTheta0`` (``regulator.theta0 = { nominal = {...} }``
+        with the spec's T), or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
+        theta0 = self.regulator.get("theta0")
+        if isinstance(theta0, Mapping):
+            return NominalTheta0(theta0["nominal"]["a"], theta0["nominal"]["b"], self.T)
+        return theta0
 
     @property
     def scenario(self) -> Scenario:
