@@ -34,6 +34,7 @@ from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  #
 from jaxdelay.options import Options, Scenario  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
 from jaxdelay.study.results import Results, load_results  # noqa: E402
+from jaxdelay.study.sobol import SobolResult, sobol  # noqa: E402
 from jaxdelay.study.spec import SweepSpec, default_spec  # noqa: E402
 from jaxdelay.study.store import merge  # noqa: E402
 from jaxdelay.study.summary import Summary  # noqa: E402
@@ -47,6 +48,7 @@ __all__ = [
     "RegulatorConfig",
     "Results",
     "Scenario",
+    "SobolResult",
     "Summary",
     "SweepSpec",
     "Trajectory",
@@ -60,5 +62,6 @@ __all__ = [
     "reference",
     "run_sweep",
     "simulate",
+    "sobol",
     "use_cpu_devices",
 ]

@@ -28,7 +28,10 @@ PHI, GAMMA1, GAMMA2 = 1.05, 1.0, 1.1
 X0 = 2.0
 #: Initial covariance of Section 4: ``P0 = 5 I``.
 P0 = 5.0
-#: Initial estimate of Section 4: ``theta_hat_0 = [0.1, 0.4, ..., 0.4]`` (``RegulatorConfig(theta0=None)``).
+#: Initial estimate of Section 4: ``theta_hat_0 = [0.1, 0.4, ..., 0.4]`` (``RegulatorConfig(theta0=None)``). It
+#: fits this example's scale only (psi summing to 0.4 (p + 2) against gamma1 + gamma2 = 2.1), and phi_hat_0 =
+#: 0.1 is inside (19)'s set only for phi_min < 0.1: with PHI_MIN it is lifted by L at k = 0 (``project_theta0``).
+#: ``NominalTheta0`` builds the start from a nominal plant instead.
 THETA0_PHI, THETA0_PSI = PAPER_THETA0_PHI, PAPER_THETA0_PSI
 #: The paper does not state phi_min (Assumption 2). 0.5 admits every plant with ``a T >= -ln 2`` and
 #: leaves a margin of 2x below the example's phi = 1.05.
