@@ -140,6 +140,10 @@ def test_a_sample_maps_into_each_distribution(spec):
     assert v["b"][1] < 25.0 and v["x0"][1] < 5.0
     with pytest.raises(ValueError, match=r"X must have one column per random quantity \(6"):
         sobol.draws_from_sample(spec, X[:, :5])
+    with pytest.raises(ValueError, match=r"draws\['d'\] must lie in the spec's \{'integers': \[0, 3\]\}, got 4"):
+        sobol.run_values(spec, {**v, "d": np.array([0, 4, 1])})
+    with pytest.raises(ValueError, match=r"draws\['delay_fraction'\] must lie in the spec's \{'choice'"):
+        sobol.run_values(spec, {**v, "delay_fraction": np.array([0.0, 0.25, 0.5])})
 
 
 def test_the_engine_path_is_the_sweep_of_the_same_draws(spec):

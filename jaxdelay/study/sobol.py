@@ -33,8 +33,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from jaxdelay import _validate
 from jaxdelay.loop.metrics import OUTCOMES
-from jaxdelay.study.devices import local_devices
+from jaxdelay.study.devices import check_positive_int, local_devices
 from jaxdelay.study.engine import Engine
 from jaxdelay.study.sampler import compiled_given
 from jaxdelay.study.spec import SweepSpec
@@ -153,9 +154,19 @@ def run_values(spec: SweepSpec, draws: dict[str, np.ndarray], *, devices=None, c
     names = _check_spec(spec)
     if sorted(draws) != sorted(names):
         raise ValueError(f"draws must give exactly the random quantities {names}, got {sorted(draws)}")
-    n_draws = len(draws[names[0]])
+    draws = {
+        n: np.asarray(draws[n], np.int64 if spec.sources.dists[n].integer else np.float64).reshape(-1) for n in names
+    }
+    n_draws = check_positive_int("the number of draws", _validate.common_length(draws, "quantities"))
+    for name, v in draws.items():  # inside the spec's distributions, so every check the spec made holds
+        dist = spec.sources.dists[name]
+        lo, hi, _ = dist.bounds()
+        inside = np.isin(v, dist.params) if dist.kind == "choice" else np.isfinite(v) & (v >= lo) & (v <= hi)
+        if not np.all(inside):
+            raise ValueError(f"draws[{name!r}] must lie in the spec's {dist.to_value()}, got {v[~inside][0].item()!r}")
     devices_ = local_devices(devices)
-    engine = Engine(spec, chunk_size or default_chunk_size(n_draws, len(devices_)), devices_)
+    chunk_size = default_chunk_size(n_draws, len(devices_)) if chunk_size is None else chunk_size
+    engine = Engine(spec, check_positive_int("chunk_size", chunk_size), devices_)
     given = compiled_given(spec)
     parts = []
     for first in range(0, n_draws, engine.call_size):
