@@ -30,11 +30,12 @@ from jaxdelay.falsify.worst import WorstCaseResult, worst_case  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402
-from jaxdelay.model.config import RegulatorConfig  # noqa: E402
+from jaxdelay.model.config import NominalTheta0, RegulatorConfig  # noqa: E402
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
 from jaxdelay.options import Options, Scenario  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
 from jaxdelay.study.results import Results, load_results  # noqa: E402
+from jaxdelay.study.sobol import SobolResult, sobol  # noqa: E402
 from jaxdelay.study.spec import SweepSpec, default_spec  # noqa: E402
 from jaxdelay.study.store import merge  # noqa: E402
 from jaxdelay.study.summary import Summary  # noqa: E402
@@ -43,10 +44,12 @@ from jaxdelay.study.sweep import run_sweep  # noqa: E402
 __all__ = [
     "OUTCOMES",
     "DiscretePlant",
+    "NominalTheta0",
     "Options",
     "RegulatorConfig",
     "Results",
     "Scenario",
+    "SobolResult",
     "Summary",
     "SweepSpec",
     "Trajectory",
@@ -61,6 +64,7 @@ __all__ = [
     "reference",
     "run_sweep",
     "simulate",
+    "sobol",
     "use_cpu_devices",
     "worst_case",
 ]

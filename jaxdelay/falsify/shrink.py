@@ -23,6 +23,7 @@ from jaxdelay.falsify.predicate import parse_predicate
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.model import paper
 from jaxdelay.study.engine import column_dtypes
+from jaxdelay.study.parse import thaw
 from jaxdelay.study.results import Results
 from jaxdelay.study.schema import QUANTITIES
 from jaxdelay.study.spec import SweepSpec
@@ -42,6 +43,8 @@ __all__ = [
 
 #: The per-draw regulator settings a fixed-value spec needs (``theta0`` travels separately).
 REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
+#: The regulator's settings that are the same for every draw, copied from the region as they are.
+REGULATOR_FIXED = ("theta0", "projection", "rls", "project_theta0")
 
 
 def plant_names(spec: SweepSpec) -> tuple[str, ...]:
@@ -68,8 +71,7 @@ def fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | None
     axes = dict(axes or {})
     plant = {k: values[k] for k in plant_names(base) if k not in axes}
     regulator = {k: values[k] for k in REGULATOR_NAMES if k not in axes}
-    if base.theta0 is not None:
-        regulator["theta0"] = list(base.theta0)
+    regulator.update({k: thaw(base.regulator[k]) for k in REGULATOR_FIXED if k in base.regulator})
     mapping = {
         "seed": base.seed,
         "n_steps": base.n_steps,
@@ -335,7 +337,7 @@ class _Shrinker:
             else:  # tau: the same sub-sample fraction, fewer whole steps
                 steps = _int_candidates(int(row["d"]))
                 axes["tau"] = sorted({max(0.0, values["tau"] - k * self.spec.T) for k in steps})
-            if self.spec.theta0 is None:  # a fixed theta0 vector fixes p
+            if not isinstance(self.spec.theta0, tuple):  # a fixed theta0 vector fixes p
                 axes["p"] = _int_candidates(int(values["p"]))
 
             def score(case):
