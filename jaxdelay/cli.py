@@ -468,6 +468,7 @@ def _run_worst(args, out: TextIO, err: TextIO) -> int:
         if bar is not None:
             bar.close()
     print(result.report(), file=out)
+    return 0
 
 
 # --- jaxdelay sobol ---------------------------------------------------------------------------------------
