@@ -26,6 +26,10 @@ from __future__ import annotations
 import os
 import warnings
 
+#: The environment variables that decide how XLA compiles the kernel (``in_force``).
+ENVIRONMENT = ("XLA_FLAGS", "JAXDELAY_XLA_DEFAULTS")
+#: The flag of ``XLA_FLAGS`` that only splits the CPU into devices: results do not depend on the device count.
+_DEVICE_COUNT = "--xla_force_host_platform_device_count="
 #: The (key, value) jaxdelay adds to the ``xla_backend_extra_options`` map of ``XLA_FLAGS``.
 WHILE_LOOP_THRESHOLD = ("xla_cpu_small_while_loop_byte_threshold", "1000000000")
 _EXTRA = "--xla_backend_extra_options"
@@ -60,3 +64,14 @@ def configure() -> None:
             )
         return
     os.environ["XLA_FLAGS"] = with_threshold(flags)
+
+
+def in_force() -> dict[str, str | None]:
+    """The XLA setting of this process, as a sweep's manifest records it: ``XLA_FLAGS`` (read by XLA when JAX's
+    backend starts, so it holds jaxdelay's threshold unless ``JAXDELAY_XLA_DEFAULTS=1``) and
+    ``JAXDELAY_XLA_DEFAULTS``, each ``None`` when unset. The CPU device count flag is left out of
+    ``XLA_FLAGS``: a draw's result does not depend on it (tests/test_sweep.py)."""
+    values = {name: os.environ.get(name) for name in ENVIRONMENT}
+    if values["XLA_FLAGS"] is not None:
+        values["XLA_FLAGS"] = " ".join(t for t in values["XLA_FLAGS"].split() if not t.startswith(_DEVICE_COUNT))
+    return values

@@ -7,8 +7,10 @@ Commands:
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
 
-Exit codes: 0 success, 2 bad arguments (a one-line message on stderr, never a traceback: argparse
-errors and ``ValueError`` from the package alike), 1 an I/O failure such as an unwritable ``--out``.
+Exit codes: 0 success; 2 a bad argument or spec, or a failed read or write (an unwritable ``--out``, a full
+disk): one line on stderr, never a traceback (argparse errors, ``ValueError`` from the package and
+``OSError`` alike); 130 interrupted (Ctrl-C: one line; a sweep keeps its finished chunks for ``--resume``);
+1 ``falsify`` found a counterexample.
 
 Adding a command: write ``_add_<name>(subparsers)`` that calls ``subparsers.add_parser(...)``, adds its
 options and ``set_defaults(run=<function(args, out, err) -> int>)``, and append it to ``_COMMANDS``.
@@ -17,8 +19,10 @@ options and ``set_defaults(run=<function(args, out, err) -> int>)``, and append 
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -62,6 +66,17 @@ def _whole_number_at_least(minimum: int):
 
     parse.__name__ = f"whole number >= {minimum}"
     return parse
+
+
+_UNITS = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
+
+
+def _byte_size(text: str) -> int:
+    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*([kmgt]?)i?b?\s*", text, re.IGNORECASE)
+    value = float(match.group(1)) * _UNITS[match.group(2).lower()] if match else 0.0
+    if not 1 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be a size such as 8G, 512M or 1000000 (bytes), got {text!r}")
+    return int(value)
 
 
 def _non_negative_float(text: str) -> float:
@@ -136,7 +151,7 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         print(f"jaxdelay paper: error: cannot create --out {str(args.out)!r}: {exc.strerror or exc}", file=err)
-        return 1
+        return 2
     settings = dict(x0=paper.X0, P0=paper.P0, theta0=None, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN)
     written: list[Path] = []
     for p, ds in _paper_groups():
@@ -181,7 +196,7 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
                 written.append(plots.save(fig, args.out / name))
             except OSError as exc:
                 print(f"jaxdelay paper: error: cannot write {str(args.out / name)!r}: {exc.strerror or exc}", file=err)
-                return 1
+                return 2
     for path in written:
         print(f"wrote {path}", file=out)
     print(f"done in {time.perf_counter() - start:.1f} s", file=out)
@@ -218,9 +233,17 @@ def _add_sweep(subparsers) -> None:
     cmd.add_argument(
         "--keep-trajectories",
         type=_index_list,
-        default=(),
+        default=None,
         metavar="I,J,...",
-        help="draw indices whose full trajectories to keep in results.npz",
+        help="draw indices whose full trajectories to keep in results.npz (default: none, or the resumed sweep's)",
+    )
+    cmd.add_argument(
+        "--max-memory",
+        type=_byte_size,
+        default=None,
+        metavar="SIZE",
+        help="refuse the sweep if its estimated peak memory exceeds SIZE (e.g. 8G); it is always refused when it "
+        "exceeds what the machine has available",
     )
     group = cmd.add_argument_group("several processes (jax.distributed)")
     group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
@@ -305,6 +328,7 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
         resume=args.resume,
         progress=not args.no_progress,
         keep_trajectories=args.keep_trajectories,
+        max_memory=args.max_memory,
     )
     if results.metadata["process_count"] > 1:
         print(
@@ -438,8 +462,9 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None, err: TextI
         out, err: streams for the report and for error messages (default ``sys.stdout``/``sys.stderr``).
 
     Returns:
-        0 on success, 2 for a bad command line or a value the package rejects (one line on ``err``),
-        1 for an I/O failure; ``--help`` and ``--version`` return 0.
+        0 on success, 2 for a bad command line, a value the package rejects or a failed read or write (one
+        line on ``err``), 130 when interrupted (one line), 1 when ``falsify`` finds a counterexample;
+        ``--help`` and ``--version`` return 0.
     """
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
@@ -457,6 +482,22 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None, err: TextI
     except ValueError as exc:
         print(f"jaxdelay {args.command}: error: {_one_line(exc)}", file=err)
         return 2
+    except OSError as exc:
+        print(f"jaxdelay {args.command}: error: {_os_error(exc, args.command)}", file=err)
+        return 2
+    except KeyboardInterrupt:
+        resume = ": resume with --resume" if args.command == "sweep" else ""
+        print(f"jaxdelay {args.command}: interrupted{resume}", file=err)
+        return 130
+
+
+def _os_error(exc: OSError, command: str) -> str:
+    """One line for a failed read or write, with what to do after a full disk."""
+    where = f" ({exc.filename})" if exc.filename else ""
+    text = _one_line(f"{exc.strerror or exc}{where}")
+    if exc.errno == errno.ENOSPC and command == "sweep":
+        text += "; the chunks written so far are kept: free some space, then resume with --resume"
+    return text
 
 
 if __name__ == "__main__":

@@ -114,10 +114,10 @@ def test_value_error_from_the_package_exits_2_with_one_line(monkeypatch, tmp_pat
     assert err.splitlines() == ["jaxdelay paper: error: n_steps must be a whole number >= 1"]
 
 
-def test_unusable_out_directory_exits_1(tmp_path, capsys):
+def test_unusable_out_directory_exits_2(tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")
-    assert cli.main(["paper", "--out", blocker / "figs"]) == 1
+    assert cli.main(["paper", "--out", blocker / "figs"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "--out" in err
 

@@ -142,11 +142,11 @@ def test_failed_write_leaves_the_old_file_intact(tmp_path, monkeypatch):
     old.save(path)
     before = path.read_bytes()
 
-    def half_written(file, **arrays):
-        file.write(b"PK\x03\x04 partial")
+    def half_written(member, array, **kwargs):
+        member.write(b"\x93NUMPY partial")
         raise OSError("disk full")
 
-    monkeypatch.setattr(np, "savez", half_written)
+    monkeypatch.setattr(np.lib.format, "write_array", half_written)
     with pytest.raises(OSError, match="disk full"):
         sweep_like(seed=2).save(path)
     assert path.read_bytes() == before

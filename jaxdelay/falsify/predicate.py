@@ -39,6 +39,7 @@ _UNARY = {ast.USub: np.negative, ast.UAdd: np.positive, ast.Not: np.logical_not}
 #: Names a predicate may use besides the columns: each outcome's index (``outcome == diverged``).
 OUTCOME_CONSTANTS = {name: i for i, name in enumerate(OUTCOMES)}
 _MAX_EXPRESSION = 2000
+_LARGEST = int(np.finfo(np.float64).max)
 _MAX_DEPTH = 50
 
 
@@ -180,6 +181,8 @@ def parse_predicate(text: str, names=None) -> Predicate:
                 used.add(node.id)
             return None
         if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)):  # bool is an int: True/False
+            if isinstance(node.value, int) and abs(node.value) > _LARGEST:  # evaluated as float64
+                raise ValueError(f"requirement {text!r}: a number beyond float64's range (about 1.8e308)")
             return None
         if isinstance(node, ast.Constant):
             raise ValueError(f"requirement {text!r}: only numbers are allowed as constants, got {node.value!r}")

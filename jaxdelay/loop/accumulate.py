@@ -9,7 +9,12 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
 
 * Every accumulator runs over the steps ``k < K`` (all steps when the draw never diverges).
 * ``peak_abs_x`` and ``final_abs_x`` also take ``|x_K|`` when it is finite: the over-bound value is the
-  evidence of divergence. So every metric is finite.
+  evidence of divergence.
+* No metric is ever infinite or NaN, for any finite input. Values are finite by the rules above, but a
+  finite input can still overflow a derived one: ``final_theta_error`` is computed with a rescaling where
+  the plain sum of squares overflows (gains past 1e154, e.g. ``b = 1e308``), and a float metric whose true
+  value exceeds float64's range is clamped to its largest finite value, about 1.8e308 (``peak_ratio`` of a
+  draw with a tiny ``x0``, ``max_lyapunov_increase`` where V (24) overflows).
 * ``settle_step`` is -1 for a diverged draw; ``outcome`` indexes ``metrics.OUTCOMES``.
 * Lyapunov metrics need the true theta, so they are only defined where the plant is representable
   (``d <= p``): elsewhere ``n_lyapunov_increase = -1``, ``max_lyapunov_increase = 0`` and
@@ -18,7 +23,7 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
 * With saturation (``Scenario.saturation``) the extra column ``n_saturated`` counts the steps before
   divergence where the actuator clipped.
 
-The accumulator is ``init(x0, scenario)``, ``update(acc, info, k, threshold, params, settings, clipped)``
+The accumulator is ``init(x0, scenario, theta_true)``, ``update(acc, info, k, threshold, params, settings, clipped)``
 once per step, and ``finish(acc, x0, n_steps, params, scenario)``: ``jaxdelay.loop.kernel.rollout_metrics``
 folds them into the scan, and any other rollout can too.
 """
@@ -45,6 +50,7 @@ __all__ = [
     "finish",
     "init",
     "settle_threshold",
+    "theta_error",
     "update",
 ]
 
@@ -78,7 +84,7 @@ class Accumulator(NamedTuple):
     n_lyapunov_increase: jax.Array  # shape=(), int
     max_lyapunov_increase: jax.Array  # shape=(), float
     V_prev: jax.Array  # shape=(), float: V_{k-1}
-    theta_error: jax.Array  # shape=(), float: |theta - theta_hat_k| at the last step k < K
+    theta_hat: jax.Array  # shape=(n,), float: theta_hat_k at the last step k < K (before any: the true theta)
     n_saturated: object = None  # shape=(), int: clipped steps k <= K; None without saturation
 
 
@@ -87,8 +93,9 @@ def settle_threshold(x0, settings: MetricSettings):
     return jnp.where(x0 != 0, settings.settle_tol * jnp.abs(x0), settings.settle_tol)
 
 
-def init(x0, scenario) -> Accumulator:
-    """Accumulators of ``x0``'s shape: one per draw (``()`` for one draw, ``(B,)`` batch-last)."""
+def init(x0, scenario, theta_true) -> Accumulator:
+    """Accumulators of ``x0``'s shape: one per draw (``()`` for one draw, ``(B,)`` batch-last); ``theta_true``
+    (``(n,)`` or ``(n, B)``) starts the last estimate, so a draw that diverges at step 0 has error 0."""
     zero_f, zero_i, false = jnp.zeros_like(x0), jnp.zeros(x0.shape, jnp.int64), jnp.zeros(x0.shape, bool)
     return Accumulator(
         alive=~false,
@@ -102,7 +109,7 @@ def init(x0, scenario) -> Accumulator:
         n_lyapunov_increase=zero_i,
         max_lyapunov_increase=zero_f,
         V_prev=zero_f,
-        theta_error=zero_f,
+        theta_hat=theta_true,
         n_saturated=zero_i if scenario.saturation else None,
     )
 
@@ -120,7 +127,6 @@ def update(
     shows_x = normal | (diverges_now & x_finite)  # peak and final also take a finite x_K
     rise = info.V - acc.V_prev
     rose = normal & params.representable & (k > 0) & (rise > LYAPUNOV_RISE_RTOL * acc.V_prev)
-    theta_error = jnp.sqrt(ordered_sum((params.theta_true - info.theta_hat) ** 2))
     alive = acc.alive & ~diverges_now
     return Accumulator(
         alive=alive,
@@ -134,7 +140,7 @@ def update(
         n_lyapunov_increase=acc.n_lyapunov_increase + rose,
         max_lyapunov_increase=jnp.where(rose, jnp.maximum(acc.max_lyapunov_increase, rise), acc.max_lyapunov_increase),
         V_prev=jnp.where(normal, info.V, acc.V_prev),
-        theta_error=jnp.where(normal, theta_error, acc.theta_error),
+        theta_hat=jnp.where(normal, info.theta_hat, acc.theta_hat),
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
     )
 
@@ -168,8 +174,30 @@ def finish(acc: Accumulator, x0, n_steps: int, params, scenario) -> dict[str, ja
     else:  # V (24) is the paper's estimator's, and was not evaluated
         out["n_lyapunov_increase"] = jnp.zeros(x0.shape, jnp.int64) - 1
         out["max_lyapunov_increase"] = jnp.zeros_like(x0)
-    out["final_theta_error"] = jnp.where(defined, acc.theta_error, -1.0)
+    out["final_theta_error"] = jnp.where(defined, theta_error(params.theta_true, acc.theta_hat), -1.0)
     out["representable"] = defined
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
-    return out
+    return {name: _finite(value) for name, value in out.items()}
+
+
+def theta_error(theta_true, theta_hat):
+    """``|theta_true - theta_hat|`` (Euclidean, over the leading axis), finite for finite arguments.
+
+    The plain ``sqrt`` of the ordered sum of squares wherever that is finite; where the squares overflow
+    (components past about 1.3e154) the same norm of the halved difference, scaled by its largest
+    component, and doubled (clamped by ``finish`` if even that passes float64's range).
+    """
+    plain = jnp.sqrt(ordered_sum((theta_true - theta_hat) ** 2))
+    half = theta_true * 0.5 - theta_hat * 0.5  # the difference itself can overflow
+    scale = jnp.max(jnp.abs(half), axis=0)
+    scaled = 2.0 * scale * jnp.sqrt(ordered_sum((half / jnp.where(scale > 0, scale, 1.0)) ** 2))
+    return jnp.where(jnp.isfinite(plain), plain, scaled)
+
+
+def _finite(value):
+    """A float metric clamped to float64's finite range (no-op on every value that is already finite)."""
+    if not jnp.issubdtype(value.dtype, jnp.floating):
+        return value
+    largest = jnp.finfo(value.dtype).max
+    return jnp.clip(value, -largest, largest)

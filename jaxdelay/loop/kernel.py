@@ -110,7 +110,10 @@ def rollout_metrics(
         return (advanced, accumulate.update(acc, info, loop.k, threshold, params, settings, clipped)), None
 
     (_, acc), _ = jax.lax.scan(
-        body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps), length=n_steps
+        body,
+        (init, accumulate.init(x0, scenario, params.theta_true)),
+        _noise(stress, scenario, n_steps),
+        length=n_steps,
     )
     return accumulate.finish(acc, x0, n_steps, params, scenario)
 

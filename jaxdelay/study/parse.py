@@ -33,7 +33,31 @@ from jaxdelay.study.schema import (
     Quantity,
 )
 
-__all__ = ["Draws", "ParsedSpec", "freeze", "number", "parse_quantity", "parse_spec", "table", "thaw", "whole"]
+__all__ = [
+    "MAX_P",
+    "MAX_STEPS",
+    "Draws",
+    "ParsedSpec",
+    "freeze",
+    "number",
+    "parse_quantity",
+    "parse_spec",
+    "table",
+    "thaw",
+    "whole",
+]
+
+# Upper limits of a spec, beside ``schema.MAX_DRAWS`` (2^32 draws: ``fold_in`` takes the draw index as a
+# uint32). They refuse what cannot be meant; what this machine can hold is checked before a sweep runs
+# (``jaxdelay.study.resources``).
+#: The largest delay bound p. Each draw carries two (p + 3) x (p + 3) matrices (P and P^-1) and the kernel's
+#: graph grows with p: at p = 1000 one block of 64 draws took 6.5 GB and 161 s (compilation included) for
+#: five steps on the 2-core development machine (``/tmp`` measurement in the issue 16 report).
+MAX_P = 1000
+#: The longest horizon. The noise of step k comes from ``fold_in(key, k)`` (a uint32, so at most 2^32
+#: steps), and at about 1.8e5 steps per second per block of 64 draws (p = 5, one core) a kernel call of
+#: 10^8 steps already takes hours per block.
+MAX_STEPS = 10**8
 
 
 def number(key: str, value, what: str = "a finite real number") -> float:
@@ -342,7 +366,7 @@ def parse_spec(
 ) -> ParsedSpec:
     """Check the fields of a ``SweepSpec`` (``None`` = absent) and return their canonical form."""
     seed_ = whole("seed", 0 if seed is None else seed, 0, 2**63 - 1)
-    n_steps_ = whole("n_steps", 500 if n_steps is None else n_steps, 1)
+    n_steps_ = whole("n_steps", 500 if n_steps is None else n_steps, 1, MAX_STEPS)
     T_ = number("T", 0.1 if T is None else T, "> 0 (the sampling period)")
     if T_ <= 0:
         raise ValueError(f"T must be > 0 (the sampling period), got {T!r}")
@@ -356,14 +380,20 @@ def parse_spec(
     stress_ = table("stress", stress)
     draws = _collect(plant_, regulator_, x0, grid_, stress_)
     form = _plant_form(draws)
-    controller_, d_hat_ = _controller(controller, d_hat, draws, form)
-    if "x0" not in draws:
-        raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
     if form == "continuous" and draws.largest("a") * T_ >= 709.0:
         raise ValueError(
             f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows (need a * T < 709)"
         )
-    tau_p = _delay_bound(draws, regulator_, form, T_)
+    tau_p = _delay_bound(draws, regulator_, form, T_)  # first: with tau_p it sets p, which d_hat is checked against
+    if draws.largest("p") > MAX_P:
+        raise ValueError(
+            f"{draws.where('p') if tau_p is None else 'regulator.tau_p'}: the largest delay bound p = "
+            f"{draws.largest('p')} exceeds {MAX_P}, the largest jaxdelay runs (each draw holds two (p + 3) x (p + 3) "
+            "matrices)"
+        )
+    controller_, d_hat_ = _controller(controller, d_hat, draws, form)
+    if "x0" not in draws:
+        raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
     for name, default in REGULATOR_DEFAULTS.items():
         if name not in draws:
             draws.dists[name] = parse_quantity(QUANTITIES[name], QUANTITIES[name].key, default)

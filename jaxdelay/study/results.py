@@ -12,9 +12,12 @@ JSON text in 0-d unicode arrays under the reserved ``__...__`` names.
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
+import struct
 import zipfile
+from typing import NamedTuple
 
 import numpy as np
 
@@ -331,44 +334,60 @@ class Results:
 
     # --- persistence ----------------------------------------------------------------------------------
 
-    def save(self, path) -> None:
+    def save(self, path, trajectories_from=()) -> None:
         """Write ONE ``.npz`` at exactly ``path`` (no suffix is added), atomically.
 
         The data go to a temporary file in the same directory, which is flushed and fsynced, then renamed
         over ``path`` and the directory fsynced: a crash or error leaves either the old file or the new one,
         never a partial one, and the temporary file is removed on error.
+
+        Args:
+            path: where to write.
+            trajectories_from: results files (``Results.save``'s) whose trajectories to write in place of
+                ``self.trajectories`` (which must then be ``None``): joined in the order given, which must be
+                the order of their draws, and copied one array of one file at a time, so memory stays bounded
+                by that array however many draws were kept (``run_sweep`` passes its chunk files).
         """
-        path = os.fspath(path)
-        arrays = dict(self.columns)
+        arrays: dict = dict(self.columns)
         if self.trajectories is not None:
+            if trajectories_from:
+                raise ValueError("trajectories_from replaces the trajectories; these results already hold some")
             arrays.update({_TRAJ_PREFIX + name: arr for name, arr in self.trajectories.items()})
+        elif trajectories_from:
+            arrays.update(self._joined_trajectories([os.fspath(f) for f in trajectories_from]))
         texts = (_FORMAT, self.spec, self.metadata, [[name, list(values)] for name, values in self.grid_axes])
         arrays.update(
             {key: np.array(json.dumps(obj, allow_nan=False)) for key, obj in zip(_RESERVED, texts, strict=True)}
         )
+        _write_npz(os.fspath(path), arrays)
 
-        directory = os.path.dirname(os.path.abspath(path))
-        tmp = os.path.join(directory, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
-        # os.open with O_EXCL, not mkstemp: the file gets the umask's usual mode rather than 0600.
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
+    def _joined_trajectories(self, files: list[str]) -> dict[str, _Joined]:
+        """The trajectory members of ``files`` as arrays to join, checked as ``Results`` checks trajectories."""
+        layouts, draws = [], []
+        for path in files:
             try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
-        if os.name == "posix":  # make the rename itself durable; directories cannot be opened on Windows
-            dir_fd = os.open(directory, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
+                with zipfile.ZipFile(path) as zf:
+                    layout = {
+                        info.filename[len(_TRAJ_PREFIX) : -len(".npy")]: _member_header(zf, info.filename)
+                        for info in zf.infolist()
+                        if info.filename.startswith(_TRAJ_PREFIX)
+                    }
+                    draws.append(np.load(zf.open(_TRAJ_PREFIX + "draw.npy"), allow_pickle=False))
+            except Exception as err:  # a damaged file can fail anywhere in zipfile or numpy
+                raise ValueError(f"cannot read the trajectories of {path}: {type(err).__name__}: {err}") from err
+            layouts.append(layout)
+        reference = {name: (dtype, shape[1:]) for name, (shape, dtype) in layouts[0].items()}
+        for path, layout in zip(files, layouts, strict=True):
+            if {name: (dtype, shape[1:]) for name, (shape, dtype) in layout.items()} != reference:
+                raise ValueError(f"{path} has trajectories of another layout than {files[0]}")
+        draw = np.concatenate(draws)
+        known = self.columns["draw"] if "draw" in self.columns else np.arange(len(self))
+        if draw.ndim != 1 or not _is_int(draw) or np.any(np.diff(draw) <= 0) or not np.all(np.isin(draw, known)):
+            raise ValueError(f"the trajectories of {files} must name increasing draws of these results")
+        return {
+            _TRAJ_PREFIX + name: _Joined(name, (draw.size, *trailing), dtype, tuple(files))
+            for name, (dtype, trailing) in reference.items()
+        }
 
     # --- views ----------------------------------------------------------------------------------------
 
@@ -411,8 +430,14 @@ def _layout(arrays: dict, trailing: bool = False) -> dict:
     return {name: (str(arr.dtype), arr.shape[1:]) if trailing else str(arr.dtype) for name, arr in arrays.items()}
 
 
-def load_results(path) -> Results:
+def load_results(path, *, mmap_trajectories: bool = False) -> Results:
     """Read a file written by :meth:`Results.save` (trajectories included).
+
+    Args:
+        path: the file.
+        mmap_trajectories: map the trajectories from the file (read-only ``numpy.memmap``) instead of reading
+            them: for kept trajectories larger than memory. Their bytes are then not checked against the
+            file's checksums (the columns are).
 
     Raises:
         ValueError: naming ``path``, if it is missing, unreadable, truncated or corrupt, is not a jaxdelay
@@ -428,7 +453,12 @@ def load_results(path) -> Results:
             if any(key not in names for key in _RESERVED):
                 raise _NotResults()
             # Reading every member now, inside the try: a bad CRC only shows when a member is read.
-            data = {name: npz[name] for name in names}
+            data = {
+                name: _mapped(path, npz.zip.getinfo(name + ".npy"))
+                if mmap_trajectories and name.startswith(_TRAJ_PREFIX)
+                else npz[name]
+                for name in names
+            }
         texts = {}
         for key in _RESERVED:
             arr = data.pop(key)
@@ -437,8 +467,9 @@ def load_results(path) -> Results:
             texts[key] = json.loads(str(arr[()]))
     except _NotResults:
         raise ValueError(f"{path} is not a jaxdelay results file (no {'/'.join(_RESERVED)} entries)") from None
-    except (zipfile.BadZipFile, EOFError, KeyError, OSError, ValueError) as err:
-        # ValueError: np.load's "pickled data" refusal for a non-npz file, bad npy headers, bad JSON.
+    except Exception as err:
+        # A damaged file can fail anywhere in zipfile, numpy's .npy parser or json, with any exception
+        # (single-bit flips of a chunk file raised a dozen kinds); each means "this file cannot be read".
         raise ValueError(f"cannot read results from {path}: {type(err).__name__}: {err}") from err
     if texts["__format__"] != _FORMAT:
         raise ValueError(f"{path} has results format {texts['__format__']!r}; this jaxdelay reads {_FORMAT!r}")
@@ -452,3 +483,106 @@ def load_results(path) -> Results:
 
 class _NotResults(Exception):
     pass
+
+
+# --- the .npz file ---------------------------------------------------------------------------------------
+
+
+class _Joined(NamedTuple):
+    """An array written as the concatenation, along its first axis, of one trajectory of several files."""
+
+    name: str  # the trajectory's name (without the ``traj_`` prefix)
+    shape: tuple
+    dtype: np.dtype
+    files: tuple
+
+
+def _write_npz(path: str, arrays: dict) -> None:
+    """Write ``arrays`` (name -> array or ``_Joined``) as an uncompressed ``.npz`` at ``path``, atomically."""
+    directory = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
+    # os.open with O_EXCL, not mkstemp: the file gets the umask's usual mode rather than 0600.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            # What np.savez writes (stored .npy members, zip64 so members may pass 4 GB), one member at a time.
+            with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+                for name, value in arrays.items():
+                    with zf.open(name + ".npy", "w", force_zip64=True) as member:
+                        if isinstance(value, _Joined):
+                            _write_joined(member, value)
+                        else:
+                            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        if isinstance(err, OSError) and err.errno is not None and err.filename is None:  # a write: say where
+            raise OSError(err.errno, err.strerror, path) from err
+        raise
+    if os.name == "posix":  # make the rename itself durable; directories cannot be opened on Windows
+        dir_fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def _write_joined(member, joined: _Joined) -> None:
+    header = {"descr": np.lib.format.dtype_to_descr(joined.dtype), "fortran_order": False, "shape": joined.shape}
+    np.lib.format.write_array_header_1_0(member, header)
+    for path in joined.files:
+        with zipfile.ZipFile(path) as zf, zf.open(_TRAJ_PREFIX + joined.name + ".npy") as source:
+            shape, dtype = _npy_header(source)
+            left = math.prod(shape) * dtype.itemsize
+            while left:  # copied in pieces; reading a member to its end also checks its CRC
+                piece = source.read(min(left, 1 << 20))
+                if not piece:
+                    raise ValueError(f"{path}: trajectory {joined.name!r} is truncated")
+                member.write(piece)
+                left -= len(piece)
+
+
+def _npy_header(f) -> tuple[tuple, np.dtype]:
+    """``(shape, dtype)`` of the ``.npy`` data that ``f`` is positioned at (C order only, as we write)."""
+    version = np.lib.format.read_magic(f)
+    read = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+    if read is None:
+        raise ValueError(f"unsupported .npy version {version}")
+    shape, fortran, dtype = read(f)
+    if fortran or dtype.hasobject:
+        raise ValueError("only C-ordered plain arrays are read")
+    return tuple(shape), dtype
+
+
+def _member_header(zf: zipfile.ZipFile, member: str) -> tuple[tuple, np.dtype]:
+    with zf.open(member) as f:
+        return _npy_header(f)
+
+
+def _mapped(path: str, info: zipfile.ZipInfo) -> np.ndarray:
+    """The array of an uncompressed ``.npy`` member of the zip file at ``path``, memory-mapped read-only."""
+    if info.compress_type != zipfile.ZIP_STORED:
+        raise ValueError(f"member {info.filename} is compressed and cannot be mapped")
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)  # the local file header; its name and extra field lengths end it
+        if len(local) != 30 or local[:4] != b"PK\x03\x04":
+            raise ValueError(f"member {info.filename} has no local header")
+        name_length, extra_length = struct.unpack("<HH", local[26:30])
+        start = info.header_offset + 30 + name_length + extra_length
+        f.seek(start)
+        shape, dtype = _npy_header(f)
+        offset = f.tell()
+    nbytes = math.prod(shape) * dtype.itemsize
+    if offset - start + nbytes != info.file_size:
+        raise ValueError(
+            f"member {info.filename} holds {info.file_size} bytes, its header says {offset - start + nbytes}"
+        )
+    if nbytes == 0:
+        return np.empty(shape, dtype)
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)

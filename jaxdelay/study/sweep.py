@@ -2,15 +2,16 @@
 
 Data flows one way: spec -> draws (``SweepSpec.sample``, keyed by draw index) -> kernel (scan over time, in
 blocks of draws, ``shard_map`` over devices; ``jaxdelay.study.engine``) -> per-draw metrics -> ``Results``.
-With ``out`` every finished chunk is written as it completes (``jaxdelay.study.store``), so an interrupted
-sweep continues with ``resume=True``.
+With ``out`` every finished chunk is written as it completes (``jaxdelay.study.store``, which also locks the
+directory for the whole sweep), so an interrupted sweep continues with ``resume=True``. What the sweep needs
+(memory, disk) is checked before anything runs (``jaxdelay.study.resources``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from datetime import UTC, datetime
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,9 +20,10 @@ from jaxdelay._version import __version__
 from jaxdelay.loop.batching import BLOCK
 from jaxdelay.study.devices import check_positive_int, local_devices
 from jaxdelay.study.engine import Engine
+from jaxdelay.study.resources import check_resources
 from jaxdelay.study.results import Results
 from jaxdelay.study.spec import SweepSpec
-from jaxdelay.study.store import chunk_path, manifest_chunk_size, open_manifest, read_chunk, shard_path, write_chunk
+from jaxdelay.study.store import SweepDirectory, manifest_defaults
 
 __all__ = ["DEFAULT_CHUNK", "default_chunk_size", "run_sweep"]
 
@@ -58,9 +60,10 @@ def run_sweep(
     devices: int | None = None,
     resume: bool = False,
     progress: bool = True,
-    keep_trajectories=(),
+    keep_trajectories=None,
     process_index: int | None = None,
     process_count: int | None = None,
+    max_memory: int | None = None,
 ) -> Results:
     """Run every draw of ``spec`` and return its per-draw parameters and metrics.
 
@@ -68,22 +71,31 @@ def run_sweep(
         spec: the study.
         out: directory for crash-safe chunk files and the results (``None``: keep everything in memory).
         chunk_size: draws per device per kernel call (the last chunk is padded, so nothing recompiles);
-            default: the resumed sweep's, else ``default_chunk_size``. It changes the speed, never a result.
+            default: the resumed sweep's, else ``default_chunk_size``; one above ``spec.n_draws`` is taken as
+            ``n_draws`` (nothing more could fill it). It changes the speed, never a result.
         devices: how many local JAX devices to shard over (default all). On CPU, one XLA device uses one
             core: see ``use_cpu_devices``.
-        resume: continue the sweep already in ``out`` (same spec and chunk size), computing only the
-            chunks that are missing or fail verification.
+        resume: continue the sweep already in ``out`` (same spec, chunk size, kept draws and numerics:
+            ``jaxdelay.study.store.RESUME_KEYS``), computing only the chunks that are missing or fail
+            verification. Without a sweep in ``out`` it starts one.
         progress: show a progress bar (draws, draws/s, time left) on stderr.
-        keep_trajectories: draw indices whose full trajectories to keep (``Results.trajectories``).
+        keep_trajectories: draw indices whose full trajectories to keep (``Results.trajectories``); default
+            none, or on a resume the sweep's own. They are computed and written chunk by chunk, and with
+            ``out`` the returned ones are mapped from ``results.npz``, so memory stays bounded by a chunk.
         process_index, process_count: this process's share of a multi-process run (default: JAX's
             ``jax.process_index()`` and ``jax.process_count()``, set by ``jax.distributed.initialize``).
+        max_memory: refuse the sweep if its estimated peak memory (bytes) exceeds this, as it is refused
+            when it exceeds what the machine has available (``jaxdelay.study.resources``).
 
     Returns:
         ``Results`` with this process's draws: all of them in a single-process run. With ``out`` it is
         also saved, as ``out/results.npz`` (one process) or ``out/shard_NNN.npz`` (several).
 
     Raises:
-        ValueError: bad arguments, or a resume that does not match what ``out`` holds; before any compute.
+        ValueError: bad arguments, a sweep this machine cannot hold, a directory that is in use or holds
+            data this sweep did not write, or a resume that does not match what ``out`` holds; before any
+            compute and before anything is written.
+        OSError: a failure to write (a full disk): the chunks written before it are kept, for a resume.
     """
     from tqdm.auto import tqdm
 
@@ -92,13 +104,14 @@ def run_sweep(
     process_index = jax.process_index() if process_index is None else process_index
     process_count = jax.process_count() if process_count is None else check_positive_int("process_count", process_count)
     devices_ = local_devices(devices)
+    defaults = manifest_defaults(out) if out is not None and resume else {}
     if chunk_size is None:
-        chunk_size = (manifest_chunk_size(Path(out)) if out is not None and resume else None) or default_chunk_size(
-            spec.n_draws, len(devices_) * process_count
-        )
-    chunk_size = check_positive_int("chunk_size", chunk_size)
+        chunk_size = defaults.get("chunk_size") or default_chunk_size(spec.n_draws, len(devices_) * process_count)
+    chunk_size = min(check_positive_int("chunk_size", chunk_size), spec.n_draws)
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
+    if keep_trajectories is None:
+        keep_trajectories = defaults.get("keep_trajectories", ())
     keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
     if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
         raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
@@ -107,62 +120,77 @@ def run_sweep(
     if not mine:
         raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
     engine = Engine(spec, chunk_size, devices_)
-    fingerprint = spec.fingerprint()
-    if out is not None:
-        out = Path(out)
-        open_manifest(out, spec, chunk_size, resume, process_index)
+    rows = min(mine.stop * chunk_size, spec.n_draws) - mine.start * chunk_size
+    kept_in = np.bincount(keep // chunk_size, minlength=n_chunks)[mine.start : mine.stop]
+    check_resources(spec, engine, rows, len(mine), int(kept_in.max()), int(kept_in.sum()), out, max_memory)
 
-    start = time.perf_counter()
-    columns = _ColumnStore(
-        _chunk_draws(mine[0], chunk_size, spec.n_draws)[0],
-        sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in mine),
-    )
-    todo = []
-    for chunk in mine:
-        part = None
-        if out is not None and resume:
-            part = read_chunk(chunk_path(out, chunk), chunk, _chunk_draws(chunk, chunk_size, spec.n_draws), fingerprint)
-        if part is None:
-            todo.append(chunk)
-        else:
-            columns.place(part.columns)
-    bar = tqdm(
-        total=columns.size,
-        unit="draw",
-        disable=not progress,
-        smoothing=0.1,
-        dynamic_ncols=True,
-        initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo),
-    )
-    per_call = len(engine.devices)
-    for first in range(0, len(todo), per_call):
-        group = todo[first : first + per_call]
-        wanted = [_chunk_draws(c, chunk_size, spec.n_draws) for c in group]
-        indices = np.concatenate(wanted)
-        # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
-        padded = np.concatenate([indices, np.full(engine.call_size - indices.size, indices[-1])])
-        computed = engine.run(padded)
-        offset = 0
-        for chunk, draws in zip(group, wanted, strict=True):
-            part = {name: col[offset : offset + draws.size] for name, col in computed.items()}
-            offset += draws.size
-            if out is not None:
-                write_chunk(out, spec, chunk, chunk_size, part)
-            columns.place(part)
-            bar.update(draws.size)
-    bar.close()
-
-    metadata = _metadata(spec, engine, chunk_size, process_count, time.perf_counter() - start)
-    results = Results(columns.columns, spec=spec.to_dict(), metadata=metadata, grid_axes=spec.grid_axes)
-    if keep.size:
-        mine_keep = keep[np.isin(keep, results.columns["draw"])]
-        if mine_keep.size:
-            results = Results(
-                results.columns, results.spec, results.metadata, results.grid_axes, engine.trajectories(mine_keep)
+    with contextlib.ExitStack() as held:
+        directory = None
+        if out is not None:
+            directory = held.enter_context(
+                SweepDirectory(out, spec, chunk_size, keep, resume, mine, process_index, process_count)
             )
-    if out is not None:
-        results.save(out / "results.npz" if process_count == 1 else shard_path(out, process_index))
-    return results
+        start = time.perf_counter()
+        columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0], rows)
+        kept: list[dict] = []  # without out: the kept trajectories, chunk by chunk
+        todo = []
+        for chunk in mine:
+            part = None
+            if directory is not None and resume:
+                part = directory.read_chunk(chunk, _chunk_draws(chunk, chunk_size, spec.n_draws))
+            if part is None:
+                todo.append(chunk)
+            else:
+                columns.place(part.columns)
+        bar = held.enter_context(
+            tqdm(
+                total=columns.size,
+                unit="draw",
+                disable=not progress,
+                smoothing=0.1,
+                dynamic_ncols=True,
+                initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo),
+            )
+        )
+        per_call = len(engine.devices)
+        for first in range(0, len(todo), per_call):
+            group = todo[first : first + per_call]
+            wanted = [_chunk_draws(c, chunk_size, spec.n_draws) for c in group]
+            indices = np.concatenate(wanted)
+            # Pad the last call with copies of a real draw: the shapes never change, so nothing recompiles.
+            padded = np.concatenate([indices, np.full(engine.call_size - indices.size, indices[-1])])
+            computed = engine.run(padded)
+            offset = 0
+            for chunk, draws in zip(group, wanted, strict=True):
+                part = {name: col[offset : offset + draws.size] for name, col in computed.items()}
+                offset += draws.size
+                trajectories = _trajectories(engine, keep[np.isin(keep, draws)])
+                if directory is not None:
+                    directory.write_chunk(chunk, part, trajectories)
+                elif trajectories is not None:
+                    kept.append(trajectories)
+                columns.place(part)
+                bar.update(draws.size)
+        bar.close()
+
+        metadata = _metadata(spec, engine, chunk_size, process_count, time.perf_counter() - start)
+        results = Results(
+            columns.columns,
+            spec=spec.to_dict(),
+            metadata=metadata,
+            grid_axes=spec.grid_axes,
+            trajectories={name: np.concatenate([t[name] for t in kept]) for name in kept[0]} if kept else None,
+        )
+        return results if directory is None else directory.save(results)
+
+
+def _trajectories(engine: Engine, draws: np.ndarray) -> dict[str, np.ndarray] | None:
+    """The full trajectories of ``draws`` (``None`` for none), run in whole blocks so that every number of
+    kept draws up to ``BLOCK`` shares one compiled kernel."""
+    if not draws.size:
+        return None
+    padded = np.concatenate([draws, np.full(-draws.size % BLOCK, draws[0])])
+    return {name: value[: draws.size] for name, value in engine.trajectories(padded).items()}
 
 
 class _ColumnStore:

@@ -1,0 +1,585 @@
+"""Fault injection on a sweep directory: one writer, nothing foreign overwritten, verified chunks, refused mixes,
+resources checked first, one-line errors, finite metrics, kept trajectories chunk by chunk (issue 16).
+
+The subprocess tests send real signals (SIGKILL, SIGINT) to ``jaxdelay sweep``; a full disk is an ``OSError``
+raised from a monkeypatched write.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxdelay as jd
+from jaxdelay import cli
+from jaxdelay.loop.accumulate import theta_error
+from jaxdelay.study import resources, store
+from jaxdelay.study.results import Results, load_results
+from jaxdelay.study.spec import SweepSpec
+
+# The shapes of tests/test_sweep.py's spec (n_steps, p and delay ranges), so the compiled kernels are shared.
+SPEC = """
+seed = 5
+n_draws = 24
+n_steps = 120
+T = 0.1
+x0 = { uniform = [-5.0, 5.0] }
+
+[plant]
+a = { uniform = [-1.0, 1.0] }
+b = { uniform = [0.5, 20.0] }
+tau = { uniform = [0.0, 0.8] }
+
+[regulator]
+p = { integers = [1, 8] }
+P0 = { log_uniform = [1.0, 10.0] }
+"""
+CHUNK = 4  # 6 chunks
+# A sweep long enough to be signalled mid-run (test_sweep.py's SIGKILL test runs the same one).
+LONG = SPEC.replace("n_draws = 24", "n_draws = 2000").replace("n_steps = 120", "n_steps = 1000")
+
+
+def small_spec(**changes) -> SweepSpec:
+    spec = SweepSpec.from_toml_text(SPEC, "test")
+    return spec.replace(**changes) if changes else spec
+
+
+def run(out=None, spec=None, **kwargs):
+    kwargs = {"chunk_size": CHUNK, "devices": 1, "progress": False, **kwargs}
+    return jd.run_sweep(small_spec() if spec is None else spec, out, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    return run(keep_trajectories=[1, 9, 10])
+
+
+def assert_same(a: Results, b: Results) -> None:
+    """Bitwise equal columns and trajectories."""
+    assert a.columns.keys() == b.columns.keys()
+    for name in a.columns:
+        np.testing.assert_array_equal(a.columns[name], b.columns[name], err_msg=name)
+    assert (a.trajectories is None) == (b.trajectories is None)
+    for name in a.trajectories or {}:
+        np.testing.assert_array_equal(a.trajectories[name], b.trajectories[name], err_msg=name)
+
+
+def one_error_line(capsys) -> str:
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    return lines[0]
+
+
+def chunk_files(out):
+    return sorted((out / "chunks").glob("chunk_*.npz"))
+
+
+def cli_process(*args, env=None):
+    return subprocess.Popen(
+        [sys.executable, "-m", "jaxdelay", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def start_long_sweep(tmp_path):
+    """A CLI sweep of LONG into tmp_path/run, returned once it has written a few chunks."""
+    config = tmp_path / "long.toml"
+    config.write_text(LONG)
+    out = tmp_path / "run"
+    process = cli_process("sweep", config, "--out", out, "--chunk-size", 8, "--devices", 1, "--no-progress")
+    deadline = time.monotonic() + 120
+    while len(chunk_files(out)) < 3 and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.005)
+    assert process.poll() is None, process.communicate()[1]
+    return process, out
+
+
+@pytest.fixture(scope="module")
+def long_baseline():
+    return jd.run_sweep(SweepSpec.from_toml_text(LONG, "long"), chunk_size=8, devices=1, progress=False)
+
+
+# --- 1. one writer per directory ------------------------------------------------------------------------
+
+
+def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
+    out = tmp_path / "run"
+    run(out)
+    with store.lock_directory(out):  # held by "another writer": this process, through its own descriptor
+        for kwargs in (dict(resume=True), dict(spec=small_spec(seed=6)), dict(spec=small_spec(seed=6), resume=True)):
+            with pytest.raises(ValueError, match=f"in use by another jaxdelay process \\(pid {os.getpid()} on "):
+                run(out, **kwargs)
+        with pytest.raises(ValueError, match=f"pid {os.getpid()}"):
+            jd.merge(out)
+        # A multi-process run's processes hold it shared: refused as well.
+        with pytest.raises(ValueError, match=f"pid {os.getpid()}"):
+            run(out, resume=True, process_index=1, process_count=2)
+    run(out, resume=True)  # released with the block
+
+
+def test_processes_of_one_run_share_the_directory_but_not_a_process_index(tmp_path):
+    with store.lock_directory(tmp_path, 0, 2), store.lock_directory(tmp_path, 1, 2):
+        with pytest.raises(ValueError, match=f"a multi-process run: pid {os.getpid()} on .*, pid {os.getpid()}"):
+            with store.lock_directory(tmp_path):
+                pass
+        with pytest.raises(ValueError, match=f"pid {os.getpid()}"):
+            with store.lock_directory(tmp_path, 1, 2):
+                pass
+    with store.lock_directory(tmp_path):  # all released
+        pass
+
+
+def test_a_live_writer_blocks_and_a_killed_one_does_not(tmp_path, long_baseline, capsys):
+    holder, out = start_long_sweep(tmp_path)
+    try:
+        long_spec = SweepSpec.from_toml_text(LONG, "long")
+        for spec, resume in ((long_spec, True), (small_spec(), False)):
+            with pytest.raises(ValueError, match=f"in use by another jaxdelay process \\(pid {holder.pid} on "):
+                jd.run_sweep(spec, out, chunk_size=8, devices=1, progress=False, resume=resume)
+        config = tmp_path / "long.toml"
+        assert cli.main(["sweep", config, "--out", out, "--resume", "--devices", 2, "--no-progress"]) == 2
+        assert f"pid {holder.pid}" in one_error_line(capsys)
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    resumed = jd.run_sweep(long_spec, out, devices=1, progress=False, resume=True)
+    assert_same(resumed, long_baseline)
+
+
+# --- 2. never overwrite what this sweep did not write --------------------------------------------------------
+
+
+@pytest.mark.parametrize("foreign", ["results.npz", "shard_000.npz", "chunks/chunk_000000.npz"])
+@pytest.mark.parametrize("resume", [False, True])
+def test_results_shards_or_chunks_without_a_manifest_are_refused(tmp_path, foreign, resume, capsys):
+    source = tmp_path / "source"
+    run(source)
+    out = tmp_path / "run"
+    (out / "chunks").mkdir(parents=True)
+    target = out / foreign
+    target.write_bytes((source / "results.npz").read_bytes())
+    before = target.read_bytes()
+    config = tmp_path / "spec.toml"
+    config.write_text(SPEC.replace("seed = 5", "seed = 6"))
+    argv = ["sweep", config, "--out", out, "--devices", 2, "--no-progress"] + ["--resume"] * resume
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys)
+    assert "no sweep.json" in line and foreign.split("/")[0] in line
+    assert target.read_bytes() == before and not (out / "sweep.json").exists()
+
+
+def test_a_resume_keeps_the_kept_trajectories_and_refuses_other_ones(tmp_path, baseline):
+    out = tmp_path / "run"
+    run(out, keep_trajectories=[1, 9, 10])
+    assert_same(run(out, resume=True), baseline)  # not given: the sweep's own are kept
+    assert_same(load_results(out / "results.npz"), baseline)
+    with pytest.raises(ValueError, match=r"keep_trajectories = \[1, 9, 10\], not \[\]"):
+        run(out, resume=True, keep_trajectories=[])
+    with pytest.raises(ValueError, match=r"keep_trajectories = \[1, 9, 10\], not \[2\]"):
+        run(out, resume=True, keep_trajectories=[2])
+
+
+# --- 3. verified chunks -----------------------------------------------------------------------------------
+
+
+def test_every_bit_flip_of_a_chunk_is_recomputed_or_harmless(tmp_path, capsys):
+    out = tmp_path / "run"
+    run(out, keep_trajectories=[1])
+    path = chunk_files(out)[0]
+    good = path.read_bytes()
+    spec = small_spec()
+    directory = store.SweepDirectory(out, spec, CHUNK, np.array([1]), True, range(6))
+    draws = np.arange(CHUNK)
+    original = directory.read_chunk(0, draws)
+    assert original is not None
+    # Every 13th bit of the zip's central directory and end record (where a flip changes which members
+    # zipfile sees and where it reads them) and every 1009th of the members before it.
+    with zipfile.ZipFile(path) as zf:
+        directory_start = zf.start_dir
+    positions = [*range(0, 8 * directory_start, 1009), *range(8 * directory_start, 8 * len(good), 13)]
+    accepted = 0
+    for bit in positions:
+        flipped = bytearray(good)
+        flipped[bit // 8] ^= 1 << (bit % 8)
+        path.write_bytes(bytes(flipped))
+        part = directory.read_chunk(0, draws)  # must not raise
+        if part is not None:  # a flip of a field nothing reads (a time stamp, an attribute): same data
+            accepted += 1
+            assert_same(part, original)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == len(positions) - accepted, "each recomputed chunk is reported on one line"
+    assert all(line.startswith("jaxdelay: recomputing chunk 0: ") for line in lines)
+    assert 0 < accepted < len(positions)
+
+
+def test_a_chunk_missing_an_array_or_changed_after_writing_is_recomputed(tmp_path, baseline, capsys):
+    out = tmp_path / "run"
+    run(out, keep_trajectories=[1, 9, 10])
+    chunks = chunk_files(out)
+    part = load_results(chunks[1])
+    # A valid results file that lacks a column its record lists (what a lost zip entry looks like)...
+    columns = {name: col for name, col in part.columns.items() if name != "peak_ratio"}
+    Results(columns, part.spec, part.metadata, part.grid_axes).save(chunks[1])
+    # ... one whose values changed but whose file is intact (its checksum record no longer matches) ...
+    part = load_results(chunks[3])
+    changed = {**part.columns, "final_abs_x": part.columns["final_abs_x"] + 1.0}
+    Results(changed, part.spec, part.metadata, part.grid_axes).save(chunks[3])
+    # ... and one whose kept trajectories are gone.
+    part = load_results(chunks[2])
+    Results(part.columns, part.spec, part.metadata, part.grid_axes).save(chunks[2])
+    stale = [out / "chunks" / ".chunk_000004.npz.0123456789ab.tmp", out / ".results.npz.0123456789ab.tmp"]
+    for tmp in stale:
+        tmp.write_bytes(b"left by a killed run")
+    assert_same(run(out, resume=True), baseline)
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(":")[1] for line in lines] == [
+        " recomputing chunk 1",
+        " recomputing chunk 2",
+        " recomputing chunk 3",
+    ]
+    assert lines[0].endswith("lacks the arrays peak_ratio") and "lacks the arrays traj_V, traj_draw" in lines[1]
+    assert lines[2].endswith("has arrays that differ from their recorded sha256: final_abs_x")
+    assert not any(tmp.exists() for tmp in stale)
+
+
+def test_a_process_removes_only_its_own_stale_temporary_files(tmp_path):
+    out = tmp_path / "run"
+    run(out, process_index=0, process_count=2)  # chunks 0-2
+    theirs, mine = out / "chunks" / ".chunk_000004.npz.0a.tmp", out / "chunks" / ".chunk_000001.npz.0b.tmp"
+    for tmp in (theirs, mine, out / ".shard_000.npz.0c.tmp"):
+        tmp.write_bytes(b"")
+    run(out, resume=True, process_index=0, process_count=2)
+    assert theirs.exists() and not mine.exists() and not (out / ".shard_000.npz.0c.tmp").exists()
+
+
+# --- 4. resume keys that include the numerics ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("jax_version", "0.0.1"),
+        ("jaxlib_version", "0.0.1"),
+        ("numpy_version", "1.0"),
+        ("source_hash", "0" * 64),
+        ("xla_flags", None),
+        ("jaxdelay_xla_defaults", "1"),
+    ],
+)
+def test_a_resume_under_other_numerics_is_refused_naming_the_key(tmp_path, key, value):
+    out = tmp_path / "run"
+    run(out)
+    manifest = json.loads((out / "sweep.json").read_text())
+    manifest[key] = value
+    (out / "sweep.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=f"cannot be resumed here: it was run with {key} = "):
+        run(out, resume=True)
+
+
+def test_a_manifest_of_an_older_jaxdelay_is_refused_naming_what_it_lacks(tmp_path):
+    out = tmp_path / "run"
+    run(out)
+    manifest = json.loads((out / "sweep.json").read_text())
+    old = {key: manifest[key] for key in ("fingerprint", "chunk_size", "jax_version", "spec")}  # what 0.1 wrote
+    (out / "sweep.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="has no keep_trajectories, jaxlib_version, numpy_version, source_hash, xla_"):
+        run(out, resume=True)
+
+
+def test_a_resume_with_jaxdelays_xla_setting_switched_off_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    run(out)
+    config = tmp_path / "spec.toml"
+    config.write_text(SPEC)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # as a fresh shell has it
+    resumed = cli_process(
+        "sweep", config, "--out", out, "--resume", "--devices", 1, env={**env, "JAXDELAY_XLA_DEFAULTS": "1"}
+    )
+    _, stderr = resumed.communicate(timeout=300)
+    assert resumed.returncode == 2, stderr
+    ours = [line for line in stderr.splitlines() if line.startswith("jaxdelay sweep: error:")]
+    assert len(ours) == 1 and "xla_flags" in ours[0] and "Traceback" not in stderr
+
+
+def test_the_source_hash_covers_every_module_and_the_default_study(tmp_path):
+    import shutil
+
+    package = Path(jd.__file__).parent
+    copy = tmp_path / "jaxdelay"
+    shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    hashes = [store.hash_sources(copy)]
+    assert hashes[0] == store.source_hash(), "a byte-identical copy hashes the same"
+    for edit in ("study/default.toml", "loop/kernel.py", "cli.py"):
+        (copy / edit).write_bytes((copy / edit).read_bytes() + b"\n")
+        hashes.append(store.hash_sources(copy))
+    (copy / "cli.py").rename(copy / "cli2.py")
+    hashes.append(store.hash_sources(copy))
+    assert len(set(hashes)) == 5
+
+
+# --- 5. resources checked before anything runs -----------------------------------------------------------------
+
+
+def test_a_sweep_larger_than_memory_or_disk_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"needs about [\d.]+ MB of memory \(p_max = 8, .*max_memory = 1 MB"):
+        run(out, max_memory=2**20)
+    monkeypatch.setattr(resources, "available_memory", lambda: 2**20)
+    with pytest.raises(ValueError, match=r"needs about [\d.]+ MB of memory .* more than this machine has available"):
+        run(out)
+    monkeypatch.undo()
+    usage = resources.shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(resources.shutil, "disk_usage", lambda path: usage._replace(free=1000))
+    with pytest.raises(ValueError, match=r"needs about [\d.]+ MB of disk in .*run \(its chunk files and results\)"):
+        run(out)
+    assert not out.exists()
+
+
+def test_the_estimate_grows_with_what_the_sweep_holds():
+    spec = small_spec()
+    engine = jd.study.engine.Engine(spec, 64, jd.study.devices.local_devices(1))
+    base = resources.estimate_memory(spec, engine, 24, 0, 0, True)
+    one = resources.estimate_memory(spec, engine, 24, 1, 1, True)
+    assert base < one < resources.estimate_memory(spec, engine, 24, 1, 1, False), "kept in memory: more"
+    # In a directory the kept trajectories of a few chunks count, not all of them.
+    assert resources.estimate_memory(spec, engine, 24, 64, 10**4, True) < resources.estimate_memory(
+        spec, engine, 24, 64, 10**4, False
+    )
+    assert resources.estimate_memory(spec, engine, 10**6, 0, 0, True) > base + 10**6 * 100  # result rows
+    wide = small_spec(regulator={"p": 900})
+    assert resources.estimate_memory(wide, jd.study.engine.Engine(wide, 64, engine.devices), 24, 0, 0, True) > 2**32
+
+
+def test_limits_and_a_chunk_larger_than_the_draws(tmp_path):
+    with pytest.raises(ValueError, match="p = 2000 exceeds 1000"):
+        small_spec(regulator={"p": 2000})
+    with pytest.raises(ValueError, match="regulator.tau_p: the largest delay bound p = 2000 exceeds 1000"):
+        small_spec(regulator={"tau_p": 200.0}, plant={"a": 0.5, "b": 2.0, "tau": 0.3})
+    with pytest.raises(ValueError, match=r"n_steps must be a whole number in \[1, 100000000\]"):
+        small_spec(n_steps=10**12)
+    grid = "\n[grid]\nreplicates = 1000000000\np = [1, 8]\n"
+    huge = SweepSpec.from_toml_text(SPEC.replace("n_draws = 24", "").replace("p = { integers = [1, 8] }", "") + grid)
+    with pytest.raises(ValueError, match=r"needs about [\d.]+ GB of memory .*2000000000 result rows"):
+        jd.run_sweep(huge, tmp_path / "huge", devices=1, progress=False)
+    assert not (tmp_path / "huge").exists()
+    out = tmp_path / "run"
+    capped = run(out, chunk_size=10**9)
+    assert capped.metadata["chunk_size"] == 24 and len(chunk_files(out)) == 1
+    assert run(out, chunk_size=10**9, resume=True).metadata["chunk_size"] == 24
+
+
+# --- 6. every user error is one line and exit 2; SIGINT and a full disk -----------------------------------
+
+
+def _file_as_out(tmp_path):
+    (tmp_path / "f").write_text("x")
+    return tmp_path / "f", "cannot use out = "
+
+
+def _under_a_file(tmp_path):
+    (tmp_path / "f").write_text("x")
+    return tmp_path / "f" / "run", "Not a directory"
+
+
+def _read_only(tmp_path, monkeypatch):
+    mkdir = type(tmp_path).mkdir
+
+    def refuse(self, *args, **kwargs):  # what mkdir says in a read-only directory (the tests may run as root)
+        if self == tmp_path / "run":
+            raise PermissionError(errno.EACCES, "Permission denied", str(self))
+        return mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(tmp_path), "mkdir", refuse)
+    return tmp_path / "run", "cannot use out = "
+
+
+def _manifest_a_list(tmp_path):
+    run(tmp_path / "run")
+    (tmp_path / "run" / "sweep.json").write_text("[1, 2]")
+    return tmp_path / "run", "not a jaxdelay sweep manifest"
+
+
+def _chunks_a_file(tmp_path):
+    run(tmp_path / "run")
+    for path in chunk_files(tmp_path / "run"):
+        path.unlink()
+    (tmp_path / "run" / "chunks").rmdir()
+    (tmp_path / "run" / "chunks").write_text("x")
+    return tmp_path / "run", "chunks is not a directory"
+
+
+def _chunk_a_directory(tmp_path):
+    run(tmp_path / "run")
+    chunk_files(tmp_path / "run")[2].unlink()
+    (tmp_path / "run" / "chunks" / "chunk_000002.npz").mkdir()
+    return tmp_path / "run", "chunk_000002.npz is not a file"
+
+
+@pytest.mark.parametrize(
+    "make", [_file_as_out, _under_a_file, _read_only, _manifest_a_list, _chunks_a_file, _chunk_a_directory]
+)
+def test_a_bad_out_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, make):
+    config = tmp_path / "spec.toml"
+    config.write_text(SPEC)
+    out, says = make(tmp_path, monkeypatch) if make is _read_only else make(tmp_path)
+    argv = ["sweep", config, "--out", out, "--resume", "--chunk-size", CHUNK, "--devices", 2, "--no-progress"]
+    assert cli.main(argv) == 2
+    assert says in one_error_line(capsys)
+
+
+def test_deleted_chunks_are_recomputed(tmp_path, baseline):
+    out = tmp_path / "run"
+    run(out, keep_trajectories=[1, 9, 10])
+    for path in chunk_files(out):
+        path.unlink()
+    (out / "chunks").rmdir()
+    assert_same(run(out, resume=True), baseline)
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["falsify", "{config}", "--require", "settle_step <= " + "9" * 400], "beyond float64's range"),
+        (["sweep", "{p2000}", "--out", "{out}"], "p = 2000 exceeds 1000"),
+        (["sweep", "{config}", "--out", "{out}", "--max-memory", "1M"], "more than max_memory = 1 MB"),
+        (["sweep", "{config}", "--out", "{out}", "--max-memory", "lots"], "must be a size such as 8G"),
+    ],
+)
+def test_bad_values_are_one_line_and_exit_2(tmp_path, capsys, argv, says):
+    (tmp_path / "spec.toml").write_text(SPEC)
+    (tmp_path / "p2000.toml").write_text(SPEC.replace("p = { integers = [1, 8] }", "p = 2000"))
+    names = {"config": tmp_path / "spec.toml", "p2000": tmp_path / "p2000.toml", "out": tmp_path / "run"}
+    argv = [arg.format(**names) for arg in argv] + (["--devices", "2"] if argv[0] != "falsify" else [])
+    assert cli.main(argv) == 2
+    assert says in one_error_line(capsys)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_full_disk_is_one_line_and_keeps_what_was_written(tmp_path, monkeypatch, capsys, baseline):
+    config = tmp_path / "spec.toml"
+    config.write_text(SPEC)
+    out = tmp_path / "run"
+    write_array = np.lib.format.write_array
+    calls = []
+
+    def fills_up(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 100:  # a few chunk files in
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write_array(*args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", fills_up)
+    argv = ["sweep", config, "--out", out, "--chunk-size", CHUNK, "--devices", 2, "--no-progress"]
+    assert cli.main([*argv, "--keep-trajectories", "1,9,10"]) == 2
+    line = one_error_line(capsys)
+    assert "No space left on device" in line and "chunk_" in line and line.endswith("resume with --resume")
+    written = chunk_files(out)
+    assert 1 <= len(written) < 6 and not list(out.rglob("*.tmp"))
+    monkeypatch.undo()
+    assert_same(run(out, resume=True), baseline)
+
+
+def test_sigint_is_one_line_exit_130_and_the_sweep_resumes(tmp_path, long_baseline):
+    process, out = start_long_sweep(tmp_path)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert [line for line in stderr.splitlines() if "interrupted" in line] == [
+        "jaxdelay sweep: interrupted: resume with --resume"
+    ]
+    assert chunk_files(out) and not (out / "results.npz").exists() and not list(out.rglob("*.tmp"))
+    long_spec = SweepSpec.from_toml_text(LONG, "long")
+    assert_same(jd.run_sweep(long_spec, out, devices=1, progress=False, resume=True), long_baseline)
+
+
+def test_fixed_delay_rls_with_a_whole_d_hat_and_tau_p(tmp_path):
+    fixed = {"controller": "fixed_delay_rls", "d_hat": 5}
+    spec = SweepSpec.from_dict({**small_spec().to_dict(), **fixed, "regulator": {"tau_p": 0.8}})
+    assert spec.d_hat == 5 and spec.p_max == 8
+    with pytest.raises(ValueError, match=r"d_hat must be \"p\" or a whole number in \[0, smallest p = 8\], got 9"):
+        SweepSpec.from_dict({**spec.to_dict(), "d_hat": 9})
+    assert len(run(spec=spec)) == 24
+
+
+# --- 7. no metric is ever inf or NaN ---------------------------------------------------------------------------
+
+
+def test_theta_error_is_the_norm_wherever_it_is_representable():
+    rng = np.random.default_rng(0)
+    for magnitude in (1e-3, 1.0, 1e100, 1e160, 1e300):  # the squares overflow from about 1e154 on
+        theta, theta_hat = rng.normal(size=(2, 8)) * magnitude
+        expected = math.hypot(*(theta - theta_hat))  # Python's hypot scales: exact to an ulp or two
+        np.testing.assert_allclose(float(theta_error(theta, theta_hat)), expected, rtol=1e-14)
+
+
+def test_extreme_finite_inputs_give_finite_metrics():
+    extreme = small_spec(
+        plant={"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [1e300, 1e308]}, "tau": {"uniform": [0.0, 0.8]}},
+        x0={"uniform": [1e-300, 1e-299]},
+    )
+    results = run(spec=extreme)
+    for name, column in results.columns.items():
+        assert np.all(np.isfinite(column)), name
+    representable = results.columns["representable"]
+    assert representable.any() and np.all(results.columns["final_theta_error"][representable] > 1e299)
+    assert np.any(results.columns["peak_ratio"] == np.finfo(np.float64).max), "clamped: 1e12 / 1e-300"
+
+
+# --- 8. kept trajectories are written chunk by chunk -----------------------------------------------------------
+
+
+def test_kept_trajectories_go_to_their_chunk_files_and_come_back_mapped(tmp_path, baseline, monkeypatch):
+    sizes = []
+    trajectories = jd.study.engine.Engine.trajectories
+
+    def recorded(self, indices):
+        sizes.append(len(indices))
+        return trajectories(self, indices)
+
+    monkeypatch.setattr(jd.study.engine.Engine, "trajectories", recorded)
+    out = tmp_path / "run"
+    results = run(out, keep_trajectories=[1, 9, 10])
+    assert sizes == [64, 64], "one whole block for each of the two chunks with kept draws"
+    held = {path.name: load_results(path).trajectories for path in chunk_files(out)}
+    assert [name for name, t in held.items() if t is not None] == ["chunk_000000.npz", "chunk_000002.npz"]
+    assert held["chunk_000002.npz"]["draw"].tolist() == [9, 10]
+    assert_same(results, baseline)
+    assert isinstance(results.trajectories["x"].base, np.memmap) or isinstance(results.trajectories["x"], np.memmap)
+
+
+def test_joining_trajectories_holds_one_file_at_a_time(tmp_path):
+    n_parts, k, steps = 16, 4, 50_000
+    files = []
+    for i in range(n_parts):
+        draws = np.arange(i * k, (i + 1) * k)
+        columns = {"draw": draws, "outcome": np.zeros(k, np.int8), "settle_step": np.zeros(k, np.int64)}
+        traj = {"draw": draws, "x": np.full((k, steps), float(i))}
+        files.append(tmp_path / f"part_{i}.npz")
+        Results(columns, trajectories=traj).save(files[-1])
+    everything = Results.concat([load_results(f) for f in files])
+    whole = Results(everything.columns)
+    tracemalloc.start()
+    whole.save(tmp_path / "joined.npz", trajectories_from=files)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < n_parts * k * steps * 8 / 4, f"{peak} bytes held; one file's x is {k * steps * 8}"
+    assert_same(load_results(tmp_path / "joined.npz"), everything)
+    with pytest.raises(ValueError, match="must name increasing draws"):
+        whole.save(tmp_path / "bad.npz", trajectories_from=files[::-1])
