@@ -19,6 +19,7 @@ import tracemalloc
 import zipfile
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -147,6 +148,7 @@ def test_processes_of_one_run_share_the_directory_but_not_a_process_index(tmp_pa
 
 def test_a_live_writer_blocks_and_a_killed_one_does_not(tmp_path, long_baseline, capsys):
     holder, out = start_long_sweep(tmp_path)
+    holder.send_signal(signal.SIGSTOP)  # alive and holding the lock, however slowly this test runs
     try:
         long_spec = SweepSpec.from_toml_text(LONG, "long")
         for spec, resume in ((long_spec, True), (small_spec(), False)):
@@ -160,6 +162,28 @@ def test_a_live_writer_blocks_and_a_killed_one_does_not(tmp_path, long_baseline,
         holder.wait()
     resumed = jd.run_sweep(long_spec, out, devices=1, progress=False, resume=True)
     assert_same(resumed, long_baseline)
+
+
+def test_two_sweeps_of_different_specs_started_at_once_leave_one_consistent_directory(tmp_path):
+    out = tmp_path / "run"
+    configs = []
+    for seed in (5, 6):
+        configs.append(tmp_path / f"spec{seed}.toml")
+        configs[-1].write_text(SPEC.replace("seed = 5", f"seed = {seed}"))
+    runs = [
+        cli_process("sweep", c, "--out", out, "--chunk-size", CHUNK, "--devices", 1, "--no-progress") for c in configs
+    ]
+    done = []
+    for run in runs:
+        _, stderr = run.communicate(timeout=300)
+        done.append((run.returncode, stderr))
+    assert sorted(code for code, _ in done) == [0, 2], done
+    refused = next(stderr for code, stderr in done if code == 2)
+    ours = [line for line in refused.splitlines() if line.startswith("jaxdelay sweep: error: ")]
+    assert len(ours) == 1 and ("in use by another jaxdelay process (pid" in ours[0] or "already holds" in ours[0])
+    fingerprint = json.loads((out / "sweep.json").read_text())["fingerprint"]
+    assert load_results(out / "results.npz").metadata["fingerprint"] == fingerprint
+    assert {load_results(path).metadata["fingerprint"] for path in chunk_files(out)} == {fingerprint}
 
 
 # --- 2. never overwrite what this sweep did not write --------------------------------------------------------
@@ -526,7 +550,7 @@ def test_theta_error_is_the_norm_wherever_it_is_representable():
     for magnitude in (1e-3, 1.0, 1e100, 1e160, 1e300):  # the squares overflow from about 1e154 on
         theta, theta_hat = rng.normal(size=(2, 8)) * magnitude
         expected = math.hypot(*(theta - theta_hat))  # Python's hypot scales: exact to an ulp or two
-        np.testing.assert_allclose(float(theta_error(theta, theta_hat)), expected, rtol=1e-14)
+        np.testing.assert_allclose(float(theta_error(jnp.asarray(theta), jnp.asarray(theta_hat))), expected, rtol=1e-14)
 
 
 def test_extreme_finite_inputs_give_finite_metrics():

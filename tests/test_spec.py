@@ -237,7 +237,7 @@ ERRORS = [
     ({"seed": "0"}, r"seed must be a whole number in \[0, "),
     ({"seed": -1}, r"seed"),
     ({"n_steps": 1.5}, r"n_steps"),
-    ({"n_steps": 0}, r"n_steps must be a whole number >= 1"),
+    ({"n_steps": 0}, r"n_steps must be a whole number in \[1, 100000000\]"),
     ({"T": 0.0}, r"T must be > 0"),
     ({"T": "0.1"}, r"T must be > 0"),
     ({"n_draws": 0}, r"n_draws"),

@@ -32,7 +32,6 @@ against the free space of the file system that holds ``out``, less the chunk fil
 
 from __future__ import annotations
 
-import functools
 import os
 import shutil
 from pathlib import Path
@@ -71,9 +70,18 @@ TRAJECTORY_CHUNKS = 3.5
 CHUNK_FILE_BYTES = 16 * 1024
 
 
-@functools.lru_cache(maxsize=8)
+_ROW_BYTES: dict[tuple, int] = {}
+
+
 def _row_bytes(spec: SweepSpec) -> int:
-    return sum(dtype.itemsize for dtype in column_dtypes(spec).values())
+    """Bytes of one result row. Which columns a sweep has, and their dtypes, depend on which quantities it
+    samples and on its kernel choices, never on their values: one trace per such layout and process, so that
+    repeated sweeps (a benchmark, a falsifier's shrinking) pay nothing for it."""
+    sampled = tuple(sorted([*spec.sources.axes, *spec.sources.dists]))
+    layout = (spec.form, spec.scenario, spec.sensitivity_threshold is not None, sampled)
+    if layout not in _ROW_BYTES:
+        _ROW_BYTES[layout] = sum(dtype.itemsize for dtype in column_dtypes(spec).values())
+    return _ROW_BYTES[layout]
 
 
 def estimate_memory(spec: SweepSpec, engine: Engine, rows: int, kept_per_chunk: int, n_kept: int, out: bool) -> int:

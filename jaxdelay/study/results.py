@@ -372,9 +372,12 @@ class Results:
                         for info in zf.infolist()
                         if info.filename.startswith(_TRAJ_PREFIX)
                     }
-                    draws.append(np.load(zf.open(_TRAJ_PREFIX + "draw.npy"), allow_pickle=False))
+                    with zf.open(_TRAJ_PREFIX + "draw.npy") as f:
+                        draws.append(np.load(f, allow_pickle=False))
             except Exception as err:  # a damaged file can fail anywhere in zipfile or numpy
                 raise ValueError(f"cannot read the trajectories of {path}: {type(err).__name__}: {err}") from err
+            if any(shape[:1] != draws[-1].shape[:1] for shape, _ in layout.values()):
+                raise ValueError(f"{path} has trajectories of different lengths")
             layouts.append(layout)
         reference = {name: (dtype, shape[1:]) for name, (shape, dtype) in layouts[0].items()}
         for path, layout in zip(files, layouts, strict=True):
@@ -468,8 +471,9 @@ def load_results(path, *, mmap_trajectories: bool = False) -> Results:
     except _NotResults:
         raise ValueError(f"{path} is not a jaxdelay results file (no {'/'.join(_RESERVED)} entries)") from None
     except Exception as err:
-        # A damaged file can fail anywhere in zipfile, numpy's .npy parser or json, with any exception
-        # (single-bit flips of a chunk file raised a dozen kinds); each means "this file cannot be read".
+        # A damaged file can fail anywhere in zipfile, numpy's .npy parser or json, with any exception: single-bit
+        # flips of a chunk file also raise NotImplementedError (a flipped compression method) and RuntimeError
+        # (a flipped encryption flag). Each means "this file cannot be read".
         raise ValueError(f"cannot read results from {path}: {type(err).__name__}: {err}") from err
     if texts["__format__"] != _FORMAT:
         raise ValueError(f"{path} has results format {texts['__format__']!r}; this jaxdelay reads {_FORMAT!r}")

@@ -23,7 +23,7 @@ from jaxdelay.study.engine import Engine
 from jaxdelay.study.resources import check_resources
 from jaxdelay.study.results import Results
 from jaxdelay.study.spec import SweepSpec
-from jaxdelay.study.store import SweepDirectory, manifest_defaults
+from jaxdelay.study.store import SweepDirectory, manifest_defaults, numerics
 
 __all__ = ["DEFAULT_CHUNK", "default_chunk_size", "run_sweep"]
 
@@ -121,8 +121,9 @@ def run_sweep(
         raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
     engine = Engine(spec, chunk_size, devices_)
     rows = min(mine.stop * chunk_size, spec.n_draws) - mine.start * chunk_size
-    kept_in = np.bincount(keep // chunk_size, minlength=n_chunks)[mine.start : mine.stop]
-    check_resources(spec, engine, rows, len(mine), int(kept_in.max()), int(kept_in.sum()), out, max_memory)
+    kept_chunks = keep[(keep >= mine.start * chunk_size) & (keep < mine.stop * chunk_size)] // chunk_size
+    most_kept = int(np.unique(kept_chunks, return_counts=True)[1].max(initial=0))
+    check_resources(spec, engine, rows, len(mine), most_kept, kept_chunks.size, out, max_memory)
 
     with contextlib.ExitStack() as held:
         directory = None
@@ -225,8 +226,7 @@ def _metadata(spec: SweepSpec, engine: Engine, chunk_size: int, process_count: i
         "n_steps": spec.n_steps,
         "fingerprint": spec.fingerprint(),
         "jaxdelay_version": __version__,
-        "jax_version": jax.__version__,
-        "numpy_version": np.__version__,
+        **numerics(),  # which jax, jaxlib, numpy, source and XLA setting made these numbers
         "precision": "float64",
         "devices": [str(d) for d in engine.devices],
         "chunk_size": chunk_size,

@@ -1,0 +1,92 @@
+"""The memory model of ``jaxdelay.study.resources`` against measured peaks: each row's peak RSS is
+``getrusage(RUSAGE_SELF).ru_maxrss`` of a fresh subprocess that runs one ``run_sweep`` (discrete plant
+x[k+1] = 1.05 x[k] + u[k-d] + 1.1 u[k-d-1], x0 = 1), beside the model's estimate for it.
+
+    python benchmarks/memory_model.py            # the rows the constants were fitted to, p up to 400 (~10 min)
+    python benchmarks/memory_model.py --large    # also p = 1000 (6.5 GB and about 3 minutes more)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+#: (p, d, chunk, n_draws, n_steps, kept, devices, into a directory)
+ROWS = [
+    (50, 0, 256, 256, 10, 0, 1, False),
+    (100, 0, 64, 64, 10, 0, 1, False),
+    (100, 0, 1024, 1024, 10, 0, 1, False),
+    (100, 0, 4096, 4096, 10, 0, 1, False),
+    (200, 0, 64, 64, 10, 0, 1, False),
+    (200, 0, 256, 256, 10, 0, 1, False),
+    (400, 0, 64, 64, 10, 0, 1, False),
+    (400, 0, 512, 512, 10, 0, 1, False),
+    (400, 0, 64, 128, 10, 0, 2, False),
+    (5, 20000, 64, 64, 10, 0, 1, False),
+    (5, 20000, 1024, 1024, 10, 0, 1, False),
+    (5, 0, 512, 512, 3000, 0, 1, False),
+    (5, 0, 512, 512, 3000, 64, 1, False),
+    (5, 0, 512, 512, 3000, 512, 1, False),
+    (5, 0, 1024, 1024, 3000, 1024, 1, False),
+    (5, 0, 256, 2048, 3000, 2048, 1, False),
+    (5, 0, 512, 512, 3000, 512, 1, True),
+    (5, 0, 256, 2048, 3000, 2048, 1, True),
+    (5, 0, 1024, 1024, 3000, 1024, 1, True),
+]
+LARGE = [(1000, 0, 64, 64, 5, 0, 1, False)]
+
+CHILD = """
+import json, resource, sys, tempfile
+import numpy as np
+import jaxdelay as jd
+p, d, chunk, n_draws, n_steps, kept, devices, into = json.loads(sys.argv[1])
+jd.use_cpu_devices(devices)
+import jax
+from jaxdelay.study import resources
+from jaxdelay.study.engine import Engine
+spec = jd.SweepSpec.from_dict({"seed": 0, "n_draws": n_draws, "n_steps": n_steps, "T": 0.1, "x0": 1.0,
+    "plant": {"phi": 1.05, "gamma1": 1.0, "gamma2": 1.1, "d": d}, "regulator": {"p": p}})
+engine = Engine(spec, chunk, jax.local_devices()[:devices])
+model = resources.estimate_memory(spec, engine, n_draws, min(kept, chunk), kept, into)
+out = tempfile.mkdtemp() + "/run" if into else None
+jd.run_sweep(spec, out, chunk_size=chunk, devices=devices, progress=False, keep_trajectories=range(kept),
+    max_memory=2**62)
+print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "model": model}))
+"""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--large", action="store_true", help="also p = 1000")
+    args = parser.parse_args()
+    print("   p      d  chunk  draws  steps   kept dev  dir   measured MB   model MB   model error")
+    errors = []
+    for row in ROWS + (LARGE if args.large else []):
+        with tempfile.TemporaryDirectory() as cache:
+            done = subprocess.run(
+                [sys.executable, "-c", CHILD, json.dumps(row)],
+                capture_output=True,
+                text=True,
+                check=True,
+                env={**os.environ, "JAXDELAY_CACHE_DIR": cache},  # compiling is part of each peak
+            )
+        got = json.loads(done.stdout.splitlines()[-1])
+        error = (got["model"] - got["peak"]) / got["peak"]
+        errors.append((got["peak"], error))
+        p, d, chunk, n_draws, n_steps, kept, devices, into = row
+        print(
+            f"{p:4d} {d:6d} {chunk:6d} {n_draws:6d} {n_steps:6d} {kept:6d} {devices:3d}  {'yes' if into else 'no':3s}"
+            f"   {got['peak'] / 2**20:11.0f} {got['model'] / 2**20:10.0f}   {100 * error:+10.0f} %",
+            flush=True,
+        )
+    large = [abs(e) for peak, e in errors if peak > 2**30]
+    small = [abs(e) for peak, e in errors if peak <= 2**30]
+    print(f"largest model error: {100 * max(large, default=0):.0f} % above 1 GB, {100 * max(small):.0f} % below")
+
+
+if __name__ == "__main__":
+    main()
