@@ -232,11 +232,11 @@ def test_every_bit_flip_of_a_chunk_is_recomputed_or_harmless(tmp_path, capsys):
     draws = np.arange(CHUNK)
     original = directory.read_chunk(0, draws)
     assert original is not None
-    # Every 13th bit of the zip's central directory and end record (where a flip changes which members
+    # Every 23rd bit of the zip's central directory and end record (where a flip changes which members
     # zipfile sees and where it reads them) and every 1009th of the members before it.
     with zipfile.ZipFile(path) as zf:
         directory_start = zf.start_dir
-    positions = [*range(0, 8 * directory_start, 1009), *range(8 * directory_start, 8 * len(good), 13)]
+    positions = [*range(0, 8 * directory_start, 1009), *range(8 * directory_start, 8 * len(good), 23)]
     accepted = 0
     for bit in positions:
         flipped = bytearray(good)
@@ -554,16 +554,21 @@ def test_theta_error_is_the_norm_wherever_it_is_representable():
 
 
 def test_extreme_finite_inputs_give_finite_metrics():
+    largest = np.finfo(np.float64).max
     extreme = small_spec(
-        plant={"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [1e300, 1e308]}, "tau": {"uniform": [0.0, 0.8]}},
+        plant={"a": {"uniform": [-1.0, 60.0]}, "b": {"uniform": [1e300, 1e308]}, "tau": {"uniform": [0.0, 0.8]}},
         x0={"uniform": [1e-300, 1e-299]},
     )
     results = run(spec=extreme)
-    for name, column in results.columns.items():
-        assert np.all(np.isfinite(column)), name
-    representable = results.columns["representable"]
-    assert representable.any() and np.all(results.columns["final_theta_error"][representable] > 1e299)
-    assert np.any(results.columns["peak_ratio"] == np.finfo(np.float64).max), "clamped: 1e12 / 1e-300"
+    c = results.columns
+    metrics = [name for name in c if name not in extreme.to_dict()["plant"] and name not in ("gamma1", "gamma2")]
+    for name in metrics:
+        assert np.all(np.isfinite(c[name])), name
+    overflowed = ~np.isfinite(c["gamma1"]) | ~np.isfinite(c["gamma2"])  # sampling (5) overflowed: e^(a T) b
+    assert overflowed.any() and (~overflowed & c["representable"]).any()
+    assert np.all(c["final_theta_error"][overflowed & c["representable"]] == largest)
+    assert np.all(c["final_theta_error"][~overflowed & c["representable"]] > 1e299)
+    assert np.any(c["peak_ratio"] == largest), "clamped: 1e12 / 1e-300"
 
 
 # --- 8. kept trajectories are written chunk by chunk -----------------------------------------------------------

@@ -14,7 +14,8 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
   finite input can still overflow a derived one: ``final_theta_error`` is computed with a rescaling where
   the plain sum of squares overflows (gains past 1e154, e.g. ``b = 1e308``), and a float metric whose true
   value exceeds float64's range is clamped to its largest finite value, about 1.8e308 (``peak_ratio`` of a
-  draw with a tiny ``x0``, ``max_lyapunov_increase`` where V (24) overflows).
+  draw with a tiny ``x0``, ``max_lyapunov_increase`` where V (24) overflows, ``final_theta_error`` where
+  sampling (5) overflowed a gain to infinity).
 * ``settle_step`` is -1 for a diverged draw; ``outcome`` indexes ``metrics.OUTCOMES``.
 * Lyapunov metrics need the true theta, so they are only defined where the plant is representable
   (``d <= p``): elsewhere ``n_lyapunov_increase = -1``, ``max_lyapunov_increase = 0`` and
@@ -186,13 +187,14 @@ def theta_error(theta_true, theta_hat):
 
     The plain ``sqrt`` of the ordered sum of squares wherever that is finite; where the squares overflow
     (components past about 1.3e154) the same norm of the halved difference, scaled by its largest
-    component, and doubled (clamped by ``finish`` if even that passes float64's range).
+    component, and doubled; infinite where that passes float64's range or the true theta itself is not
+    finite (a gain that overflowed in sampling (5)), which ``finish`` clamps.
     """
     plain = jnp.sqrt(ordered_sum((theta_true - theta_hat) ** 2))
     half = theta_true * 0.5 - theta_hat * 0.5  # the difference itself can overflow
     scale = jnp.max(jnp.abs(half), axis=0)
     scaled = 2.0 * scale * jnp.sqrt(ordered_sum((half / jnp.where(scale > 0, scale, 1.0)) ** 2))
-    return jnp.where(jnp.isfinite(plain), plain, scaled)
+    return jnp.where(jnp.isfinite(plain), plain, jnp.where(jnp.isfinite(scale), scaled, jnp.inf))
 
 
 def _finite(value):
