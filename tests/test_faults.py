@@ -22,6 +22,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_sweep import SPEC as SWEEP_SPEC
 
 import jaxdelay as jd
 from jaxdelay import cli
@@ -30,23 +31,9 @@ from jaxdelay.study import resources, store
 from jaxdelay.study.results import Results, load_results
 from jaxdelay.study.spec import SweepSpec
 
-# The shapes of tests/test_sweep.py's spec (n_steps, p and delay ranges), so the compiled kernels are shared.
-SPEC = """
-seed = 5
-n_draws = 24
-n_steps = 120
-T = 0.1
-x0 = { uniform = [-5.0, 5.0] }
-
-[plant]
-a = { uniform = [-1.0, 1.0] }
-b = { uniform = [0.5, 20.0] }
-tau = { uniform = [0.0, 0.8] }
-
-[regulator]
-p = { integers = [1, 8] }
-P0 = { log_uniform = [1.0, 10.0] }
-"""
+# test_sweep.py's spec with fewer draws: the same shapes (n_steps, p and delay ranges) share compiled kernels.
+SPEC = SWEEP_SPEC.replace("seed = 11", "seed = 5").replace("n_draws = 40", "n_draws = 24")
+assert "seed = 5" in SPEC and "n_draws = 24" in SPEC
 CHUNK = 4  # 6 chunks
 # A sweep long enough to be signalled mid-run (test_sweep.py's SIGKILL test runs the same one).
 LONG = SPEC.replace("n_draws = 24", "n_draws = 2000").replace("n_steps = 120", "n_steps = 1000")
