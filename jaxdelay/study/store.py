@@ -154,12 +154,14 @@ def lock_directory(out, process_index: int = 0, process_count: int = 1):
         yield
     finally:
         for fd in reversed(taken):
+            os.ftruncate(fd, 0)  # no record of a holder that is gone
             os.close(fd)  # releases the lock
 
 
 def _take(fcntl, path: Path, mode: int, out: Path) -> int:
     """Open and lock ``path``; record this process in it (an exclusive lock) or clear it (a shared one: then no
-    exclusive holder is alive, so what it says is stale). The record is cleared again by the next holder."""
+    exclusive holder is alive, and a record there is a killed one's). So whenever a lock is refused, the
+    record in its file names the live holder."""
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
     except OSError as err:
