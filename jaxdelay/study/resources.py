@@ -20,10 +20,12 @@ devices, up to 2048 kept trajectories of 3000 steps; the measurements are in the
            without ``out``, IN_MEMORY_FACTOR times all of them instead (the chunks' and their concatenation)
          + rows * row_bytes                             the result columns (``column_dtypes``)
 
-Least squares over the measurements gave the constants; the model is within 3 % of every measured peak above
-1 GB and within 16 % of the smaller ones (there the base process and compilation dominate). It is compared with
-the caller's ``max_memory`` and with ``MemAvailable`` of ``/proc/meminfo`` (what can be allocated without
-swapping; ``os.sysconf`` elsewhere) plus the part of BASE the process already holds.
+Least squares over the measurements gave the constants; re-measured in fresh processes by ``python
+benchmarks/memory_model.py`` (19 sweeps, p 5 to 400, peaks 0.25 to 3.8 GB) the model is within 16 % of every
+peak, which varies by about that much between runs of one sweep (the allocator, XLA's threads). The check
+therefore allows the model ``MARGIN``: it refuses a sweep when ``MARGIN`` times the estimate exceeds the
+caller's ``max_memory``, or ``MemAvailable`` of ``/proc/meminfo`` (what can be allocated without swapping;
+``os.sysconf`` elsewhere) plus the part of BASE the process already holds.
 
 Disk: every result row and kept trajectory is written twice (the chunk files, then ``results.npz`` or the
 shard), plus ``CHUNK_FILE_BYTES`` per chunk file (zip and .npy headers, the spec, the checksums); checked
@@ -51,6 +53,7 @@ __all__ = [
     "COMPILE_FIXED",
     "COMPILE_PER_N",
     "IN_MEMORY_FACTOR",
+    "MARGIN",
     "TRAJECTORY_CHUNKS",
     "available_memory",
     "check_resources",
@@ -67,6 +70,7 @@ BLOCK_PER_DEVICE = 1.5
 CALL_FACTOR = 4.05
 IN_MEMORY_FACTOR = 2.0
 TRAJECTORY_CHUNKS = 3.5
+MARGIN = 1.2
 CHUNK_FILE_BYTES = 16 * 1024
 
 
@@ -168,15 +172,16 @@ def check_resources(
         f"p_max = {spec.p_max}, {len(engine.devices)} device(s) x {engine.call_size // len(engine.devices)} draws "
         f"per call, {rows} result rows" + (f", {kept_per_chunk} kept trajectories per chunk" if kept_per_chunk else "")
     )
+    what += f"; {MARGIN - 1:.0%} more allowed for the estimate's error"
     advice = "use a smaller chunk_size (--chunk-size), fewer devices, fewer kept trajectories or a smaller p"
-    if max_memory is not None and memory > max_memory:
+    if max_memory is not None and MARGIN * memory > max_memory:
         raise ValueError(
             f"the sweep needs about {_gb(memory)} of memory ({what}), more than max_memory = {_gb(max_memory)}; "
             f"{advice}"
         )
     available = available_memory()
     # The estimate is a fresh process's peak, whose BASE this process already holds (or more, if it ran before).
-    if available is not None and memory - min(_resident(), BASE) > available:
+    if available is not None and MARGIN * memory - min(_resident(), BASE) > available:
         raise ValueError(
             f"the sweep needs about {_gb(memory)} of memory ({what}), more than this machine has available "
             f"({_gb(available)} beyond what this process holds); {advice}"
