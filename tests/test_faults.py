@@ -115,7 +115,7 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
                 run(out, **kwargs)
         with pytest.raises(ValueError, match=f"pid {os.getpid()}"):
             jd.merge(out)
-        # A multi-process run's processes hold it shared: refused as well.
+        # A process of a multi-process run, which takes it shared, is refused as well.
         with pytest.raises(ValueError, match=f"pid {os.getpid()}"):
             run(out, resume=True, process_index=1, process_count=2)
     run(out, resume=True)  # released with the block
