@@ -120,7 +120,10 @@ def rollout_metrics(
         # prevent_cse=False: the scan already keeps XLA from merging the recomputation with the forward pass.
         body = jax.checkpoint(body, prevent_cse=False)
     (_, acc), _ = jax.lax.scan(
-        body, (init, accumulate.init(x0, scenario)), _noise(stress, scenario, n_steps), length=n_steps
+        body,
+        (init, accumulate.init(x0, scenario, params.theta_true)),
+        _noise(stress, scenario, n_steps),
+        length=n_steps,
     )
     return accumulate.finish(acc, x0, n_steps, params, scenario)
 
