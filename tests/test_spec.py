@@ -29,7 +29,16 @@ BASE = {
     "plant": {"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [0.5, 2.0]}, "tau": {"uniform": [0.0, 0.45]}},
     "regulator": {"p": 5},
 }
-DELETE = object()
+
+
+class _Delete:
+    """Marks a key to remove from the base spec; a fixed repr keeps test ids the same in every process."""
+
+    def __repr__(self):
+        return "DELETE"
+
+
+DELETE = _Delete()
 D_FORM = {"plant.tau": DELETE, "plant.d": {"integers": [0, 3]}, "plant.delay_fraction": {"uniform": [0.0, 1.0]}}
 DISCRETE = {
     "plant": {
