@@ -1,4 +1,5 @@
-"""Small statistics for sweep summaries: Wilson score intervals and a quantile that admits "no data".
+"""Small statistics for sweep summaries: Wilson score intervals, a quantile that admits "no data", and the
+exact McNemar test of paired outcomes.
 
 Plain numpy and the standard library (no scipy). Neither function ever returns NaN or emits a numpy
 warning: an undefined quantity is reported as ``None`` (quantile of no values) or by the documented
@@ -7,13 +8,14 @@ convention (Wilson interval of 0 trials is ``(0, 1)``, i.e. nothing is known).
 
 from __future__ import annotations
 
+from math import comb
 from statistics import NormalDist
 
 import numpy as np
 
 from jaxdelay._validate import non_negative_int
 
-__all__ = ["quantile", "wilson_interval"]
+__all__ = ["mcnemar_exact", "quantile", "wilson_interval"]
 
 
 def wilson_interval(successes, n, confidence=0.95):
@@ -85,3 +87,29 @@ def quantile(values, q) -> float | None:
     if arr.size == 0:
         return None
     return float(np.quantile(arr, q))
+
+
+def mcnemar_exact(only_first, only_second) -> float:
+    """Two-sided exact McNemar test of paired binary outcomes: the p-value of the discordant pairs.
+
+    Each pair is one draw run twice (for example a plant and its mirror image). ``only_first`` pairs
+    succeeded in the first run only, ``only_second`` in the second only; concordant pairs carry no information
+    about a difference. Under the null hypothesis (no difference) a discordant pair is ``only_first`` with
+    probability 1/2, so with ``n = only_first + only_second`` and ``m = min(only_first, only_second)``::
+
+        p = min(1, 2 * sum_{i=0..m} C(n, i) / 2**n)
+
+    the binomial sign test (McNemar, 1947, exact form). Integer arithmetic up to the final division, so
+    it is exact for any ``n``; ``n == 0`` gives ``1.0`` (no evidence of a difference).
+
+    Args:
+        only_first: whole number ``>= 0``.
+        only_second: whole number ``>= 0``.
+    """
+    b = int(non_negative_int("only_first", only_first))
+    c = int(non_negative_int("only_second", only_second))
+    n, m = b + c, min(b, c)
+    if n == 0:
+        return 1.0
+    tail = sum(comb(n, i) for i in range(m + 1))
+    return min(1.0, 2 * tail / 2**n)
