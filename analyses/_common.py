@@ -26,6 +26,7 @@ from matplotlib.patches import Patch, Rectangle  # noqa: E402
 
 import jaxdelay as jd  # noqa: E402
 from jaxdelay import plots  # noqa: E402
+from jaxdelay.loop import metrics  # noqa: E402
 from jaxdelay.study import stats  # noqa: E402
 
 #: Where the figures and the JSON of numbers go by default (the README shows the PNGs from here).
@@ -196,6 +197,29 @@ def outcome_counts(outcome) -> dict:
     """``{name: count}`` over ``jd.OUTCOMES`` of an ``outcome`` column (or a selection of it)."""
     counts = np.bincount(np.asarray(outcome, dtype=np.int64), minlength=len(jd.OUTCOMES))
     return {name: int(counts[i]) for i, name in enumerate(jd.OUTCOMES)}
+
+
+def outcome_name(x: np.ndarray) -> np.ndarray:
+    """Per trajectory (last axis steps): "diverged" (|x| past 1e12 max(1, |x0|) or non-finite), "converged"
+    (settled to 1e-3 |x0| within the horizon), else "not_settled": the sweeps' classes, from a full run."""
+    with np.errstate(invalid="ignore"):
+        bounded = np.all(np.abs(x) <= 1e12 * np.maximum(1.0, np.abs(x[..., :1])), axis=-1)
+    settled = metrics.settle_step(x, 1e-3) >= 0
+    return np.where(~bounded, "diverged", np.where(settled, "converged", "not_settled"))
+
+
+def simulated_converged(plant: jd.DiscretePlant, config: jd.RegulatorConfig, x0, n_steps: int, batch: int = 512):
+    """Whether each draw of a batch converged, from ``jd.simulate`` run ``batch`` draws at a time (the full
+    trajectories of a large batch would not fit in memory); the last batch is padded to keep one kernel."""
+    x0 = np.asarray(x0, dtype=float)
+    n = x0.size
+    ok = np.empty(n, dtype=bool)
+    for start in range(0, n, batch):
+        idx = np.arange(start, start + batch) % n
+        part = jd.DiscretePlant(*(np.asarray(f)[idx] for f in plant))
+        keep = min(batch, n - start)
+        ok[start : start + keep] = outcome_name(jd.simulate(part, config, x0[idx], n_steps).x)[:keep] == "converged"
+    return ok
 
 
 # --- statistics ----------------------------------------------------------------------------------------

@@ -577,6 +577,11 @@ def test_theorem_1_gives_no_rate_a_small_P0_x0_corner_settles_late():
 #: Theorem 1 counterexamples inside Assumptions 1-3 (d <= p, phi >= phi_min, gamma1 + gamma2 >= gamma_min,
 #: gamma1, gamma2 >= 0), the paper's phi_min = 0.5, gamma_min = 0.01 and theta0: (plant (phi, gamma1, gamma2,
 #: d), p, x0, P0, the step at which |x| first exceeds 1e12 max(1, |x0|), how they were found).
+#: The settings they need (analyses/defaults.py, README "Defaults as a sensitivity"): phi_min = 0.5 (the
+#: package's default, not the paper's) with the paper's theta0 lifted by L at k = 0 (project_theta0, the
+#: default). At phi_min = 0.05, where the paper's theta0 is inside L's set, all five converge
+#: (test_pinned_counterexamples_converge_at_a_paper_consistent_phi_min); at phi_min = 0.5 without L at k = 0
+#: only d1-p3-unstable-zero still diverges (test_pinned_counterexamples_without_L_at_k0).
 COUNTEREXAMPLES = {
     "integrator-gain-5": ((1.0, 5.0, 0.0, 0), 0, 5.0, 5.0, 66, "grid scan: delay-free integrator, paper settings"),
     "stable-phi-at-phi_min": ((0.5, 10.0, 0.0, 0), 0, 0.5, 5.0, 140, "hypothesis, shrunk, over all of 1-3"),
@@ -614,6 +619,49 @@ def test_theorem_1_counterexample_inside_the_assumptions_diverges(name):
                 phi, gamma1, gamma2, d, p, x0_, n_steps, phi_min=paper.PHI_MIN, gamma_min=paper.GAMMA_MIN, P0=P0_
             )
             assert diverge_step(ref["x"], x0) == step, (x0_, P0_)
+
+
+def reference_outcome(name, phi_min, project_theta0, n_steps=3000):
+    """A pinned case run in the reference loop with another phi_min / project_theta0: "diverged" (past
+    1e12 max(1, |x0|) or non-finite), "converged" (settled to 1e-3 |x0| and u small), else "not settled"."""
+    (phi, gamma1, gamma2, d), p, x0, P0, _step, _how = COUNTEREXAMPLES[name]
+    with np.errstate(all="ignore"):
+        ref = reference.simulate(
+            phi,
+            gamma1,
+            gamma2,
+            d,
+            p,
+            x0,
+            n_steps,
+            phi_min=phi_min,
+            gamma_min=paper.GAMMA_MIN,
+            P0=P0,
+            project_theta0=project_theta0,
+        )
+    if diverge_step(ref["x"], x0) >= 0:
+        return "diverged"
+    return "converged" if settled(ref["x"], ref["u"], x0) else "not settled"
+
+
+def test_pinned_counterexamples_converge_at_a_paper_consistent_phi_min():
+    """At phi_min = 0.05 < 0.1 the paper's theta0 is feasible, L leaves it alone at k = 0, and every pinned
+    case converges, in the reference and in the kernel (one batch): they need the package's phi_min = 0.5."""
+    assert [reference_outcome(name, 0.05, True) for name in COUNTEREXAMPLES] == ["converged"] * 5
+    draws = []
+    for (phi, gamma1, gamma2, d), p, x0, P0, _step, _how in COUNTEREXAMPLES.values():
+        config = jd.RegulatorConfig(p, 0.05, paper.GAMMA_MIN, P0=P0)
+        draws.append(testing.Draw(jd.DiscretePlant(phi, gamma1, gamma2, d), config, x0))
+    batch = testing.stack(draws)
+    x, u = kernel_xu(batch, 3000)
+    assert settled(x, u, batch.x0).all()
+
+
+def test_pinned_counterexamples_without_L_at_k0():
+    """At phi_min = 0.5 with theta0 not passed through L at k = 0 ((17) as written), four of the five converge;
+    d1-p3-unstable-zero diverges under both readings."""
+    outcomes = {name: reference_outcome(name, paper.PHI_MIN, False) for name in COUNTEREXAMPLES}
+    assert outcomes == {**{name: "converged" for name in COUNTEREXAMPLES}, "d1-p3-unstable-zero": "diverged"}
 
 
 CENSUS_SPEC = """
