@@ -222,6 +222,35 @@ def simulated_converged(plant: jd.DiscretePlant, config: jd.RegulatorConfig, x0,
     return ok
 
 
+def paired_zero_test(phi, gamma1, gamma2, d, x0, config: jd.RegulatorConfig, n_steps: int) -> dict:
+    """The zero claim as a paired test: each draw run with its sampled zero -gamma2/gamma1 inside the unit
+    circle (the larger gamma first) and mirrored outside it (gamma1 <-> gamma2, |zero| -> 1/|zero|), with the
+    same phi, d, x0 and gamma1 + gamma2; McNemar exact (``stats.mcnemar_exact``) on the pairs where exactly
+    one of the two converged."""
+    big, small = np.maximum(gamma1, gamma2), np.minimum(gamma1, gamma2)
+    ok = {
+        name: simulated_converged(jd.DiscretePlant(phi, first, second, d), config, x0, n_steps)
+        for name, (first, second) in (("stable", (big, small)), ("unstable", (small, big)))
+    }
+    only_stable = int(np.sum(ok["stable"] & ~ok["unstable"]))
+    only_unstable = int(np.sum(ok["unstable"] & ~ok["stable"]))
+    return {
+        "stable_converged": rate_of(ok["stable"]),
+        "unstable_converged": rate_of(ok["unstable"]),
+        "only_stable_converged": only_stable,
+        "only_unstable_converged": only_unstable,
+        "mcnemar_p": stats.mcnemar_exact(only_stable, only_unstable),
+    }
+
+
+def fmt_pairs(z: dict) -> str:
+    return (
+        f"stable {fmt_rate(z['stable_converged'])} vs unstable {fmt_rate(z['unstable_converged'])} converged; "
+        f"discordant {z['only_stable_converged']} (stable only) vs {z['only_unstable_converged']} (unstable only), "
+        f"McNemar exact p = {z['mcnemar_p']:.3g}"
+    )
+
+
 # --- statistics ----------------------------------------------------------------------------------------
 
 

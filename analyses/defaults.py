@@ -100,22 +100,17 @@ def claims_sweep(cfg, seed, phi_min, project, theta0) -> dict:
 
 
 def zero_pairs(cfg, seed) -> dict:
-    """The draws of the paired zero test: a T in [0, 1.5), b in [5, 25), d in 0..p, the ZOH plant's gamma1
-    and gamma2 (both > 0 with a sub-sample fraction) ordered so that the zero -gamma2/gamma1 is stable."""
+    """The draws of the paired zero test: a T in [0, 1.5), b in [5, 25), d in 0..p, x0 in [-5, 5), ZOH
+    sampled with a sub-sample delay fraction (so gamma1, gamma2 > 0)."""
     rng = np.random.default_rng(seed + 11)
     n = cfg["pairs"]
     a, b = rng.uniform(0.0, 15.0, n), rng.uniform(5.0, 25.0, n)
     d = rng.integers(0, PAIR_P + 1, n)
     plant = jd.discretize(a, b, (d + rng.uniform(0.0, 1.0, n)) * C.T, C.T)
-    g1, g2 = np.asarray(plant.gamma1), np.asarray(plant.gamma2)
-    return dict(
-        phi=np.asarray(plant.phi), big=np.maximum(g1, g2), small=np.minimum(g1, g2), d=d, x0=rng.uniform(-5, 5, n)
-    )
+    return dict(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=d, x0=rng.uniform(-5.0, 5.0, n))
 
 
 def zero_test(pairs, n_steps, phi_min, project, theta0) -> dict:
-    """Each draw with its zero stable (gamma1 > gamma2) and mirrored (gamma1 <-> gamma2, |zero| -> 1/|zero|,
-    same phi, d, x0 and gamma1 + gamma2); McNemar exact on the pairs where exactly one converged."""
     nominal = jd.NominalTheta0(NOMINAL["a"], NOMINAL["b"], C.T) if theta0 == "nominal" else None
     config = jd.RegulatorConfig(
         p=PAIR_P,
@@ -125,21 +120,7 @@ def zero_test(pairs, n_steps, phi_min, project, theta0) -> dict:
         theta0=nominal,
         project_theta0=project,
     )
-    ok = {}
-    for name, (g1, g2) in (("stable", ("big", "small")), ("unstable", ("small", "big"))):
-        plant = jd.DiscretePlant(pairs["phi"], pairs[g1], pairs[g2], pairs["d"])
-        ok[name] = C.simulated_converged(plant, config, pairs["x0"], n_steps)
-    only_stable, only_unstable = (
-        int(np.sum(ok["stable"] & ~ok["unstable"])),
-        int(np.sum(ok["unstable"] & ~ok["stable"])),
-    )
-    return {
-        "stable_converged": C.rate_of(ok["stable"]),
-        "unstable_converged": C.rate_of(ok["unstable"]),
-        "only_stable_converged": only_stable,
-        "only_unstable_converged": only_unstable,
-        "mcnemar_p": C.stats.mcnemar_exact(only_stable, only_unstable),
-    }
+    return C.paired_zero_test(**pairs, config=config, n_steps=n_steps)
 
 
 def pinned(phi_min, project, theta0, n_steps) -> dict:

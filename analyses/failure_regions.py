@@ -12,6 +12,13 @@ C. |x0| (log) against p, d uniform on 0..p.
 D. assumptions broken or set far from the truth: d > p with and without a sub-sample fraction; phi against
    phi_min (phi < phi_min breaks Assumption 2, phi_min << phi keeps it); gamma1 + gamma2 (b from -25 to
    25) against gamma_min (b <= 0 or gamma1 + gamma2 < gamma_min break Assumption 3); theta0 far from the truth.
+E. every sampled parameter at once, inside Assumptions 1-3 (d <= p): a, b, tau (as d and the sub-sample
+   fraction eps), |x0|, P0 and p all random; the failure rate along each one (the others averaged over their
+   ranges), and two maps that average nothing out of scale: b against a T, and P0 x0^2 (the RLS gain's scale)
+   against p.
+F. discrete plants (phi, gamma1, gamma2, d sampled directly, so the zero gamma2/gamma1 is independent of the
+   delay, which a ZOH plant cannot give): the zero against d, the zero against phi, and the paired test of
+   the zero claim (each draw with its zero stable and mirrored unstable, McNemar exact).
 
     python analyses/failure_regions.py [--quick] [--out DIR]
 """
@@ -36,6 +43,9 @@ def sizes(quick: bool) -> dict:
             C_p=[1, 2, 3, 4],
             draws_D=40,
             theta_draws=30,
+            draws_E=1500,
+            draws_F=1200,
+            pairs=200,
             n_steps=300,
             bins=8,
             phi0=[1.0, 20.0],
@@ -443,6 +453,176 @@ def slice_D(run, cfg, seed):
     run.figure(fig, "map_theta0.png")
 
 
+def marginal_rates(values, ok, edges) -> list[dict]:
+    """Converged rate (Wilson) of the draws in each bin ``[edges[i], edges[i+1])``."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (values >= lo) & (values < hi)
+        out.append({"lo": float(lo), "hi": float(hi), **C.rate_of(~ok[m])})
+    return out
+
+
+def marginals_figure(marginals: dict, title: str):
+    """One panel per sampled parameter: the failure rate per bin with its Wilson 95% interval."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 6.5), layout="constrained")
+    axes = fig.subplots(2, (len(marginals) + 1) // 2).ravel()
+    for ax, (name, (rows, xlabel)) in zip(axes, marginals.items(), strict=False):
+        mid = np.array([(r["lo"] + r["hi"]) / 2 for r in rows])
+        f = np.array([[r["rate"] if r["n"] else np.nan, r["low"], r["high"]] for r in rows]) * 100
+        ax.errorbar(mid, f[:, 0], yerr=np.abs(f[:, 1:].T - f[:, 0]), fmt="o-", capsize=3)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("failure rate, % (Wilson 95%)")
+        ax.set_title(name, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(marginals) :]:
+        ax.set_visible(False)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def slice_E(run, cfg, seed):
+    """Every sampled parameter at once: a, b, tau, x0, P0, p random, d <= p kept."""
+    r = C.study(
+        seed=seed + 6,
+        n_steps=cfg["n_steps"],
+        n_draws=cfg["draws_E"],
+        plant={"a": {"uniform": [-5.0, 15.0]}, "b": {"uniform": [1.0, 30.0]}, "tau": {"uniform": [0.0, 1.3]}},
+        x0={"log_uniform": [1e-3, 1e3]},
+        regulator={"p": {"integers": [1, 12]}, "P0": {"log_uniform": [0.1, 100.0]}},
+    )
+    c, ok = r.columns, C.converged(r)
+    inside = (c["d"] <= c["p"]) & (c["phi"] >= jd.paper.PHI_MIN)
+    c = {k: v[inside] for k, v in c.items()}
+    ok = ok[inside]
+    aT, lx, lP0 = c["a"] * C.T, np.log10(np.abs(c["x0"])), np.log10(c["P0"])
+    scale = np.log10(c["P0"] * c["x0"] ** 2)
+    marg = {
+        "a T (phi = e^{aT})": (marginal_rates(aT, ok, np.linspace(-0.5, 1.5, 9)), "a T"),
+        "b (gain; gamma1 + gamma2 about b T)": (marginal_rates(c["b"], ok, np.linspace(1, 30, 9)), "b"),
+        "d (whole-step delay)": (marginal_rates(c["d"], ok, np.arange(-0.5, 13)), "d (steps)"),
+        "eps / T (sub-sample fraction)": (marginal_rates(c["tau"] / C.T - c["d"], ok, np.linspace(0, 1, 6)), "eps / T"),
+        "|x0|": (marginal_rates(lx, ok, np.linspace(-3, 3, 7)), "log10 |x0|"),
+        "P0": (marginal_rates(lP0, ok, np.linspace(-1, 2, 7)), "log10 P0"),
+        "p (delay bound)": (marginal_rates(c["p"], ok, np.arange(0.5, 13)), "p (steps)"),
+        "P0 x0^2 (scale of the RLS gain)": (marginal_rates(scale, ok, np.linspace(-7, 8, 11)), "log10 P0 x0^2"),
+    }
+    run.report("E_setup", {"draws_inside": int(inside.sum()), "draws": len(r)})
+    run.report("E_marginals", {k: v[0] for k, v in marg.items()}, text="(figure map_every_parameter.png)")
+    run.figure(
+        marginals_figure(
+            marg,
+            f"E. failure rate along each sampled parameter, d <= p, phi >= phi_min ({int(inside.sum())} draws; "
+            "a in [-5, 15), b in [1, 30), tau in [0, 1.3) s, |x0| and P0 log-uniform, p in 1..12, T = 0.1)",
+        ),
+        "map_every_parameter.png",
+    )
+    nb = cfg["bins"]
+    failure_map(
+        run,
+        "map_b_vs_aT.png",
+        c["b"],
+        aT,
+        ok,
+        np.linspace(1, 30, nb + 1),
+        np.linspace(-0.5, 1.5, nb + 1),
+        xlabel="b (continuous gain)",
+        ylabel="a T",
+        title=f"E. failure rate, b against a T (d <= p, all else random; {ok.size} draws)",
+    )
+    failure_map(
+        run,
+        "map_P0x0sq_vs_p.png",
+        scale,
+        c["p"],
+        ok,
+        np.linspace(-7, 8, nb + 1),
+        np.arange(0.5, 13),
+        xlabel=r"$\log_{10} P_0 x_0^2$ (scale of the first RLS steps)",
+        ylabel="p (delay bound, steps), d <= p",
+        title=f"E. failure rate, P0 x0^2 against p (all else random; {ok.size} draws)",
+    )
+    bands = {}
+    for lo, hi in ((-7, -2), (-2, 0), (0, 2), (2, 8)):
+        m = (scale >= lo) & (scale < hi)
+        settle = C.quantiles(c["settle_step"][m & ok])[0]
+        bands[f"log10 P0 x0^2 in [{lo}, {hi})"] = {**C.rate_of(~ok[m]), "settle_median": settle}
+    run.report("E_by_P0_x0sq", bands, text="; ".join(f"{k}: failed {C.fmt_rate(v)}" for k, v in bands.items()))
+
+
+def slice_F(run, cfg, seed):
+    """Discrete plants: the zero gamma2 / gamma1 independent of the delay d."""
+    r = C.study(
+        seed=seed + 7,
+        n_steps=cfg["n_steps"],
+        n_draws=cfg["draws_F"],
+        plant={
+            "phi": {"uniform": [0.5, 3.0]},
+            "gamma1": {"log_uniform": [0.05, 5.0]},
+            "gamma2": {"log_uniform": [0.05, 5.0]},
+            "d": {"integers": [0, P]},
+        },
+        regulator={"p": P},
+    )
+    c, ok = r.columns, C.converged(r)
+    zero = np.log10(c["gamma2"] / c["gamma1"])
+    nb = cfg["bins"]
+    title = f"F. discrete plants, p = {P}, gamma1, gamma2 log-uniform [0.05, 5) ({len(r)} draws)"
+    failure_map(
+        run,
+        "map_zero_vs_d.png",
+        zero,
+        c["d"],
+        ok,
+        np.linspace(-2, 2, nb + 1),
+        np.arange(-0.5, P + 1),
+        xlabel=r"$\log_{10}(\gamma_2/\gamma_1)$ (zero at $-\gamma_2/\gamma_1$; right of 0 unstable)",
+        ylabel="d (delay, steps), independent of the zero",
+        title=title + ", phi in [0.5, 3)",
+        lines=[("v", 0.0, "|zero| = 1")],
+    )
+    failure_map(
+        run,
+        "map_zero_vs_phi.png",
+        zero,
+        c["phi"],
+        ok,
+        np.linspace(-2, 2, nb + 1),
+        np.linspace(0.5, 3.0, nb + 1),
+        xlabel=r"$\log_{10}(\gamma_2/\gamma_1)$",
+        ylabel=r"$\phi$",
+        title=title + ", d in 0..5",
+        lines=[("v", 0.0, "|zero| = 1")],
+    )
+    region_rates(
+        run,
+        "F_regions",
+        r,
+        {
+            f"phi {band}, {side} zero": in_band & sel
+            for band, in_band in (("< 1.5", c["phi"] < 1.5), (">= 1.5", c["phi"] >= 1.5))
+            for side, sel in (("stable", zero < 0), ("unstable", zero > 0))
+        },
+    )
+    # The paired test: the same draws (phi, d, x0, gamma1 + gamma2) with the zero stable and mirrored.
+    rng = np.random.default_rng(seed + 8)
+    n = cfg["pairs"]
+    config = jd.RegulatorConfig(p=P, phi_min=jd.paper.PHI_MIN, gamma_min=jd.paper.GAMMA_MIN, P0=jd.paper.P0)
+    out = {}
+    for name, (lo, hi) in (("phi in [1, 1.65)", (1.0, 1.65)), ("phi in [1.65, 4.5)", (1.65, 4.5))):
+        pairs = dict(
+            phi=rng.uniform(lo, hi, n),
+            gamma1=np.exp(rng.uniform(np.log(0.05), np.log(5.0), n)),
+            gamma2=np.exp(rng.uniform(np.log(0.05), np.log(5.0), n)),
+            d=rng.integers(0, P + 1, n),
+            x0=rng.uniform(-5.0, 5.0, n),
+        )
+        out[name] = C.paired_zero_test(**pairs, config=config, n_steps=cfg["n_steps"])
+        print(f"  F paired / {name}: {C.fmt_pairs(out[name])}")
+    run.report("F_paired_zero", out, text="(above)")
+
+
 def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     run = C.Run("failure_regions", args)
@@ -451,6 +631,8 @@ def main(argv=None) -> int:
     slice_A_B(run, cfg, args.seed)
     slice_C(run, cfg, args.seed)
     slice_D(run, cfg, args.seed)
+    slice_E(run, cfg, args.seed)
+    slice_F(run, cfg, args.seed)
     run.finish()
     return 0
 

@@ -30,6 +30,7 @@ SCRIPTS = (
     "baselines",
     "stresses",
     "projection_fix",
+    "defaults",
 )
 
 
@@ -158,6 +159,18 @@ def test_failure_regions_numbers_are_consistent(outputs):
             check_rate(region)
             assert sum(region["outcomes"].values()) == region["n"]
             assert region["outcomes"]["converged"] == region["k"]
+    for region in nums["F_regions"].values():
+        check_rate(region)
+    for rows in nums["E_marginals"].values():
+        for row in rows:
+            check_rate(row)
+        # Every draw inside the assumptions falls in exactly one bin of each parameter.
+        assert sum(row["n"] for row in rows) == nums["E_setup"]["draws_inside"]
+    for pair in nums["F_paired_zero"].values():
+        assert pair["stable_converged"]["n"] == pair["unstable_converged"]["n"]
+        assert pair["stable_converged"]["k"] - pair["unstable_converged"]["k"] == (
+            pair["only_stable_converged"] - pair["only_unstable_converged"]
+        )
     for region in nums["D1_d_beyond_p"].values():
         check_rate(region)
     for region in nums["D4_theta0"].values():
@@ -206,3 +219,26 @@ def test_projection_fix_numbers_are_consistent(outputs):
     assert all(row["V_rose"]["k"] == 0 for row in nums["per_p"]["metric"])
     assert len(nums["paper_cases"]["metric"]) == 12 and nums["paper_cases_worst_final_abs_x"]["metric"] < 1e-8
     assert all(v > 0 for v in nums["seconds_per_draw_step"].values())
+
+
+def test_defaults_numbers_are_consistent(outputs):
+    _, data, _ = outputs[0]["defaults"]
+    nums = data["numbers"]
+    table = nums["table"]
+    assert table, "at least one setting"
+    for row in table.values():
+        check_rate(row["theorem1_converged"]), check_rate(row["lemma1_V_rose"])
+        assert row["theorem1_converged"]["n"] == sum(row["outcomes_d_le_p"].values())
+        assert row["theorem1_converged"]["k"] == row["outcomes_d_le_p"]["converged"]
+        z = row["zero_paired"]
+        check_rate(z["stable_converged"]), check_rate(z["unstable_converged"])
+        # Discordant pairs account for the whole difference between the two converged counts.
+        assert z["stable_converged"]["k"] - z["unstable_converged"]["k"] == (
+            z["only_stable_converged"] - z["only_unstable_converged"]
+        )
+        assert 0.0 < z["mcnemar_p"] <= 1.0
+        assert set(row["pinned_counterexamples"].values()) <= {"converged", "diverged", "not_settled"}
+    # The nominal start is inside L's set: L at k = 0 changes nothing, the runs are identical.
+    assert all(same for key, same in nums["project_theta0_makes_no_difference"].items() if "nominal" in key)
+    # The pinned cases diverge under the package's defaults (as tests/test_properties.py pins them).
+    assert set(table["phi_min=0.5, paper theta0, L at k=0: yes"]["pinned_counterexamples"].values()) == {"diverged"}
