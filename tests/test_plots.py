@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 from matplotlib.collections import LineCollection
+from matplotlib.colors import LogNorm
 from matplotlib.container import BarContainer, ErrorbarContainer
 from matplotlib.figure import Figure
 
@@ -138,6 +139,32 @@ def test_settling_annotations_show_how_many_draws_converged(results):
     assert counts[(0, 1)] == "2/3" and counts[(1, 2)] == "1/3" and counts[(2, 2)] == "3/4"
     assert (0, 0) not in counts  # all converged: nothing to add
     assert not cell_texts(plots.plot_grid_heatmap(results, "converged_rate")[1][0], "cell-count")
+
+
+@pytest.mark.parametrize("value", ["settle_median", "settle_p90"])
+def test_settling_maps_use_a_log_scale_spanning_the_cells(results, value):
+    """A linear scale set by the slow d > p cells makes the fast d <= p ones one shade: the scale is log,
+    from the smallest positive cell value to the largest."""
+    _, axes = plots.plot_grid_heatmap(results, value)
+    norm = axes[0].images[0].norm
+    expected = expected_grid(results, value)
+    positive = expected[np.isfinite(expected) & (expected > 0)]
+    assert isinstance(norm, LogNorm)
+    assert (norm.vmin, norm.vmax) == (positive.min(), positive.max())
+
+
+def test_censored_settling_cells_are_outlined_even_without_annotations(results):
+    """Cells where some draws did not converge (0,1), (0,2), (1,2), (2,2) of CELL_OUTCOMES are outlined; fully
+    converged and empty cells are not; rate maps outline nothing."""
+    for annotate in (True, False):
+        fig, axes = plots.plot_grid_heatmap(results, "settle_median", annotate=annotate)
+        outlined = {
+            (round(p.get_y() + 0.45), round(p.get_x() + 0.45)) for p in axes[0].patches if p.get_gid() == "censored"
+        }
+        assert outlined == {(0, 1), (0, 2), (1, 2), (2, 2)}
+        assert "censored" in " ".join(t.get_text() for t in fig.legends[0].get_texts())
+    _, axes = plots.plot_grid_heatmap(results, "failure_rate")
+    assert not [p for p in axes[0].patches if p.get_gid() == "censored"]
 
 
 def test_annotation_can_be_switched_off_and_is_off_on_big_grids(results):

@@ -42,19 +42,20 @@ _AXIS_LABELS = {
 _OUTCOME_COLORS = {"converged": "#1b9e77", "not_settled": "#e6ab02", "diverged": "#b2182b", "non_finite": "#4d4d4d"}
 _RATE_CONFIDENCE = 0.95
 
-# value -> (kind, what it is (axes title), colourbar label, why a cell can lack it). kind: "step" (linear,
-# from 0), "rate" (linear on [0, 1]) or "ratio" (log). "failure_rate" is 1 - converged_rate.
+# value -> (kind, what it is (axes title), colourbar label, why a cell can lack it). kind: "step" (log: the
+# d <= p cells settle in tens of steps, the d > p ones in hundreds, and a linear scale makes the former one
+# shade), "rate" (linear on [0, 1]) or "ratio" (log). "failure_rate" is 1 - converged_rate.
 _HEATMAP = {
     "settle_median": (
         "step",
         "Median settling step",
-        "settling step (median over converged draws)",
+        "settling step (median over converged draws, log scale)",
         "no converged draw",
     ),
     "settle_p90": (
         "step",
         "90th-percentile settling step",
-        "settling step (90th percentile over converged draws)",
+        "settling step (90th percentile over converged draws, log scale)",
         "no converged draw",
     ),
     "converged_rate": ("rate", "Converged rate", "converged (fraction of draws)", "no draws"),
@@ -123,6 +124,21 @@ def _bound_segments(yvals, xvals, x: str, y: str):
     return segments, sides
 
 
+def _censored_patch(x, y, label=None) -> Rectangle:
+    return Rectangle(
+        (x - 0.45, y - 0.45),
+        0.9,
+        0.9,
+        fill=False,
+        edgecolor="white",
+        ls=(0, (2, 1.5)),
+        lw=1.4,
+        zorder=3,
+        gid="censored",
+        label=label,
+    )
+
+
 def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, title=None, annotate=None):
     """One summary value per cell of two grid axes of a sweep, as a heatmap.
 
@@ -132,7 +148,8 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
             converged draws), ``"converged_rate"``, ``"failure_rate"`` (1 - converged rate),
             ``"not_settled_rate"``, ``"diverged_rate"``, ``"non_finite_rate"`` (fractions of draws, colour
             scale fixed to [0, 1]), ``"peak_ratio_median"``, ``"peak_ratio_p90"`` (log colour scale; a
-            non-positive ratio, from ``x0 = 0``, takes the bottom colour).
+            non-positive ratio, from ``x0 = 0``, takes the bottom colour). Settling steps are drawn on a log
+            colour scale too, so that cells of tens and of hundreds of steps are told apart.
         x, y: grid axis names for the columns and rows; by default ``y`` is the first grid axis and ``x``
             the second (for the default study: rows ``p``, columns ``d``). With more than two grid axes
             the draws of all values of the others are pooled into each (y, x) cell (the summary is taken
@@ -141,7 +158,9 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         annotate: write each cell's value in it; ``None`` = when neither axis has more than 15 values.
 
     Cells without a value (no converged draw for a settling step, no draws for a rate) are hatched grey,
-    not coloured as 0, and explained in the legend below. When the axes are ``p`` and ``d`` a line runs
+    not coloured as 0, and explained in the legend below. A settling quantile taken over the converged draws
+    of a cell where some draws did not converge is censored (biased low); those cells are outlined (patches
+    of ``axes[0]`` with gid ``"censored"``) and the legend says so. When the axes are ``p`` and ``d`` a line runs
     along the cell edges between ``d <= p`` and ``d > p`` (the plant delay beyond the regulator's bound).
 
     Returns:
@@ -160,16 +179,15 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     if kind == "rate":
         norm = Normalize(0.0, 1.0)
         shown = masked
-    elif kind == "step":
-        norm = Normalize(0.0, float(finite.max()) if finite.size and finite.max() > 0 else 1.0)
-        shown = masked
     else:
         positive = finite[finite > 0]
         lo = float(positive.min()) if positive.size else 1.0
         hi = float(positive.max()) if positive.size else 10.0
         norm = LogNorm(lo, hi if hi > lo else lo * 10.0)
+        # The non-positive ones (a ratio from x0 = 0, a settling step 0) take the bottom colour, the missing
+        # ones stay masked.
         shown = np.ma.masked_invalid(np.where(values > 0, values, lo))
-        shown.mask = masked.mask  # the non-positive ones take the bottom colour, the missing ones stay masked
+        shown.mask = masked.mask
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
 
     fig = Figure(figsize=_SWEEP_FIGSIZE, layout="constrained")
@@ -188,7 +206,12 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
 
     if annotate is None:
         annotate = nx <= _ANNOTATE_MAX and ny <= _ANNOTATE_MAX
-    partial = kind == "step" and np.any(np.isfinite(values) & (converged < counts))
+    # A settling quantile over the converged draws of a cell where some did not converge is censored: the
+    # draws that never settled would have pushed it up. Such cells are outlined, annotated or not.
+    censored = (kind == "step") & np.isfinite(values) & (converged < counts)
+    partial = bool(np.any(censored))
+    for i, j in zip(*np.nonzero(censored), strict=True):
+        ax.add_patch(_censored_patch(j, i))
     if annotate:
         size = 9 if max(nx, ny) <= 10 else 7.5 if max(nx, ny) <= 12 else 6.5
         for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
@@ -220,6 +243,8 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
                 )
 
     handles = []
+    if partial:
+        handles.append(_censored_patch(0, 0, label="censored: some draws of the cell never settled (outlined)"))
     if annotate and partial:
         handles.append(
             Line2D(
