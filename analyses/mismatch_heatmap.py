@@ -13,6 +13,7 @@ are reported separately.
 from __future__ import annotations
 
 import numpy as np
+from matplotlib.patches import Rectangle
 
 import jaxdelay as jd
 from jaxdelay import plots
@@ -43,6 +44,9 @@ def cell_rows(results: jd.Results) -> list[dict]:
         p, d = row["p"], row["d"]
         m = (c["p"] == p) & (c["d"] == d)
         settle = c["settle_step"][m & ok]
+        # The open-loop drift: x runs free until the first input reaches x_{d+1}, so the peak ratio is at least
+        # about phi^(d+1); what the peak has beyond it comes from the closed loop (the undershoot).
+        excess = c["peak_ratio"][m] / c["phi"][m] ** (d + 1)
         med_lo, med_hi = median_interval(settle)
         fail = C.rate(row["n"] - row["converged_count"], row["n"])
         rows.append(
@@ -62,6 +66,8 @@ def cell_rows(results: jd.Results) -> list[dict]:
                 "settle_median_high": med_hi,
                 "settle_p90": row["settle_p90"],
                 "peak_ratio_median": row["peak_ratio_median"],
+                "excess_over_drift_median": C.quantiles(excess)[0],
+                "closed_loop_peak_share": float(np.mean(excess > 1.05)),
                 "n_projection_median": float(np.median(c["n_projection"][m])),
             }
         )
@@ -107,6 +113,12 @@ def mismatch_map(rows: list[dict], value: str, kind: str, label: str, title: str
     ax.axvline(
         mms.index(0) - 0.5, color="#e8175d", lw=2.0, label="p - d = 0: left of the line d > p (beyond the bound)"
     )
+    if kind != "rate":  # a settling quantile over the converged draws of a cell with failures is censored
+        for r in rows:
+            if r["mismatch"] >= lo_mm and r[value] is not None and r["converged"] < r["n"]:
+                i, j = ps.index(r["p"]), mms.index(r["mismatch"])
+                ax.add_patch(Rectangle((j - 0.45, i - 0.45), 0.9, 0.9, fill=False, ec="white", ls=":", lw=1.2))
+        ax.add_patch(Rectangle((0, 0), 0, 0, fill=False, ec="0.3", ls=":", label="censored: some draws never settled"))
     ax.legend(loc="lower right", fontsize=8, framealpha=0.9)
     return fig
 
@@ -156,6 +168,17 @@ def main(argv=None) -> int:
     run.report("trend_fixed_p_p90_vs_mismatch", trend(rows, "p", "mismatch", "settle_p90"))
     run.report("trend_fixed_d_median_vs_p", trend(rows, "d", "p", "settle_median"))
     run.report("trend_fixed_p_peak_ratio_vs_d", trend(rows, "p", "d", "peak_ratio_median"))
+    # The excursion separated: the open-loop drift phi^(d+1) against what the closed loop adds.
+    run.report("trend_fixed_p_excess_over_drift_vs_d", trend(rows, "p", "d", "excess_over_drift_median"))
+    for name, sel in (("d_lt_p", lambda r: r["d"] < r["p"]), ("d_eq_p", lambda r: r["d"] == r["p"])):
+        cells = [r for r in inside if sel(r)]
+        run.report(
+            f"excess_over_drift_{name}",
+            {
+                "median_of_cell_medians": float(np.median([r["excess_over_drift_median"] for r in cells])),
+                "closed_loop_peak_share_median": float(np.median([r["closed_loop_peak_share"] for r in cells])),
+            },
+        )
     for p in (max(cfg["p"]) // 2, max(cfg["p"])):
         seq = [(r["d"], r["settle_median"]) for r in inside if r["p"] == p]
         run.report(f"settle_median_p{p}_by_d", seq)
@@ -171,8 +194,8 @@ def main(argv=None) -> int:
         run.figure(fig, f"heatmap_pd_{value}.png")
     n_cell = cfg["replicates"]
     for value, kind, label in (
-        ("settle_median", "step", "settling step (median over converged draws)"),
-        ("settle_p90", "step", "settling step (90th percentile, converged draws)"),
+        ("settle_median", "log", "settling step (median over converged draws, log scale)"),
+        ("settle_p90", "log", "settling step (90th percentile, converged draws, log scale)"),
         ("failure_rate", "rate", "not converged (fraction of draws)"),
     ):
         run.figure(

@@ -42,6 +42,11 @@ def case_table(p: int, ds: list[int], traj: jd.Trajectory) -> list[dict]:
             row[f"settle_{tol:g}"] = int(metrics.settle_step(x, tol))
         row["peak_abs_x"] = float(np.max(np.abs(x)))
         row["peak_step"] = int(np.argmax(np.abs(x)))
+        # The excursion has two parts. Until the first input arrives (x_{d+1} is the first state u_0 reaches)
+        # the plant runs open loop: |x0| phi^(d+1) at step d + 1. After it, the closed loop can overshoot
+        # past zero: the undershoot is the largest excursion to the side opposite x0.
+        row["open_loop_drift"] = float(abs(x[0]) * jd.paper.PHI ** (d + 1))
+        row["undershoot"] = float(max(0.0, np.max(-np.sign(x[0]) * x[d + 1 :])))
         row["peak_abs_u"] = float(np.max(np.abs(u)))
         row["final_abs_x"] = float(np.abs(x[-1]))
         row["n_projected"] = int(traj.projected[i].sum())
@@ -55,7 +60,8 @@ def print_table(rows: list[dict], n_steps: int) -> None:
     head = (
         f"{'p':>3} {'d':>3} "
         + " ".join(f"{'settle@' + format(t, 'g'):>12}" for t in TOLERANCES)
-        + f" {'peak|x|':>9} {'at k':>5} {'peak|u|':>9} {'|x_end|':>9} {'L act':>6} {'V up':>5}"
+        + f" {'peak|x|':>9} {'at k':>5} {'drift':>7} {'under':>7}"
+        + f" {'peak|u|':>9} {'|x_end|':>9} {'L act':>6} {'V up':>5}"
     )
     print(f"horizon {n_steps} steps; settle@tol = first k with |x_j| <= tol |x0| for all j >= k (-1: never)")
     print(head)
@@ -63,7 +69,8 @@ def print_table(rows: list[dict], n_steps: int) -> None:
         print(
             f"{r['p']:>3} {r['d']:>3} "
             + " ".join(f"{r[f'settle_{t:g}']:>12}" for t in TOLERANCES)
-            + f" {r['peak_abs_x']:>9.3g} {r['peak_step']:>5} {r['peak_abs_u']:>9.3g} {r['final_abs_x']:>9.2g}"
+            + f" {r['peak_abs_x']:>9.3g} {r['peak_step']:>5} {r['open_loop_drift']:>7.3g} {r['undershoot']:>7.3g}"
+            + f" {r['peak_abs_u']:>9.3g} {r['final_abs_x']:>9.2g}"
             + f" {r['n_projected']:>6} {r['n_V_rises']:>5}"
         )
 
@@ -98,6 +105,18 @@ def claims(rows: list[dict], run: C.Run) -> None:
                 "spearman": C.spearman(ds, peaks),
             },
         )
+        # Which part sets the peak: the open-loop drift (peak at step d + 1) or the undershoot.
+        run.report(
+            f"p{p}_drift_and_undershoot_vs_d",
+            {
+                "d": ds,
+                "peak_step": [r["peak_step"] for r in group],
+                "open_loop_drift": [r["open_loop_drift"] for r in group],
+                "undershoot": [r["undershoot"] for r in group],
+                "peak_is_the_undershoot": [r["undershoot"] >= r["peak_abs_x"] for r in group],
+                "undershoot_nondecreasing": bool(np.all(np.diff([r["undershoot"] for r in group]) >= 0)),
+            },
+        )
     run.report("all_converge_1e-8", all(r["settle_1e-08"] >= 0 for r in rows))
     run.report("max_final_abs_x", max(r["final_abs_x"] for r in rows))
     run.report("cases_with_V_rises", sum(r["n_V_rises"] > 0 for r in rows))
@@ -123,7 +142,14 @@ def summary_figure(rows: list[dict]):
                 lw=1,
                 label=f"p = {p}, tol = {tol:g}",
             )
-        right.plot([r["d"] for r in group], [r["peak_abs_x"] for r in group], marker="o", color=color, label=f"p = {p}")
+        ds = [r["d"] for r in group]
+        right.plot(ds, [r["peak_abs_x"] for r in group], marker="o", color=color, label=f"p = {p}: peak |x|")
+        right.plot(
+            ds, [r["open_loop_drift"] for r in group], ls="--", color=color, label=r"open-loop drift $|x_0|\phi^{d+1}$"
+        )
+        right.plot(
+            ds, [r["undershoot"] for r in group], ls=":", marker="v", color=color, label="undershoot (past zero)"
+        )
     left.set_xlabel("mismatch p - d (steps)")
     left.set_ylabel("settling step k (|x_j| <= tol |x0| for j >= k)")
     left.set_title("Settling vs mismatch (paper: longer for larger p - d)", fontsize=9)
@@ -131,8 +157,8 @@ def summary_figure(rows: list[dict]):
     left.grid(alpha=0.3)
     right.set_xlabel("plant delay d (steps)")
     right.set_ylabel(r"peak $|x_k|$ (x0 = 2)")
-    right.set_title("Initial excursion vs d (paper: grows with d)", fontsize=9)
-    right.legend(fontsize=8)
+    right.set_title("Initial excursion vs d (paper: grows with d): drift and undershoot", fontsize=9)
+    right.legend(fontsize=7)
     right.grid(alpha=0.3)
     fig.suptitle("Plant (45), x0 = 2, P0 = 5 I, theta0 = [0.1, 0.4, ...], phi_min = 0.5, gamma_min = 0.01", fontsize=9)
     return fig
