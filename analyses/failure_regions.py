@@ -478,6 +478,7 @@ def marginals_figure(marginals: dict, title: str):
         ax.set_xlabel(xlabel)
         ax.set_ylabel("failure rate, % (Wilson 95%)")
         ax.set_title(name, fontsize=9)
+        ax.set_ylim(0, max(5.0, 1.1 * np.nanmax(f)))  # from zero: a flat dependence must look flat
         ax.grid(alpha=0.3)
     for ax in axes[len(marginals) :]:
         ax.set_visible(False)
