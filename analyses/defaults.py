@@ -30,6 +30,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from lyapunov import PINNED  # the Theorem 1 counterexamples of tests/test_properties.py
 from mismatch_heatmap import cell_rows, trend
 
 import jaxdelay as jd
@@ -51,14 +52,6 @@ PROJECT = (True, False)
 #: The nominal plant at the centre of the neighbourhood (a in [0, 1), b in [5, 25)).
 NOMINAL = {"a": 0.5, "b": 15.0}
 THETA0S = ("paper", "nominal")
-#: The Theorem 1 counterexamples pinned in tests/test_properties.py: (phi, gamma1, gamma2, d), p, x0, P0.
-PINNED = {
-    "integrator-gain-5": ((1.0, 5.0, 0.0, 0), 0, 5.0, 5.0),
-    "stable-phi-at-phi_min": ((0.5, 10.0, 0.0, 0), 0, 0.5, 5.0),
-    "stable-gain-12": ((0.6, 12.0, 0.0, 0), 0, 0.01, 30.0),
-    "d1-p4-unstable-plant": ((1.45, 0.3, 0.0, 1), 4, -1.0, 5.0),
-    "d1-p3-unstable-zero": ((0.58, 19.0, 50.0, 1), 3, 0.001, 5.0),
-}
 PAIR_P = 5
 
 
