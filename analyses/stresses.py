@@ -32,7 +32,7 @@ import jaxdelay as jd
 import _common as C
 
 FULL = dict(replicates=300, n_steps=600, change_replicates=200, noise_draws=300, long_steps=3000)
-QUICK = dict(replicates=20, n_steps=300, change_replicates=8, noise_draws=16, long_steps=600)
+QUICK = dict(replicates=20, n_steps=300, change_replicates=8, noise_draws=16, long_steps=300)
 CHANGE_STEPS = [5, 10, 20, 50, 200]
 D_AFTER = [0, 1, 3, 5, 6, 8]
 NOISE_LEVELS = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1]
@@ -211,7 +211,7 @@ def long_drift(run, seed: int, size: dict, controllers) -> dict:
     """Failure rate and final |x| / |x0| under small drifts, at the usual and a five-times longer horizon."""
     out = {}
     for controller in controllers:
-        for n_steps in (size["n_steps"], size["long_steps"]):
+        for n_steps in sorted({size["n_steps"], size["long_steps"]}):
             spec = base_spec(seed + 3, n_steps, controller)
             spec["grid"] = {"replicates": size["replicates"], "drift": LONG_DRIFTS}
             c = C.sweep(spec).columns
