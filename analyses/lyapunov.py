@@ -32,7 +32,8 @@ import _common as C
 REL = 1e-9  # the package's threshold for a rise (n_lyapunov_increase)
 SETTLE_TOL = 1e-3
 #: Theorem 1 counterexamples inside Assumptions 1-3 pinned in tests/test_properties.py:
-#: (phi, gamma1, gamma2, d), p, x0, P0.
+#: (phi, gamma1, gamma2, d), p, x0, P0. They need the package's defaults: phi_min = 0.5 with the paper's
+#: theta0 passed through L at k = 0 (at phi_min = 0.05 all five converge; analyses/defaults.py).
 PINNED = {
     "integrator-gain-5": ((1.0, 5.0, 0.0, 0), 0, 5.0, 5.0),
     "stable-phi-at-phi_min": ((0.5, 10.0, 0.0, 0), 0, 0.5, 5.0),
