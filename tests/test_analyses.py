@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
@@ -242,3 +243,34 @@ def test_defaults_numbers_are_consistent(outputs):
     assert all(same for key, same in nums["project_theta0_makes_no_difference"].items() if "nominal" in key)
     # The pinned cases diverge under the package's defaults (as tests/test_properties.py pins them).
     assert set(table["phi_min=0.5, paper theta0, L at k=0: yes"]["pinned_counterexamples"].values()) == {"diverged"}
+
+
+def test_falsify_spec_is_at_the_paper_consistent_settings():
+    """analyses/falsify_paper_settings.toml (README section 0): the paper's theta0 (no theta0 key), P0 = 5,
+    phi_min < 0.1 so that theta0 is inside L's set, plants with phi >= 1 > phi_min and b > 0."""
+    from jaxdelay.model import paper
+    from jaxdelay.study.spec import SweepSpec
+
+    text = (ANALYSES / "falsify_paper_settings.toml").read_text()
+    spec = SweepSpec.from_toml_text(text).to_dict()
+    regulator, plant = spec["regulator"], spec["plant"]
+    assert "theta0" not in regulator and regulator["P0"] == paper.P0 and regulator["k0"] == 0
+    assert regulator["phi_min"] < paper.THETA0_PHI
+    assert plant["a"]["uniform"][0] >= 0.0 and plant["b"]["uniform"][0] > 0.0
+    assert spec["grid"]["p"] == list(range(1, 13)) and spec["grid"]["d"] == list(range(0, 13))
+
+
+def test_paired_zero_test_pairs_each_draw_with_its_mirror():
+    """The pair is (stable, mirrored) whatever order gamma1, gamma2 come in; a zero on the unit circle
+    (gamma1 == gamma2) is its own mirror, so no pair can be discordant."""
+    import jaxdelay as jd
+
+    config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01)
+    phi, d, x0 = np.array([1.05, 1.6, 2.5, 1.2]), np.array([0, 1, 2, 2]), np.array([2.0, -1.0, 3.0, 0.5])
+    g1, g2 = np.array([1.0, 0.2, 2.0, 0.7]), np.array([1.1, 1.5, 0.3, 0.7])
+    as_given = _common.paired_zero_test(phi, g1, g2, d, x0, config, 200)
+    swapped = _common.paired_zero_test(phi, g2, g1, d, x0, config, 200)
+    assert as_given == swapped
+    circle = _common.paired_zero_test(phi, g1, g1, d, x0, config, 200)
+    assert circle["only_stable_converged"] == circle["only_unstable_converged"] == 0
+    assert circle["stable_converged"] == circle["unstable_converged"] and circle["mcnemar_p"] == 1.0
