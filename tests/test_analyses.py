@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
@@ -30,6 +31,7 @@ SCRIPTS = (
     "baselines",
     "stresses",
     "projection_fix",
+    "defaults",
 )
 
 
@@ -158,6 +160,18 @@ def test_failure_regions_numbers_are_consistent(outputs):
             check_rate(region)
             assert sum(region["outcomes"].values()) == region["n"]
             assert region["outcomes"]["converged"] == region["k"]
+    for region in nums["F_regions"].values():
+        check_rate(region)
+    for rows in nums["E_marginals"].values():
+        for row in rows:
+            check_rate(row)
+        # Every draw inside the assumptions falls in exactly one bin of each parameter.
+        assert sum(row["n"] for row in rows) == nums["E_setup"]["draws_inside"]
+    for pair in nums["F_paired_zero"].values():
+        assert pair["stable_converged"]["n"] == pair["unstable_converged"]["n"]
+        assert pair["stable_converged"]["k"] - pair["unstable_converged"]["k"] == (
+            pair["only_stable_converged"] - pair["only_unstable_converged"]
+        )
     for region in nums["D1_d_beyond_p"].values():
         check_rate(region)
     for region in nums["D4_theta0"].values():
@@ -206,3 +220,57 @@ def test_projection_fix_numbers_are_consistent(outputs):
     assert all(row["V_rose"]["k"] == 0 for row in nums["per_p"]["metric"])
     assert len(nums["paper_cases"]["metric"]) == 12 and nums["paper_cases_worst_final_abs_x"]["metric"] < 1e-8
     assert all(v > 0 for v in nums["seconds_per_draw_step"].values())
+
+
+def test_defaults_numbers_are_consistent(outputs):
+    _, data, _ = outputs[0]["defaults"]
+    nums = data["numbers"]
+    table = nums["table"]
+    assert table, "at least one setting"
+    for row in table.values():
+        check_rate(row["theorem1_converged"]), check_rate(row["lemma1_V_rose"])
+        assert row["theorem1_converged"]["n"] == sum(row["outcomes_d_le_p"].values())
+        assert row["theorem1_converged"]["k"] == row["outcomes_d_le_p"]["converged"]
+        z = row["zero_paired"]
+        check_rate(z["stable_converged"]), check_rate(z["unstable_converged"])
+        # Discordant pairs account for the whole difference between the two converged counts.
+        assert z["stable_converged"]["k"] - z["unstable_converged"]["k"] == (
+            z["only_stable_converged"] - z["only_unstable_converged"]
+        )
+        assert 0.0 < z["mcnemar_p"] <= 1.0
+        assert set(row["pinned_counterexamples"].values()) <= {"converged", "diverged", "not_settled"}
+    # The nominal start is inside L's set: L at k = 0 changes nothing, the runs are identical.
+    assert all(same for key, same in nums["project_theta0_makes_no_difference"].items() if "nominal" in key)
+    # The pinned cases diverge under the package's defaults (as tests/test_properties.py pins them).
+    assert set(table["phi_min=0.5, paper theta0, L at k=0: yes"]["pinned_counterexamples"].values()) == {"diverged"}
+
+
+def test_falsify_spec_is_at_the_paper_consistent_settings():
+    """analyses/falsify_paper_settings.toml (README section 0): the paper's theta0 (no theta0 key), P0 = 5,
+    phi_min < 0.1 so that theta0 is inside L's set, plants with phi >= 1 > phi_min and b > 0."""
+    from jaxdelay.model import paper
+    from jaxdelay.study.spec import SweepSpec
+
+    text = (ANALYSES / "falsify_paper_settings.toml").read_text()
+    spec = SweepSpec.from_toml_text(text).to_dict()
+    regulator, plant = spec["regulator"], spec["plant"]
+    assert "theta0" not in regulator and regulator["P0"] == paper.P0 and regulator["k0"] == 0
+    assert regulator["phi_min"] < paper.THETA0_PHI
+    assert plant["a"]["uniform"][0] >= 0.0 and plant["b"]["uniform"][0] > 0.0
+    assert spec["grid"]["p"] == list(range(1, 13)) and spec["grid"]["d"] == list(range(0, 13))
+
+
+def test_paired_zero_test_pairs_each_draw_with_its_mirror():
+    """The pair is (stable, mirrored) whatever order gamma1, gamma2 come in; a zero on the unit circle
+    (gamma1 == gamma2) is its own mirror, so no pair can be discordant."""
+    import jaxdelay as jd
+
+    config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01)
+    phi, d, x0 = np.array([1.05, 1.6, 2.5, 1.2]), np.array([0, 1, 2, 2]), np.array([2.0, -1.0, 3.0, 0.5])
+    g1, g2 = np.array([1.0, 0.2, 2.0, 0.7]), np.array([1.1, 1.5, 0.3, 0.7])
+    as_given = _common.paired_zero_test(phi, g1, g2, d, x0, config, 200)
+    swapped = _common.paired_zero_test(phi, g2, g1, d, x0, config, 200)
+    assert as_given == swapped
+    circle = _common.paired_zero_test(phi, g1, g1, d, x0, config, 200)
+    assert circle["only_stable_converged"] == circle["only_unstable_converged"] == 0
+    assert circle["stable_converged"] == circle["unstable_converged"] and circle["mcnemar_p"] == 1.0
