@@ -81,7 +81,17 @@ def project_metric(theta, P, phi_min, gamma_min):
         direction = target - x
         rate = A @ direction
         room = A @ x - c
-        blocking = [i for i in range(n + 1) if i not in working and rate[i] < 0 and room[i] < -rate[i]]
+        # A constraint in the span of the working rows cannot block in exact arithmetic (the direction lies
+        # in their null space); where P is near singular rounding makes it look as if it did, and adding it
+        # would cycle. Such rows are skipped (A's rows are 0/1, so the rank test is exact).
+        blocking = [
+            i
+            for i in range(n + 1)
+            if i not in working
+            and rate[i] < 0
+            and room[i] < -rate[i]
+            and np.linalg.matrix_rank(A[working + [i]]) > len(working)
+        ]
         if not blocking:
             x = target
             if lam.size and lam.min() < 0:
