@@ -108,7 +108,7 @@ def test_feasible_theta_is_returned_bitwise(seed, p, log10_cond, on_boundary):
     psi = rng.exponential(size=own - 1) * (rng.uniform(size=own - 1) < 0.5)
     psi[rng.integers(own - 1)] += gamma_min if on_boundary else 2 * gamma_min
     t[1:own] = psi
-    out, changed = project(t, P, PHI_MIN, gamma_min, mask)
+    out, changed, _ = project(t, P, PHI_MIN, gamma_min, mask)
     assert not changed
     np.testing.assert_array_equal(np.asarray(out), t)
     assert np.asarray(out).tobytes() == t.tobytes()  # signs of zeros included
@@ -215,3 +215,23 @@ def test_lyapunov_function_never_rises(seed, p):
         V_next = (theta - theta_hat) @ P_inv @ (theta - theta_hat)
         assert V_next <= V * (1.0 + 1e-9) + 1e-12, f"V rose at step {k}: {V} -> {V_next}"
         V = V_next
+
+
+@given(seed=st.integers(0, 2**32 - 1), p=st.integers(0, 10), log10_cond=st.floats(0.0, 8.0))
+def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
+    """Any guess of the working set (issue 17: the previous step's) gives the cold start's projection, to
+    rounding, with a KKT certificate; the set it returns, fed back, is taken as it is."""
+    t, P, gamma_min, mask = random_case(seed, p, log10_cond)
+    cold, _, found, converged = map(np.asarray, solve(t, P, PHI_MIN, gamma_min, mask))
+    assert converged
+    rng = np.random.default_rng(seed + 3)
+    guess = (rng.uniform(size=N_MAX + 1) < 0.4) & constraint_matrix(N_MAX, mask)[1]
+    if guess[1 : p + 3].all() and guess[N_MAX]:
+        guess[N_MAX] = False  # the sum and every psi bound are linearly dependent: never a working set
+    for working in (guess, found):
+        th, lam, _, ok = map(np.asarray, solve(t, P, PHI_MIN, gamma_min, mask, working=working))
+        assert ok and np.all(lam >= 0.0)
+        own = p + 3
+        distance = metric_norm(t[:own] - cold[:own], P[:own, :own])
+        assert metric_norm(th[:own] - cold[:own], P[:own, :own]) <= 1e-7 * max(distance, 1e-300)
+        assert np.all(th[own:] == 0.0)

@@ -57,7 +57,7 @@ from jaxdelay.loop.batching import gather
 from jaxdelay.loop.state import ControlInfo, FixedDelayState, OracleState, RegulatorState
 from jaxdelay.model import regulator as reg
 from jaxdelay.model import rls_ud
-from jaxdelay.model.metric_projection import project_metric
+from jaxdelay.model.metric_projection import no_working_set, project_metric
 
 __all__ = ["CONTROLLERS", "Controller", "covariance", "predict", "regulator_init", "regulator_step"]
 
@@ -73,16 +73,18 @@ class Controller(NamedTuple):
 # --- the projection L and the form of (18), by jaxdelay.options name ----------------------------------
 
 
-def _project_paper(theta, P, params):
+def _project_paper(theta, P, params, working):
     del P  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
-    return reg.project(theta, params.phi_min, params.gamma_min, params.mask)
+    return (*reg.project(theta, params.phi_min, params.gamma_min, params.mask), working)
 
 
-def _project_metric(theta, P, params):
-    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask)
+def _project_metric(theta, P, params, working, rolled=False):
+    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask, working, rolled=rolled)
 
 
-#: ``Options.projection`` -> ``(theta, P_k, params) -> (L[theta], whether L changed theta)``.
+#: ``Options.projection`` -> ``(theta, P_k, params, working) -> (L[theta], whether L changed theta, working)``;
+#: ``working`` is what the projection carries from step to step (the metric projection's warm start), None
+#: for the paper's L.
 _PROJECTIONS = {"paper": _project_paper, "metric": _project_metric}
 
 
@@ -120,14 +122,19 @@ def regulator_init(params, start, scenario) -> RegulatorState:
     literally: L for k > k0 only)."""
     options = scenario.options
     theta_hat = start.theta0
+    working = no_working_set(theta_hat) if options.projection == "metric" else None
     if options.project_theta0:
-        theta_hat, _ = _PROJECTIONS[options.projection](theta_hat, start.P0, params)
+        if options.projection == "metric":  # once per draw: the rolled solve, which compiles in a fraction
+            theta_hat, _, working = _project_metric(theta_hat, start.P0, params, working, rolled=True)
+        else:
+            theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
     return RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),
         P=start.factors0 if options.rls == "ud" else start.P0,
         P_inv=start.P0_inv if scenario.lyapunov else None,
         zeta=jnp.zeros_like(start.theta0),
+        working=working,
     )
 
 
@@ -151,10 +158,13 @@ def regulator_step(params, state: RegulatorState, x, k, scenario):
     eta = reg.state_substitution(x, state.beta, state.zeta)  # (8), with beta_hat_{k-1}
     theta_rls, P_rls = _RLS_UPDATES[options.rls](state.theta_hat, state.P, state.zeta, eta)
     # L of (17) acts after (18): the metric projection measures distance in P_k^-1, as (27) does.
-    theta_projected, projected = _PROJECTIONS[options.projection](theta_rls, covariance(P_rls, options.rls), params)
+    theta_projected, projected, working = _PROJECTIONS[options.projection](
+        theta_rls, covariance(P_rls, options.rls), params, state.working
+    )
     adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
     theta_hat = jnp.where(adapt, theta_projected, state.theta_hat)
     P = _where(adapt, P_rls, state.P)
+    working = _where(adapt, working, state.working)
     if scenario.lyapunov:
         # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
         zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
@@ -169,7 +179,7 @@ def regulator_step(params, state: RegulatorState, x, k, scenario):
     eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k
     u = reg.control(theta_hat, beta, eta_hat)
     zeta = reg.regressor(x, u, state.zeta, params.mask)
-    new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta)
+    new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta, working=working)
     return new_state, u, eta, eta_hat, V, projected & adapt
 
 

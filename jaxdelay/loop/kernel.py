@@ -76,11 +76,21 @@ def rollout(
     n_steps: int,
     history_length: int,
     scenario: Scenario,
+    fields: tuple[str, ...] = StepInfo._fields,
 ) -> StepInfo:
-    """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis."""
+    """Run ``n_steps`` closed-loop steps of one draw; every ``StepInfo`` field gains a leading step axis.
+
+    Only ``fields`` are stored (the others are None): a trajectory the caller does not read is neither
+    written nor, where nothing else needs it, computed."""
     init = initial_state(params, start, stress, scenario, history_length)
+
+    def body(state, w):
+        state, info, _ = step(params, stress, scenario, state, w)
+        kept = (value if name in fields else None for name, value in zip(StepInfo._fields, info, strict=True))
+        return state, StepInfo(*kept)
+
     _, info = jax.lax.scan(
-        lambda state, w: step(params, stress, scenario, state, w)[:2],
+        body,
         init,
         _noise(stress, scenario, n_steps),
         length=n_steps,
@@ -152,9 +162,18 @@ def batch_metrics(
     )(params, start, stress)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "history_length", "scenario"))
-def rollout_batch(params, start, stress, *, n_steps: int, history_length: int, scenario: Scenario) -> StepInfo:
+@partial(jax.jit, static_argnames=("n_steps", "history_length", "scenario", "fields"))
+def rollout_batch(
+    params,
+    start,
+    stress,
+    *,
+    n_steps: int,
+    history_length: int,
+    scenario: Scenario,
+    fields: tuple[str, ...] = StepInfo._fields,
+) -> StepInfo:
     """``rollout`` over a leading draw axis, compiled once per shape and scenario; outputs ``(draws, steps, ...)``."""
-    return batched(partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario))(
+    return batched(partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields))(
         params, start, stress
     )

@@ -7,12 +7,17 @@ where a combination has no meaning (``jaxdelay.options.Scenario``).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from jaxdelay import _validate
 from jaxdelay.loop import kernel
+from jaxdelay.loop.batching import BLOCK, batched
 from jaxdelay.loop.inputs import build_draws, check_plant
 from jaxdelay.loop.state import StepInfo
 from jaxdelay.loop.stresses import stress_params
@@ -20,7 +25,10 @@ from jaxdelay.model.config import RegulatorConfig
 from jaxdelay.model.plant import DiscretePlant
 from jaxdelay.options import CONTROLLERS, Scenario
 
-__all__ = ["Trajectory", "simulate"]
+__all__ = ["FIELDS", "Trajectory", "simulate"]
+
+#: The trajectory fields ``simulate`` can return (``fields``), the kernel's ``StepInfo``.
+FIELDS = StepInfo._fields
 
 
 class Trajectory(StepInfo):
@@ -39,6 +47,8 @@ class Trajectory(StepInfo):
         V: Lyapunov function (24) from the true theta; NaN for a draw whose plant is not of the form
             (6) for its ``p`` (``d > p``); 0 for controllers other than the paper's.
         projected: whether L (or another controller's guard) changed the RLS estimate at step k.
+
+    A field left out of ``simulate``'s ``fields`` is None.
     """
 
     __slots__ = ()
@@ -88,6 +98,57 @@ def _stress_values(
     return values, flags
 
 
+@functools.lru_cache(maxsize=32)
+def _sharded_rollout(n_steps: int, history_length: int, scenario: Scenario, fields: tuple, devices: tuple):
+    """``kernel.rollout`` in blocks (``batching.batched``) on each of ``devices``, the draws split evenly between
+    them (``jax.shard_map``, no communication); one compiled program per static configuration."""
+    per_device = batched(
+        functools.partial(
+            kernel.rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields
+        )
+    )
+    mesh = Mesh(np.array(devices), ("draws",))
+    draws = PartitionSpec("draws")
+    # No collectives, so the varying-across-devices check (which trips over the scan's constant carry) is off.
+    return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=draws, out_specs=draws, check_vma=False))
+
+
+def _fields(fields) -> tuple[str, ...]:
+    if fields is None:
+        return FIELDS
+    chosen = (fields,) if isinstance(fields, str) else tuple(fields)
+    unknown = [f for f in chosen if f not in FIELDS]
+    if not chosen or unknown or len(set(chosen)) != len(chosen):
+        raise ValueError(f"fields must be distinct names out of {', '.join(FIELDS)}, got {fields!r}")
+    return tuple(f for f in FIELDS if f in chosen)
+
+
+def _devices(devices, n_draws: int) -> tuple:
+    """The devices a batch runs on: the first ``devices`` of JAX's (default all), no more than it has blocks."""
+    available = jax.local_devices()
+    if devices is None:
+        count = len(available)
+    else:
+        count = _validate.non_negative_int("devices", devices)
+        if count.ndim != 0 or not 1 <= int(count) <= len(available):
+            raise ValueError(
+                f"devices must be a whole number in [1, {len(available)}] (JAX's local devices), got {devices!r}"
+            )
+    return tuple(available[: max(1, min(int(count), -(-n_draws // BLOCK)))])
+
+
+def _run(params, start, stress, n_steps, history_length, scenario, fields, devices):
+    """The batch on ``devices``: padded with copies of its last draw to a multiple of their count, cut back after.
+    A draw's result depends neither on its lane nor on its block (tests/test_kernel.py), so not on the split."""
+    n_draws = params.phi.shape[0]
+    padding = -n_draws % len(devices)
+    args = (params, start, stress)
+    if padding:
+        args = jax.tree.map(lambda leaf: np.concatenate([leaf, np.repeat(leaf[-1:], padding, axis=0)]), args)
+    run = _sharded_rollout(n_steps, history_length, scenario, fields, devices)
+    return jax.tree.map(lambda leaf: leaf[:n_draws], jax.device_get(run(*args)))
+
+
 def simulate(
     plant: DiscretePlant,
     config: RegulatorConfig,
@@ -103,6 +164,8 @@ def simulate(
     continuous=None,
     delay_change_step=None,
     d_after=None,
+    fields=None,
+    devices=None,
 ) -> Trajectory:
     """Run a plant (or a batch of plants) in the closed loop for ``n_steps`` steps.
 
@@ -121,6 +184,10 @@ def simulate(
             samples.
         delay_change_step, d_after: from step ``delay_change_step`` on the plant delay is ``d_after``
             (give both).
+        fields: the trajectory fields to return (``FIELDS``; default all); the others are None and are
+            not stored. Without ``"V"`` the regulator does not carry ``P_k^-1`` (V (24) is its only use).
+        devices: how many of JAX's local devices to split the batch over (default all; a CPU is split
+            into devices by ``jaxdelay.use_cpu_devices``). Results do not depend on it, bit for bit.
 
     Each stress value is a scalar or one value per draw; a stress is compiled in only when given.
 
@@ -135,6 +202,7 @@ def simulate(
             for the oracle), before anything is computed.
     """
     _validate.choice("controller", controller, CONTROLLERS)
+    chosen = _fields(fields)
     steps = _validate.non_negative_int("n_steps", n_steps)
     if steps.ndim != 0 or int(steps) < 1:
         raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")
@@ -158,13 +226,12 @@ def simulate(
         d_after,
     )
     scenario = Scenario(controller=controller, options=config.options, **flags)
+    if "V" not in chosen:
+        scenario = dataclasses.replace(scenario, lyapunov=False)
     stress = stress_params(n_draws, **values) if scenario.needs_stress_params else None
+    on = _devices(devices, n_draws)
     with np.errstate(all="ignore"):
-        info = jax.device_get(
-            kernel.rollout_batch(
-                params, start, stress, n_steps=int(steps), history_length=history_length, scenario=scenario
-            )
-        )
+        info = _run(params, start, stress, int(steps), history_length, scenario, chosen, on)
     if batch is None:
         info = jax.tree.map(lambda a: a[0], info)
     return Trajectory(*info)

@@ -75,6 +75,7 @@ class RegulatorState(NamedTuple):
     P: object  # P_{k-1} of (18), shape (n, n); for rls="ud" its factors (U (n, n), d (n,))
     P_inv: object  # shape=(n, n): P_{k-1}^-1, accumulated for V (24) only; None without Lyapunov metrics
     zeta: jax.Array  # shape=(n,): zeta_{k-1} of (6)
+    working: object  # shape=(n+1,), bool: the metric projection's working set, its warm start; None for paper's L
 
 
 class OracleState(NamedTuple):

@@ -16,16 +16,25 @@ metric, which is (27) with ``theta`` in K; so V is non-increasing by (28)-(32).
 Method. Written ``A th >= c`` (rows ``e_0``, ``e_1 .. e_{n-1}`` for the psi bounds, and ``s = [0, 1 .. 1]``
 for the sum), the minimiser is ``th = t + P A' lambda`` with ``lambda >= 0`` solving the dual QP with
 matrix ``Q = A P A'`` (P itself: no inverse). This module runs the dual active-set method of
-Goldfarb and Idnani (1983) on it: start from ``t``, add the most violated constraint (slack divided by
-its metric norm ``sqrt(Q_ii)``), take the full or partial step that keeps the multipliers
-non-negative, drop a constraint when a partial step zeroes its multiplier. Every step solves the
-working-set system ``Q_WW`` afresh by unrolled Gaussian elimination (``Q_WW`` is SPD on a linearly
-independent working set, so no pivoting is needed; elimination without pivoting on an SPD matrix is
-as stable as Cholesky). The only linearly dependent working set possible here is "the sum and every
-psi bound", and it is detected from the working-set pattern instead of a numerical rank test, which
-ill-conditioned P would make unreliable. After a fixed number of steps, the point is recomputed from
-the final working set in one exact solve ("polish"), and the bounds in the working set are set
-exactly to their values, so the primal equality constraints hold to the last bit.
+Goldfarb and Idnani (1983) on it: add the most violated constraint (slack divided by its metric norm
+``sqrt(Q_ii)``), take the full or partial step that keeps the multipliers non-negative, drop a
+constraint when a partial step zeroes its multiplier. Every iteration solves the working-set system
+``Q_WW`` afresh by unrolled Gaussian elimination (``Q_WW`` is SPD on a linearly independent working
+set, so no pivoting is needed; elimination without pivoting on an SPD matrix is as stable as
+Cholesky). The only linearly dependent working set possible here is "the sum and every psi bound",
+and it is detected from the working-set pattern instead of a numerical rank test, which
+ill-conditioned P would make unreliable. A draw's result is the minimiser on its final working set
+recomputed in one exact solve ("polish"), with the bounds in the working set set exactly to their
+values, so the primal equality constraints hold to the last bit.
+
+Warm start (issue 17). In the closed loop the active set rarely changes from one step to the next
+(measured on the benchmark study, numpy reference: the same set on 98 % of consecutive steps at p = 10,
+95 % at p = 20), so ``project_metric`` takes and returns the working set, which the regulator carries in
+its state. The minimiser on the previous set is computed first; if its multipliers are non-negative it
+is a dual-feasible start for the Goldfarb-Idnani steps (constraints with negative multipliers are dropped
+until they are), and when nothing is violated there it is the projection: one elimination, no step.
+Measured on 64 draws of the benchmark study at p = 10 (300 steps): 1.7 iterations per projection of the
+batch against 5.9 from an empty set.
 
 Chosen over dual coordinate descent (Hildreth's method, whose sweeps cost only ``m^2`` each) because
 its accuracy does not depend on the conditioning of P. Measured by ``benchmarks/metric_projection.py``
@@ -38,8 +47,9 @@ norm relative to the projection distance; microseconds per projection batch-last
     5    max err 2e-10, 0 wrong, 15 us  243 wrong, 10 us          115 wrong, 99 us
     10   max err 4e-11, 0 wrong, 64 us  339 wrong, 37 us          153 wrong, 656 us
 
-Recomputing ``Q_WW^-1`` by rank-one updates instead of a fresh elimination per step was as accurate
-but slower batch-last (173 vs 76 us at p = 10): it carries an ``(m, m, B)`` matrix through the loop.
+(those timings are of the cold start and the elimination before issue 17.) Recomputing ``Q_WW^-1`` by
+rank-one updates instead of a fresh elimination per step was as accurate but slower batch-last (173 vs
+76 us at p = 10): it carries an ``(m, m, B)`` matrix through the loop.
 
 Array conventions (those of ``regulator``): every function acts on one draw, ``theta (n,)``,
 ``P (n, n)``, scalars ``()``, and runs unchanged with extra trailing batch axes, ``theta (n, B)``,
@@ -69,6 +79,7 @@ __all__ = [
     "constraints",
     "feasible",
     "matvec",
+    "no_working_set",
     "polish",
     "project_metric",
     "solve_metric_projection",
@@ -101,20 +112,44 @@ def solve_spd(M, b):
     """``M^-1 b`` by Gaussian elimination without pivoting, unrolled over the static size.
 
     ``M`` is SPD (or has identity rows and columns outside an SPD block, which elimination leaves
-    untouched exactly), so the pivots are positive and no row exchange is needed.
+    untouched exactly), so the pivots are positive and no row exchange is needed. ``b`` is ``(m, ...)``
+    or, for several right-hand sides eliminated together, ``(m, r, ...)``. The elimination runs on the
+    augmented matrix ``[M | b]`` and updates only the trailing block right of the pivot (what back
+    substitution reads): ``m^3 / 3`` multiply-adds, one fused update per pivot.
     """
-    m = b.shape[0]
+    m = M.shape[0]
+    several = b.ndim == M.ndim
+    A = jnp.concatenate([M, b if several else b[:, None]], axis=1)
     for k in range(m - 1):
-        factors = M[k + 1 :, k] / M[k, k][None]
-        M = M.at[k + 1 :].add(-factors[:, None] * M[k][None])
-        b = b.at[k + 1 :].add(-factors * b[k][None])
+        factors = A[k + 1 :, k] / A[k, k][None]
+        A = A.at[k + 1 :, k + 1 :].add(-factors[:, None] * A[k, k + 1 :][None])
+    rhs = A[:, m:]
     x = [None] * m
     for i in range(m - 1, -1, -1):
-        acc = b[i]
+        acc = rhs[i]
         for j in range(i + 1, m):
-            acc = acc - M[i, j] * x[j]
-        x[i] = acc / M[i, i]
-    return jnp.stack(x)
+            acc = acc - A[i, j][None] * x[j]
+        x[i] = acc / A[i, i][None]
+    x = jnp.stack(x)
+    return x if several else x[:, 0]
+
+
+def solve_spd_rolled(M, b):
+    """``solve_spd`` as a rolled loop (``lax.fori_loop`` over the pivots, Gauss-Jordan on ``[M | b]``): a fixed,
+    small compile whatever ``m``, for ``m^3`` multiply-adds (three times the unrolled elimination's)."""
+    m = M.shape[0]
+    several = b.ndim == M.ndim
+    A = jnp.concatenate([M, b if several else b[:, None]], axis=1)
+    rows = jnp.arange(m).reshape((m,) + (1,) * (M.ndim - 2))
+
+    def pivot(k, A):
+        row = lax.dynamic_index_in_dim(A, k, 0, keepdims=False)
+        row = row / lax.dynamic_index_in_dim(row, k, 0, keepdims=False)[None]
+        column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
+        return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
+
+    x = lax.fori_loop(0, m, pivot, A)[:, m:]
+    return x if several else x[:, 0]
 
 
 class Constraints(NamedTuple):
@@ -165,37 +200,44 @@ def polish(theta, cons, working, mask):
     ``Q_WW lambda_W = c_W - A_W t`` and ``th = t + P A' lambda``; the bounds in W are then set to
     their values so they hold exactly, and the padding to exactly zero.
     """
-    n = theta.shape[0]
-    w = working.astype(theta.dtype)
-    lam = solve_spd(working_set_matrix(cons.Q, working), w * (cons.c - apply_A(theta, cons)))
-    x = theta + matvec(cons.Q[:n], lam)
-    x = jnp.where(working[:n], cons.c[:n], x)
-    return jnp.where(mask > 0, x, 0.0), lam
+    lam = solve_spd(working_set_matrix(cons.Q, working), _rhs(theta, cons, working))
+    return _snap(theta + matvec(cons.Q[: theta.shape[0]], lam), cons, working, mask), lam
 
 
-def _violation_tolerance(x, cons):
-    return VIOLATION_RTOL * (jnp.abs(cons.c) + apply_A(jnp.abs(x), cons))
+def _rhs(theta, cons, working):
+    return working.astype(theta.dtype) * (cons.c - apply_A(theta, cons))
 
 
-def _active_set_step(carry, cons, n):
-    """One Goldfarb-Idnani step: a full step adds the current constraint, a partial one drops another."""
-    x, u, working, current = carry
+def _snap(x, cons, working, mask):
+    n = x.shape[0]
+    return jnp.where(mask > 0, jnp.where(working[:n], cons.c[:n], x), 0.0)
+
+
+def _violated(x, cons, working):
+    slack = apply_A(x, cons) - cons.c
+    return cons.enabled & ~working & (slack < -VIOLATION_RTOL * (jnp.abs(cons.c) + apply_A(jnp.abs(x), cons)))
+
+
+def _pick(x, cons, working, current, active):
+    """The constraint a Goldfarb-Idnani step adds: the one being added, else the most violated at ``x``
+    (slack over its metric norm ``sqrt(Q_ii)``), else none (zero) on the lanes ``active``."""
+    m = cons.c.shape[0]
+    violated = _violated(x, cons, working) & active[None]
+    q_diag = jnp.stack([cons.Q[i, i] for i in range(m)])
+    slack = apply_A(x, cons) - cons.c
+    score = jnp.where(violated, slack / jnp.sqrt(jnp.where(cons.enabled, q_diag, 1.0)), jnp.inf)
+    picked = _one_hot(jnp.argmin(score, axis=0), m, x.ndim - 1) * jnp.any(violated, axis=0)[None]
+    return jnp.where((ordered_sum(current) > 0.0)[None], current, picked)
+
+
+def _move(x, u, working, current, r, cons, running):
+    """One Goldfarb-Idnani step on the lanes ``running`` toward adding ``current``, given its multipliers'
+    rate ``r = Q_WW^-1 Q e_p``: a full step adds it, a partial one drops the constraint that blocks."""
+    n = x.shape[0]
     m = n + 1
-    batch_ndim = x.ndim - 1
     inf = jnp.inf
     slack = apply_A(x, cons) - cons.c
-    has_current = ordered_sum(current) > 0.0
-    violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
-    q_diag = jnp.stack([cons.Q[i, i] for i in range(m)])
-    score = jnp.where(violated, slack / jnp.sqrt(jnp.where(cons.enabled, q_diag, 1.0)), inf)
-    picked = _one_hot(jnp.argmin(score, axis=0), m, batch_ndim) * jnp.any(violated, axis=0)[None]
-    current = jnp.where(has_current[None], current, picked)
-    running = ordered_sum(current) > 0.0
-
-    w = working.astype(x.dtype)
-    q_p = matvec(cons.Q, current)  # Q e_p, exact: one non-zero term
-    r = solve_spd(working_set_matrix(cons.Q, working), w * q_p)  # N* n_p: the multipliers' rate
-    z = q_p[:n] - matvec(cons.Q[:n], r)  # H n_p: the primal direction
+    z = matvec(cons.Q[:n], current) - matvec(cons.Q[:n], r)  # H n_p: the primal direction
     curvature = ordered_sum(current * apply_A(z, cons))  # n_p' H n_p, the Schur complement of Q_WW
     slack_p = ordered_sum(current * slack)
     with_p = working | (current > 0.0)
@@ -205,7 +247,7 @@ def _active_set_step(carry, cons, n):
     blocking = working & (r > 0.0)
     ratios = jnp.where(blocking, u / jnp.where(blocking, r, 1.0), inf)
     t_partial = jnp.min(ratios, axis=0)
-    dropped = _one_hot(jnp.argmin(ratios, axis=0), m, batch_ndim)
+    dropped = _one_hot(jnp.argmin(ratios, axis=0), m, x.ndim - 1)
     step = jnp.minimum(t_full, t_partial)
     moving = running & jnp.isfinite(step)
     full = moving & (t_full <= t_partial)
@@ -219,36 +261,79 @@ def _active_set_step(carry, cons, n):
     return x, u, working, current
 
 
-def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, max_steps=None):
+class _Search(NamedTuple):
+    """The loop state of ``solve_metric_projection``; every field per draw."""
+
+    x: object  # (n, ...): the Goldfarb-Idnani iterate
+    u: object  # (m, ...): its multipliers
+    working: object  # (m, ...) bool
+    current: object  # (m, ...): one-hot, the constraint being added (0: none)
+    warm: object  # (...) bool: still checking the warm-start working set
+    done: object  # (...) bool
+    th: object  # (n, ...): the result of a finished draw
+    lam: object  # (m, ...): its multipliers
+
+
+def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None, max_steps=None, rolled=False):
     """The projection with its certificate: ``(th, lambda, working, converged)``.
 
     ``lambda`` (shape ``(n + 1, ...)``, the last entry the sum constraint's) satisfies
     ``th = theta + P A' lambda`` with ``lambda >= 0`` zero outside the working set; ``converged`` is
-    False only if ``max_steps`` (default ``2 n``) ran out with a constraint still violated. No skip
-    for feasible ``theta`` here; see ``project_metric``.
+    False only if ``max_steps`` (default ``2 n``) Goldfarb-Idnani steps ran out with a constraint still
+    violated. ``working`` (default empty) is a guess of the active set, for example the previous step's
+    in the closed loop: the minimiser on it is computed first and, when its multipliers are non-negative,
+    it is the starting point of the Goldfarb-Idnani steps (dual feasible, as that method needs); the
+    constraints with negative multipliers are dropped until they are. A right guess costs one
+    elimination and no step. The guess changes the result only by rounding. No skip for feasible
+    ``theta`` here; see ``project_metric``.
     """
     n = theta.shape[0]
+    m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
     cons = constraints(P, phi_min, gamma_min, mask)
-    carry = (theta, jnp.zeros_like(cons.c), jnp.zeros(cons.c.shape, bool), jnp.zeros_like(cons.c))
+    no_set = jnp.zeros(cons.c.shape, bool)
+    working = no_set if working is None else working & cons.enabled
+    # theta itself violates nothing (to rounding): it is its own projection, whatever the guess.
+    done = ~jnp.any(_violated(theta, cons, no_set), axis=0)
+    zeros = jnp.zeros_like(cons.c)
+    search = _Search(theta, zeros, working & ~done[None], zeros, ~done, done, theta, zeros)
 
-    def unfinished(carry):
-        x, _, working, current = carry
-        slack = apply_A(x, cons) - cons.c
-        still_violated = cons.enabled & ~working & (slack < -_violation_tolerance(x, cons))
-        return (ordered_sum(current) != 0.0) | jnp.any(still_violated, axis=0)
+    def iteration(s):
+        stepping = ~s.warm & ~s.done
+        current = _pick(s.x, cons, s.working, s.current, stepping)
+        # One elimination on the working set gives both the minimiser on it (the warm-start check, and the
+        # result of a draw that has finished) and the step's rate r.
+        solve = solve_spd_rolled if rolled else solve_spd
+        M = working_set_matrix(cons.Q, s.working)
+        lam = solve(M, _rhs(theta, cons, s.working))
+        r = solve(M, s.working.astype(theta.dtype) * matvec(cons.Q, current))
+        x_w = theta + matvec(cons.Q[:n], lam)
+        # Nothing to add at the iterate: it is the minimiser on the working set, which is the projection; its
+        # result is that minimiser recomputed in one exact solve (polished), not the iterate.
+        finished = stepping & (ordered_sum(current) == 0.0)
+        x, u, working, current = _move(s.x, s.u, s.working, current, r, cons, stepping & ~finished)
+        negative = s.working & (lam < 0.0)
+        drop = s.warm & jnp.any(negative, axis=0)
+        enter = s.warm & ~drop  # the guess (what is left of it) is dual feasible: start from it
+        finished |= enter & ~jnp.any(_violated(x_w, cons, s.working), axis=0)
+        x = jnp.where(enter[None], x_w, x)
+        u = jnp.where(enter[None], lam, u)
+        working = jnp.where(drop[None], s.working & ~negative, working)
+        th = jnp.where(finished[None], x_w, s.th)
+        lam_out = jnp.where(finished[None], lam, s.lam)
+        return _Search(x, u, working, current, drop, s.done | finished, th, lam_out)
 
-    # Most projections need one to three steps of the 2 n allowed; a step on a finished draw changes
-    # nothing (no constraint picked, no move), so stopping once every draw of the batch has finished gives
-    # each draw exactly the result of the fixed 2 n steps (issue 7: 10x faster in the closed loop at p = 12).
-    _, (x, _, working, current) = lax.while_loop(
-        lambda state: (state[0] < max_steps) & jnp.any(unfinished(state[1])),
-        lambda state: (state[0] + 1, _active_set_step(state[1], cons, n)),
-        (0, carry),
+    # Warm-start drops shrink the guess (at most m of them) and each step adds or drops one constraint; the
+    # loop stops once every draw of the batch has finished, and a finished draw's iterations change nothing it
+    # returns, so its result does not depend on the batch.
+    _, search = lax.while_loop(
+        lambda state: (state[0] < max_steps + m + 1) & ~jnp.all(state[1].done),
+        lambda state: (state[0] + 1, iteration(state[1])),
+        (0, search),
     )
-    th, lam = polish(theta, cons, working, mask)
-    converged = ~unfinished((x, None, working, current))
-    return th, lam, working, converged
+    th = jnp.where(search.done[None], search.th, search.x)
+    lam = jnp.where(search.done[None], search.lam, search.u)
+    return _snap(th, cons, search.working, mask), lam, search.working, search.done
 
 
 def feasible(theta, phi_min, gamma_min, mask):
@@ -257,18 +342,30 @@ def feasible(theta, phi_min, gamma_min, mask):
     return (theta[0] >= phi_min) & psi_ok & (ordered_sum(mask[1:] * theta[1:]) >= gamma_min)
 
 
-def project_metric(theta, P, phi_min, gamma_min, mask, *, max_steps=None):
-    """L of (17) as the ``P^-1``-metric projection onto K; returns ``(L[theta], whether L changed theta)``.
+def no_working_set(theta):
+    """The empty working set for ``project_metric``'s ``working``: ``(n + 1, ...)`` bool, all False."""
+    return jnp.zeros((theta.shape[0] + 1, *theta.shape[1:]), bool)
 
-    A drop-in for ``regulator.project`` that needs ``P = P_k`` of (18) as well. ``theta`` in K is
-    returned bitwise unchanged; when the whole batch is in K (always, for a single draw) the solve
-    is skipped by ``lax.cond``. Under ``jax.vmap`` the cond becomes a select and both sides run.
+
+def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_steps=None, rolled=False):
+    """L of (17) as the ``P^-1``-metric projection onto K: ``(L[theta], whether L changed theta, working set)``.
+
+    A drop-in for ``regulator.project`` that needs ``P = P_k`` of (18) as well, and takes and returns
+    a working set: pass the one it returned at the previous step (``no_working_set`` at the first) and a
+    step whose active constraints did not change costs one factorization (``solve_metric_projection``).
+    ``theta`` in K is returned bitwise unchanged with the working set it was given; when the whole batch
+    is in K (always, for a single draw) the solve is skipped by ``lax.cond``. Under ``jax.vmap`` the cond
+    becomes a select and both sides run.
     """
+    working = no_working_set(theta) if working is None else working
     inside = feasible(theta, phi_min, gamma_min, mask)
 
     def solve():
-        return solve_metric_projection(theta, P, phi_min, gamma_min, mask, max_steps=max_steps)[0]
+        th, _, found, _ = solve_metric_projection(
+            theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps, rolled=rolled
+        )
+        return th, found
 
-    projected = lax.cond(jnp.all(inside), lambda: theta, solve)
+    projected, found = lax.cond(jnp.all(inside), lambda: (theta, working), solve)
     projected = jnp.where(inside[None], theta, projected)
-    return projected, jnp.any(projected != theta, axis=0)
+    return projected, jnp.any(projected != theta, axis=0), jnp.where(inside[None], working, found)
