@@ -5,10 +5,11 @@
 * ``reference_run``: ``jaxdelay.reference.simulate``, the plain numpy loop, one draw at a time.
 * ``naive_jax``: ``jax.jit(jax.vmap(lambda ...: kernel.rollout(...)))`` over every draw at once, on one
   device, returning full trajectories (what a user gets who vmaps the per-draw kernel).
-* ``numba_batch`` / ``numba_trajectory``: a ``@njit(parallel=True)`` ``prange`` loop over draws, one draw per
-  iteration, written from the paper's equations in the step order of ``jaxdelay/reference.py``, computing
-  the sweep engine's per-draw metrics (with ``full=True`` all of them, Lyapunov ones included; with
-  ``full=False`` only settle_step, peak/final |x|, peak |u|, projections and the divergence freeze).
+* ``numba_batch`` / ``numba_trajectory`` / ``numba_trajectories``: a ``@njit(parallel=True)`` ``prange``
+  loop over draws, one draw per iteration, written from the paper's equations in the step order of
+  ``jaxdelay/reference.py``, computing the sweep engine's per-draw metrics (with ``full=True`` all of
+  them, Lyapunov ones included; with ``full=False`` only settle_step, peak/final |x|, peak |u|,
+  projections and the divergence freeze); ``numba_trajectories`` also stores every draw's x and u.
 
 numba is imported lazily: this module imports without it.
 """
@@ -371,7 +372,31 @@ def _numba_kernels(full: bool):
             )
         return settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err
 
-    return run_draw, run_batch
+    @numba.njit(parallel=True, error_model="numpy", cache=False)
+    def run_trajectories(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound):
+        m = phi.shape[0]
+        x, u = np.full((m, n_steps), np.nan), np.full((m, n_steps), np.nan)
+        for i in numba.prange(m):
+            run_draw(
+                phi[i],
+                gamma1[i],
+                gamma2[i],
+                d[i],
+                p[i],
+                x0[i],
+                phi_min[i],
+                gamma_min[i],
+                p0[i],
+                k0[i],
+                n_steps,
+                settle_tol,
+                bound,
+                x[i],
+                u[i],
+            )
+        return x, u
+
+    return run_draw, run_batch, run_trajectories
 
 
 def _numba_args(columns: dict):
@@ -395,18 +420,25 @@ def numba_batch(
     columns: dict, n_steps: int, *, settle_tol: float = 1e-3, divergence_bound: float = 1e12, full: bool = True
 ) -> dict[str, np.ndarray]:
     """The engine's per-draw metrics (``METRICS``) for every draw of ``columns``, by numba's prange loop."""
-    _, run_batch = _numba_kernels(bool(full))
+    _, run_batch, _ = _numba_kernels(bool(full))
     out = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound))
     return dict(zip(METRICS, out, strict=True))
 
 
 def numba_trajectory(columns: dict, i: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """x_k and u_k of draw ``i`` by the numba loop (serial; NaN after a divergence freeze)."""
-    run_draw, _ = _numba_kernels(True)
+    run_draw, _, _ = _numba_kernels(True)
     x, u = np.full(n_steps, np.nan), np.full(n_steps, np.nan)
     args = [a[i] for a in _numba_args(columns)]
     run_draw(*args, int(n_steps), 1e-3, 1e12, x, u)
     return x, u
+
+
+def numba_trajectories(columns: dict, n_steps: int, *, full: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """x and u of every draw, ``(n_draws, n_steps)`` each, by numba's prange loop (NaN after a divergence
+    freeze); ``full`` adds the Lyapunov work (P^-1 and V (24) every step), as for ``numba_batch``."""
+    _, _, run_trajectories = _numba_kernels(bool(full))
+    return run_trajectories(*_numba_args(columns), int(n_steps), 1e-3, 1e12)
 
 
 def max_relative_difference(a, b) -> float:
