@@ -2,6 +2,12 @@
 
     python benchmarks/metric_projection.py                 # p = 2, 5, 10; 2000 cases each; 5 timing runs
     python benchmarks/metric_projection.py --cases 500 --p 2 5
+    python benchmarks/metric_projection.py --closed-loop --p 10 20 --draws 2048 --steps 500 --repeats 3
+
+``--closed-loop`` (issue 17) measures instead the cost in the sweep engine: ``run_sweep`` on the throughput
+benchmark's study (``_baselines.spec_dict``) with ``projection = "paper"`` and ``"metric"``, both CPU
+devices, one cold call each (its JAX compile time reported), then ``--repeats`` interleaved rounds; the
+median seconds per draw-step and the metric/paper ratio of the medians and of the fastest calls.
 
 Cases: infeasible ``t`` (``phi ~ N(0.3, 0.5)``, ``psi ~ N(0, 0.5)``, redrawn until outside K) with
 ``phi_min = 0.05`` and ``gamma_min ~ U(0.05, 1)``. Half of the P are ``V diag(e) V'`` with random
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import statistics
 import time
 
@@ -187,13 +194,52 @@ def run(p, count, repeats, rng):
     return rows, ref_seconds
 
 
+def closed_loop(p_values, n_draws, n_steps, repeats):
+    """The closed-loop table: ns per draw-step of each projection in ``run_sweep``, their ratio, compile times."""
+    import _baselines as B
+    import _common as C
+
+    timer = C.CompileTimer()
+    print("| p | paper ns/draw-step | metric ns/draw-step | metric / paper (fastest) | compile paper, metric (s) |")
+    print("|---|---|---|---|---|")
+    for p in p_values:
+        specs, compile_s, times = {}, {}, {}
+        for projection in ("paper", "metric"):
+            spec = B.spec_dict(p, n_draws, n_steps)
+            spec["regulator"]["projection"] = projection
+            specs[projection] = jaxdelay.SweepSpec.from_dict(spec)
+            with timer.measure() as compiled:
+                jaxdelay.run_sweep(specs[projection], None, progress=False)
+            compile_s[projection], times[projection] = compiled["total_s"], []
+        for _ in range(repeats):
+            for projection, spec in specs.items():
+                start = time.perf_counter()
+                jaxdelay.run_sweep(spec, None, progress=False)
+                times[projection].append(time.perf_counter() - start)
+        ns = {k: statistics.median(v) / (n_draws * n_steps) * 1e9 for k, v in times.items()}
+        fastest = min(times["metric"]) / min(times["paper"])
+        print(
+            f"| {p} | {ns['paper']:.0f} | {ns['metric']:.0f} | {ns['metric'] / ns['paper']:.1f}x ({fastest:.1f}x) | "
+            f"{compile_s['paper']:.1f}, {compile_s['metric']:.1f} |",
+            flush=True,
+        )
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--p", type=int, nargs="+", default=[2, 5, 10])
     parser.add_argument("--cases", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--closed-loop", action="store_true", help="the cost in run_sweep instead (issue 17)")
+    parser.add_argument("--draws", type=int, default=2048, help="--closed-loop: draws per sweep")
+    parser.add_argument("--steps", type=int, default=500, help="--closed-loop: steps per draw")
     args = parser.parse_args()
+    if args.closed_loop:
+        jaxdelay.use_cpu_devices(os.cpu_count())
+        print(f"jax {jax.__version__}, {args.draws} draws x {args.steps} steps, median of {args.repeats} rounds")
+        closed_loop(args.p, args.draws, args.steps, args.repeats)
+        return
     rng = np.random.default_rng(args.seed)
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, {args.cases} cases per p, median of {args.repeats}")
     print()
