@@ -335,49 +335,18 @@ def _numba_kernels(full: bool):
         )
 
     @numba.njit(parallel=True, error_model="numpy", cache=False)
-    def run_batch(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound):
+    def run_batch(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound, keep):
+        """Every draw's metrics, and with ``keep`` its x and u, ``(m, n_steps)`` each (else ``(m, 0)``)."""
         m = phi.shape[0]
         settle = np.empty(m, np.int64)
         peak_x, peak_u, final_x, ratio = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
         diverge, outcome = np.empty(m, np.int64), np.empty(m, np.int8)
         n_proj, n_rise = np.empty(m, np.int64), np.empty(m, np.int64)
         max_rise, theta_err = np.empty(m), np.empty(m)
+        length = n_steps if keep else 0
+        x, u = np.full((m, length), np.nan), np.full((m, length), np.nan)
         for i in numba.prange(m):
-            none = np.empty(0)
             r = run_draw(
-                phi[i],
-                gamma1[i],
-                gamma2[i],
-                d[i],
-                p[i],
-                x0[i],
-                phi_min[i],
-                gamma_min[i],
-                p0[i],
-                k0[i],
-                n_steps,
-                settle_tol,
-                bound,
-                none,
-                none,
-            )
-            settle[i], peak_x[i], peak_u[i], final_x[i], ratio[i] = r[0], r[1], r[2], r[3], r[4]
-            diverge[i], outcome[i], n_proj[i], n_rise[i], max_rise[i], theta_err[i] = (
-                r[5],
-                r[6],
-                r[7],
-                r[8],
-                r[9],
-                r[10],
-            )
-        return settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err
-
-    @numba.njit(parallel=True, error_model="numpy", cache=False)
-    def run_trajectories(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound):
-        m = phi.shape[0]
-        x, u = np.full((m, n_steps), np.nan), np.full((m, n_steps), np.nan)
-        for i in numba.prange(m):
-            run_draw(
                 phi[i],
                 gamma1[i],
                 gamma2[i],
@@ -394,9 +363,19 @@ def _numba_kernels(full: bool):
                 x[i],
                 u[i],
             )
-        return x, u
+            settle[i], peak_x[i], peak_u[i], final_x[i], ratio[i] = r[0], r[1], r[2], r[3], r[4]
+            diverge[i], outcome[i], n_proj[i], n_rise[i], max_rise[i], theta_err[i] = (
+                r[5],
+                r[6],
+                r[7],
+                r[8],
+                r[9],
+                r[10],
+            )
+        metrics = (settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err)
+        return metrics, x, u
 
-    return run_draw, run_batch, run_trajectories
+    return run_draw, run_batch
 
 
 def _numba_args(columns: dict):
@@ -420,14 +399,14 @@ def numba_batch(
     columns: dict, n_steps: int, *, settle_tol: float = 1e-3, divergence_bound: float = 1e12, full: bool = True
 ) -> dict[str, np.ndarray]:
     """The engine's per-draw metrics (``METRICS``) for every draw of ``columns``, by numba's prange loop."""
-    _, run_batch, _ = _numba_kernels(bool(full))
-    out = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound))
+    _, run_batch = _numba_kernels(bool(full))
+    out, _, _ = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound), False)
     return dict(zip(METRICS, out, strict=True))
 
 
 def numba_trajectory(columns: dict, i: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """x_k and u_k of draw ``i`` by the numba loop (serial; NaN after a divergence freeze)."""
-    run_draw, _, _ = _numba_kernels(True)
+    run_draw, _ = _numba_kernels(True)
     x, u = np.full(n_steps, np.nan), np.full(n_steps, np.nan)
     args = [a[i] for a in _numba_args(columns)]
     run_draw(*args, int(n_steps), 1e-3, 1e12, x, u)
@@ -437,8 +416,9 @@ def numba_trajectory(columns: dict, i: int, n_steps: int) -> tuple[np.ndarray, n
 def numba_trajectories(columns: dict, n_steps: int, *, full: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """x and u of every draw, ``(n_draws, n_steps)`` each, by numba's prange loop (NaN after a divergence
     freeze); ``full`` adds the Lyapunov work (P^-1 and V (24) every step), as for ``numba_batch``."""
-    _, _, run_trajectories = _numba_kernels(bool(full))
-    return run_trajectories(*_numba_args(columns), int(n_steps), 1e-3, 1e12)
+    _, run_batch = _numba_kernels(bool(full))
+    _, x, u = run_batch(*_numba_args(columns), int(n_steps), 1e-3, 1e12, True)
+    return x, u
 
 
 def max_relative_difference(a, b) -> float:
