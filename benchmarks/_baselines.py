@@ -5,10 +5,11 @@
 * ``reference_run``: ``jaxdelay.reference.simulate``, the plain numpy loop, one draw at a time.
 * ``naive_jax``: ``jax.jit(jax.vmap(lambda ...: kernel.rollout(...)))`` over every draw at once, on one
   device, returning full trajectories (what a user gets who vmaps the per-draw kernel).
-* ``numba_batch`` / ``numba_trajectory``: a ``@njit(parallel=True)`` ``prange`` loop over draws, one draw per
-  iteration, written from the paper's equations in the step order of ``jaxdelay/reference.py``, computing
-  the sweep engine's per-draw metrics (with ``full=True`` all of them, Lyapunov ones included; with
-  ``full=False`` only settle_step, peak/final |x|, peak |u|, projections and the divergence freeze).
+* ``numba_batch`` / ``numba_trajectory`` / ``numba_trajectories``: a ``@njit(parallel=True)`` ``prange``
+  loop over draws, one draw per iteration, written from the paper's equations in the step order of
+  ``jaxdelay/reference.py``, computing the sweep engine's per-draw metrics (with ``full=True`` all of
+  them, Lyapunov ones included; with ``full=False`` only settle_step, peak/final |x|, peak |u|,
+  projections and the divergence freeze); ``numba_trajectories`` also stores every draw's x and u.
 
 numba is imported lazily: this module imports without it.
 """
@@ -334,15 +335,17 @@ def _numba_kernels(full: bool):
         )
 
     @numba.njit(parallel=True, error_model="numpy", cache=False)
-    def run_batch(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound):
+    def run_batch(phi, gamma1, gamma2, d, p, x0, phi_min, gamma_min, p0, k0, n_steps, settle_tol, bound, keep):
+        """Every draw's metrics, and with ``keep`` its x and u, ``(m, n_steps)`` each (else ``(m, 0)``)."""
         m = phi.shape[0]
         settle = np.empty(m, np.int64)
         peak_x, peak_u, final_x, ratio = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
         diverge, outcome = np.empty(m, np.int64), np.empty(m, np.int8)
         n_proj, n_rise = np.empty(m, np.int64), np.empty(m, np.int64)
         max_rise, theta_err = np.empty(m), np.empty(m)
+        length = n_steps if keep else 0
+        x, u = np.full((m, length), np.nan), np.full((m, length), np.nan)
         for i in numba.prange(m):
-            none = np.empty(0)
             r = run_draw(
                 phi[i],
                 gamma1[i],
@@ -357,8 +360,8 @@ def _numba_kernels(full: bool):
                 n_steps,
                 settle_tol,
                 bound,
-                none,
-                none,
+                x[i],
+                u[i],
             )
             settle[i], peak_x[i], peak_u[i], final_x[i], ratio[i] = r[0], r[1], r[2], r[3], r[4]
             diverge[i], outcome[i], n_proj[i], n_rise[i], max_rise[i], theta_err[i] = (
@@ -369,7 +372,8 @@ def _numba_kernels(full: bool):
                 r[9],
                 r[10],
             )
-        return settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err
+        metrics = (settle, peak_x, peak_u, final_x, ratio, diverge, outcome, n_proj, n_rise, max_rise, theta_err)
+        return metrics, x, u
 
     return run_draw, run_batch
 
@@ -396,7 +400,7 @@ def numba_batch(
 ) -> dict[str, np.ndarray]:
     """The engine's per-draw metrics (``METRICS``) for every draw of ``columns``, by numba's prange loop."""
     _, run_batch = _numba_kernels(bool(full))
-    out = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound))
+    out, _, _ = run_batch(*_numba_args(columns), int(n_steps), float(settle_tol), float(divergence_bound), False)
     return dict(zip(METRICS, out, strict=True))
 
 
@@ -406,6 +410,14 @@ def numba_trajectory(columns: dict, i: int, n_steps: int) -> tuple[np.ndarray, n
     x, u = np.full(n_steps, np.nan), np.full(n_steps, np.nan)
     args = [a[i] for a in _numba_args(columns)]
     run_draw(*args, int(n_steps), 1e-3, 1e12, x, u)
+    return x, u
+
+
+def numba_trajectories(columns: dict, n_steps: int, *, full: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """x and u of every draw, ``(n_draws, n_steps)`` each, by numba's prange loop (NaN after a divergence
+    freeze); ``full`` adds the Lyapunov work (P^-1 and V (24) every step), as for ``numba_batch``."""
+    _, run_batch = _numba_kernels(bool(full))
+    _, x, u = run_batch(*_numba_args(columns), int(n_steps), 1e-3, 1e12, True)
     return x, u
 
 
