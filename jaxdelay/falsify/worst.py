@@ -345,8 +345,9 @@ def _setup(spec: SweepSpec, objective: str, columns: Mapping, box_log: tuple, ch
         T=spec.T,
         n_steps=spec.n_steps,
         history_length=spec.history_length,
-        settings=MetricSettings(spec.settle_tol, spec.divergence_bound),
-        scenario=spec.scenario.replace(lyapunov=False),  # V (24) ranks nothing here; the re-runs report it
+        # Neither the rate columns nor V (24) rank anything here; the re-runs report them.
+        settings=MetricSettings(spec.settle_tol, spec.divergence_bound, rates=False),
+        scenario=spec.scenario.replace(lyapunov=False),
         forward=spec.options.projection == "metric",
         checkpoint=bool(checkpoint),
     )

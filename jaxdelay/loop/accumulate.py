@@ -24,6 +24,35 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
 * With saturation (``Scenario.saturation``) the extra column ``n_saturated`` counts the steps before
   divergence where the actuator clipped.
 
+Rates and costs (``MetricSettings.rates``, on by default):
+
+* ``decay_rate``: minus the least-squares slope of ``log10 |x_k|`` against ``k``, in decades per step
+  (positive: decaying), over the window of steps ``k >= ceil(RATE_WINDOW_START n_steps)`` (3/8 of the
+  horizon: steps 150-399 of a 400-step run, past the transient of the paper's Section 4 runs) that ends
+  before the first step with ``|x_k| <= RATE_FLOOR`` (1e-250, far above float64's subnormals, so the
+  logarithm and the plant's arithmetic stay exact to rounding), at the divergence step or at the horizon.
+  ``decay_defined`` is whether the window has at least ``RATE_MIN_STEPS`` (10) steps and the draw never
+  diverged; elsewhere (diverged, ``x0 = 0``, a draw at the floor before the window, too short a horizon)
+  ``decay_rate`` is 0. The window, floor and minimum are choices of this package, not the paper's.
+  Steps are counted from the window's start and ``log10 |x|`` from its first value, so the sums stay small
+  and the slope is the closed form ``(S_ky - (m - 1)/2 S_y) / (m (m^2 - 1) / 12)`` over ``m`` steps.
+* ``growing``: a ``not_settled`` draw whose decay rate is not positive (or undefined): a short horizon
+  cannot pass a growing draw off as a slow one. A ``not_settled`` draw with ``growing`` false is decaying.
+* ``control_effort``: ``sum u_k^2`` over the steps ``k < K``.
+* ``psi_argmax``: the index ``j`` of the largest ``psi_hat_j`` (0 .. p + 1) of the last estimate, so a
+  study can ask whether the estimate points at the true delay (``gamma1`` sits at ``psi_d``,
+  ``gamma2`` at ``psi_{d+1}``).
+* ``oracle_settle_step``: the settling step, to the same threshold, of the known-plant ``oracle`` controller
+  (``jaxdelay.loop.controllers``) on the same draw's initial plant, in closed form: from a zero input
+  history it applies ``u_0 = -phi^{d+2} x0 / (phi gamma1 + gamma2)`` only, so ``x_k = phi^k x0`` for
+  ``k <= d``, ``x_{d+1} = phi^{d+1} x0 gamma2 / (phi gamma1 + gamma2)`` and ``x_k = 0`` after (in exact
+  arithmetic; its run in floating point leaves rounding far below any settling threshold). Stresses
+  (noise, drift, a delay change, saturation) are not in it: it is the ideal the draw is measured against.
+* ``excess_settle``: ``settle_step - oracle_settle_step``, where a draw that does not settle by the horizon
+  (or diverges) counts as settling at ``n_steps`` (as ``jaxdelay.study.sobol`` and the worst-case search
+  count it), so the column is a lower bound there; it can be negative by a step or two (the oracle is
+  deadbeat on the delay-free state (8), not on x).
+
 The accumulator is ``init(x0, scenario, theta_true)``, ``update(acc, info, k, threshold, params, settings, clipped)``
 once per step, and ``finish(acc, x0, n_steps, params, scenario)``: ``jaxdelay.loop.kernel.rollout_metrics``
 folds them into the scan, and any other rollout can too.
@@ -31,6 +60,7 @@ folds them into the scan, and any other rollout can too.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -46,10 +76,15 @@ __all__ = [
     "LYAPUNOV_RISE_RTOL",
     "NON_FINITE",
     "NOT_SETTLED",
+    "RATE_FLOOR",
+    "RATE_MIN_STEPS",
+    "RATE_WINDOW_START",
     "Accumulator",
     "MetricSettings",
+    "RateSums",
     "finish",
     "init",
+    "rate_window_start",
     "settle_threshold",
     "theta_error",
     "update",
@@ -58,6 +93,11 @@ __all__ = [
 # V is a quadratic form in P^-1, accumulated over hundreds of steps: a rise smaller than this, relative
 # to V, is rounding, not a failure of (27). Steps where L is inactive satisfy (32) to about 1e-13 here.
 LYAPUNOV_RISE_RTOL = 1e-9
+#: The decay-rate window (module docstring): from this fraction of the horizon, above this floor of |x|,
+#: defined with at least this many steps. Choices of this package; the paper states no rate.
+RATE_WINDOW_START = 3 / 8
+RATE_FLOOR = 1e-250
+RATE_MIN_STEPS = 10
 
 CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = (
     OUTCOMES.index(name) for name in ("converged", "not_settled", "diverged", "non_finite")
@@ -69,6 +109,7 @@ class MetricSettings(NamedTuple):
 
     settle_tol: float  # relative settling tolerance, see metrics.settle_threshold
     divergence_bound: float  # absolute bound on |x|
+    rates: bool = True  # the rate and cost columns (module docstring); off only to measure what they cost
 
 
 class Accumulator(NamedTuple):
@@ -87,6 +128,20 @@ class Accumulator(NamedTuple):
     V_prev: jax.Array  # shape=(), float: V_{k-1}
     theta_hat: jax.Array  # shape=(n,), float: theta_hat_k at the last step k < K (before any: the true theta)
     n_saturated: object = None  # shape=(), int: clipped steps k <= K; None without saturation
+    rate: object = None  # RateSums, or None without MetricSettings.rates
+
+
+class RateSums(NamedTuple):
+    """The running sums of the decay rate, the control effort and the oracle's settling (module docstring)."""
+
+    steps: jax.Array  # shape=(), int: m, steps in the decay-rate window so far
+    closed: jax.Array  # shape=(), bool: |x| reached RATE_FLOOR inside the window (it ends there)
+    y_first: jax.Array  # shape=(), float: log10 |x| at the window's first step
+    s_y: jax.Array  # shape=(), float: sum of (log10 |x_k| - y_first) over the window
+    s_ky: jax.Array  # shape=(), float: sum of (k - start) (log10 |x_k| - y_first)
+    effort: jax.Array  # shape=(), float: sum of u_k^2
+    oracle_power: jax.Array  # shape=(), float: phi^min(k, d + 1) x0
+    oracle_violation: jax.Array  # shape=(), int: the oracle's last step above the settling threshold, or -1
 
 
 def settle_threshold(x0, settings: MetricSettings):
@@ -94,10 +149,15 @@ def settle_threshold(x0, settings: MetricSettings):
     return jnp.where(x0 != 0, settings.settle_tol * jnp.abs(x0), settings.settle_tol)
 
 
-def init(x0, scenario, theta_true) -> Accumulator:
+def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Accumulator:
     """Accumulators of ``x0``'s shape: one per draw (``()`` for one draw, ``(B,)`` batch-last); ``theta_true``
-    (``(n,)`` or ``(n, B)``) starts the last estimate, so a draw that diverges at step 0 has error 0."""
+    (``(n,)`` or ``(n, B)``) starts the last estimate, so a draw that diverges at step 0 has error 0. The
+    rate sums are carried when ``settings.rates``."""
     zero_f, zero_i, false = jnp.zeros_like(x0), jnp.zeros(x0.shape, jnp.int64), jnp.zeros(x0.shape, bool)
+    rate = None
+    if settings is not None and settings.rates:
+        x0 = jnp.asarray(x0, zero_f.dtype)
+        rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f, x0, zero_i - 1)
     return Accumulator(
         alive=~false,
         diverge_step=zero_i - 1,
@@ -112,14 +172,20 @@ def init(x0, scenario, theta_true) -> Accumulator:
         V_prev=zero_f,
         theta_hat=theta_true,
         n_saturated=zero_i if scenario.saturation else None,
+        rate=rate,
     )
 
 
+def rate_window_start(n_steps: int) -> int:
+    """The first step of the decay-rate window, ``ceil(RATE_WINDOW_START n_steps)`` (150 for 400 steps)."""
+    return math.ceil(RATE_WINDOW_START * n_steps)
+
+
 def update(
-    acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings, clipped=None
+    acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings, clipped=None, rate_start=0
 ) -> Accumulator:
     """Fold step k's values into the accumulator (a no-op once the draw has diverged); ``clipped``: whether the
-    actuator clipped ``u_k`` (with saturation)."""
+    actuator clipped ``u_k`` (with saturation); ``rate_start``: ``rate_window_start(n_steps)``."""
     abs_x = jnp.abs(info.x)
     x_finite = jnp.isfinite(info.x)
     finite = x_finite & jnp.isfinite(info.u) & jnp.all(jnp.isfinite(info.theta_hat), axis=0)
@@ -143,6 +209,36 @@ def update(
         V_prev=jnp.where(normal, info.V, acc.V_prev),
         theta_hat=jnp.where(normal, info.theta_hat, acc.theta_hat),
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
+        rate=None
+        if acc.rate is None
+        else _update_rates(acc.rate, info, k, normal, abs_x, threshold, params, rate_start),
+    )
+
+
+def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, threshold, params, rate_start) -> RateSums:
+    """Fold step k into the rate sums; ``normal``: the step is before the divergence step."""
+    in_range = normal & (k >= rate_start)
+    below = abs_x <= RATE_FLOOR
+    counts = in_range & ~r.closed & ~below
+    y = jnp.log10(jnp.where(counts, abs_x, 1.0))  # the where keeps log10(0) out of every branch
+    y_first = jnp.where(counts & (r.steps == 0), y, r.y_first)
+    dy = jnp.where(counts, y - y_first, 0.0)
+    # The oracle's x_k in closed form (module docstring); a NaN (phi gamma1 + gamma2 = 0) violates.
+    d = params.d
+    oracle_x = jnp.where(
+        k <= d,
+        r.oracle_power,
+        jnp.where(k == d + 1, r.oracle_power * params.gamma2 / (params.phi * params.gamma1 + params.gamma2), 0.0),
+    )
+    return RateSums(
+        steps=r.steps + counts,
+        closed=r.closed | (in_range & below),
+        y_first=y_first,
+        s_y=r.s_y + dy,
+        s_ky=r.s_ky + r.steps * dy,
+        effort=r.effort + jnp.where(normal, info.u * info.u, 0.0),
+        oracle_power=jnp.where(k <= d, r.oracle_power * params.phi, r.oracle_power),
+        oracle_violation=jnp.where(~(jnp.abs(oracle_x) <= threshold), k, r.oracle_violation),
     )
 
 
@@ -179,7 +275,32 @@ def finish(acc: Accumulator, x0, n_steps: int, params, scenario) -> dict[str, ja
     out["representable"] = defined
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
+    if acc.rate is not None:
+        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params))
     return {name: _finite(value) for name, value in out.items()}
+
+
+def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params) -> dict[str, jax.Array]:
+    """The rate and cost columns (module docstring)."""
+    r = acc.rate
+    m = r.steps.astype(r.s_y.dtype)
+    defined = acc.alive & (r.steps >= RATE_MIN_STEPS)
+    spread = jnp.where(defined, m * (m * m - 1.0) / 12.0, 1.0)  # sum of (k - mean k)^2 over the window
+    slope = (r.s_ky - 0.5 * (m - 1.0) * r.s_y) / spread
+    decay_rate = jnp.where(defined, -slope, 0.0)
+    oracle_from = r.oracle_violation + 1
+    oracle_settle = jnp.where(oracle_from < n_steps, oracle_from, -1)
+    censored = jnp.where(settle_step >= 0, settle_step, n_steps)
+    psi = jnp.where(params.mask[1:] > 0, acc.theta_hat[1:], -jnp.inf)
+    return {
+        "decay_rate": decay_rate,
+        "decay_defined": defined,
+        "growing": (outcome == NOT_SETTLED) & ~(defined & (decay_rate > 0)),
+        "control_effort": r.effort,
+        "psi_argmax": jnp.argmax(psi, axis=0).astype(jnp.int64),
+        "oracle_settle_step": oracle_settle,
+        "excess_settle": censored - jnp.where(oracle_settle >= 0, oracle_settle, n_steps),
+    }
 
 
 def theta_error(theta_true, theta_hat):

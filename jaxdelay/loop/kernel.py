@@ -110,18 +110,20 @@ def rollout_metrics(
     init = initial_state(params, start, stress, scenario, history_length)
     x0 = start.x0
     threshold = accumulate.settle_threshold(x0, settings)
+    rate_start = accumulate.rate_window_start(n_steps)
 
     def body(carry, w):
         loop, acc = carry
         advanced, info, clipped = step(params, stress, scenario, loop, w)
-        return (advanced, accumulate.update(acc, info, loop.k, threshold, params, settings, clipped)), None
+        acc = accumulate.update(acc, info, loop.k, threshold, params, settings, clipped, rate_start)
+        return (advanced, acc), None
 
     if checkpoint:
         # prevent_cse=False: the scan already keeps XLA from merging the recomputation with the forward pass.
         body = jax.checkpoint(body, prevent_cse=False)
     (_, acc), _ = jax.lax.scan(
         body,
-        (init, accumulate.init(x0, scenario, params.theta_true)),
+        (init, accumulate.init(x0, scenario, params.theta_true, settings)),
         _noise(stress, scenario, n_steps),
         length=n_steps,
     )

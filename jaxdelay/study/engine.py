@@ -36,6 +36,7 @@ __all__ = [
     "assumption_broken",
     "column_dtypes",
     "outcome_class",
+    "settle_time",
     "sharded_metrics",
 ]
 
@@ -158,6 +159,7 @@ class Engine:
         ``jaxdelay.study.sampler.compiled_given``). ``indices`` number them (the ``draw`` column, noise
         streams); no rounding-sensitivity re-runs here (they re-sample by index)."""
         metric_columns = jax.device_get(self.metrics(*self.inputs(columns, indices, self.scenario)))
+        metric_columns["settle_time"] = settle_time(metric_columns["settle_step"], self.spec.T)
         if self.labels_assumptions:
             metric_columns["assumption_broken"] = assumption_broken(columns, metric_columns, self.spec.n_steps)
         return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
@@ -212,6 +214,12 @@ class Engine:
         return stress_params(len(indices), **values)
 
 
+def settle_time(settle_step: np.ndarray, T: float) -> np.ndarray:
+    """``settle_step T`` in seconds (the spec's sampling period), -1.0 where the draw did not settle."""
+    settle_step = np.asarray(settle_step)
+    return np.where(settle_step >= 0, settle_step * float(T), -1.0)
+
+
 def column_dtypes(spec: SweepSpec) -> dict[str, np.dtype]:
     """Every column a sweep of ``spec`` produces (``draw``, the sampled parameters, the metrics and the labels)
     and its dtype, found by tracing (``jax.eval_shape``) without compiling or running anything."""
@@ -231,6 +239,7 @@ def column_dtypes(spec: SweepSpec) -> dict[str, np.dtype]:
         *inputs,
     )
     dtypes = {"draw": np.dtype(np.int64), **{k: np.dtype(v.dtype) for k, v in {**columns, **metrics}.items()}}
+    dtypes["settle_time"] = np.dtype(np.float64)
     if engine.labels_assumptions:
         dtypes["assumption_broken"] = np.dtype(bool)
     if spec.sensitivity_threshold is not None:

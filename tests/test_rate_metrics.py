@@ -1,0 +1,154 @@
+"""The rate and cost columns (decay_rate, growing, control_effort, psi_argmax, oracle and excess settle)
+against numpy computations on full jaxdelay.reference trajectories and a numpy loop of the oracle."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import jaxdelay as jd
+from jaxdelay import reference
+from jaxdelay.loop import kernel, metrics
+from jaxdelay.loop.accumulate import MetricSettings
+from jaxdelay.loop.inputs import build_draws
+
+TOL, BOUND, STEPS = 1e-3, 1e6, 200
+# The documented window (accumulate's docstring): from ceil(3/8 n_steps), above |x| = 1e-250, >= 10 steps.
+START, FLOOR, MIN_STEPS = math.ceil(3 * STEPS / 8), 1e-250, 10
+
+
+def numpy_oracle_x(phi, g1, g2, d, x0, n_steps):
+    """The oracle controller as a plain loop: predict x_{k+d+1} with u_k = 0 by running the plant forward,
+    then u_k = -phi z / (phi g1 + g2)."""
+    u, x = {}, [float(x0)]
+
+    def plant(x, k, inputs):
+        return phi * x + g1 * inputs.get(k - d, 0.0) + g2 * inputs.get(k - d - 1, 0.0)
+
+    for k in range(n_steps - 1):
+        z, future = x[k], dict(u)
+        for j in range(k, k + d + 1):
+            z = plant(z, j, future)
+        u[k] = -phi * z / (phi * g1 + g2)
+        x.append(plant(x[k], k, u))
+    return np.array(x)
+
+
+def expected(run, x0, n_steps=STEPS, start=START):
+    """The documented rules on a whole trajectory."""
+    x, u = run["x"], run["u"]
+    bad = ~np.isfinite(x) | ~np.isfinite(u) | (np.abs(x) > BOUND)
+    K = int(np.argmax(bad)) if bad.any() else n_steps
+    ok = slice(0, K)
+    below = np.flatnonzero(np.abs(x[start:K]) <= FLOOR)
+    end = start + below[0] if below.size else K
+    y = np.log10(np.abs(x[start:end]))
+    defined = K == n_steps and y.size >= MIN_STEPS
+    rate = -np.polyfit(np.arange(y.size), y, 1)[0] if defined else 0.0
+    settle = int(metrics.settle_step(x, TOL)) if K == n_steps else -1
+    not_settled = K == n_steps and settle < 0
+    return {
+        "decay_rate": rate,
+        "decay_defined": defined,
+        "growing": not_settled and not (defined and rate > 0),
+        "control_effort": float(np.sum(u[ok] ** 2)),
+        "psi_argmax": int(np.argmax(run["theta_hat"][K - 1][1:])) if K > 0 else None,
+        "censored_settle": settle if settle >= 0 else n_steps,
+    }
+
+
+@pytest.fixture(scope="module")
+def draws():
+    rng = np.random.default_rng(14)
+    n, T = 60, 0.1
+    plant = jd.discretize(rng.uniform(-1, 1.5, n), rng.uniform(0.5, 20, n), rng.uniform(0, 1.0, n), T)
+    config = jd.RegulatorConfig(p=rng.integers(1, 9, n), phi_min=0.5, gamma_min=0.01, P0=rng.uniform(1, 10, n))
+    x0 = rng.uniform(-5, 5, n)
+    params, start, history, _ = build_draws(plant, config, x0)
+    got = jax.device_get(
+        kernel.batch_metrics(
+            params,
+            start,
+            None,
+            n_steps=STEPS,
+            history_length=history,
+            settings=MetricSettings(TOL, BOUND),
+            scenario=jd.Scenario(),
+        )
+    )
+    return plant, config, x0, got
+
+
+def test_rate_columns_match_numpy_on_reference_trajectories(draws):
+    plant, config, x0, got = draws
+    seen_defined = seen_undefined = compared = 0
+    for i in range(x0.size):
+        d, p = int(plant.d[i]), int(config.p[i])
+        phi, g1, g2 = (float(v[i]) for v in (plant.phi, plant.gamma1, plant.gamma2))
+        run = reference.simulate(phi, g1, g2, d, p, x0[i], STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i])
+        nudged = reference.simulate(
+            phi, g1, g2, d, p, np.nextafter(x0[i], np.inf), STEPS, phi_min=0.5, gamma_min=0.01, P0=config.P0[i]
+        )
+        want, want_nudged = expected(run, x0[i]), expected(nudged, x0[i])
+        if not all(np.allclose(want[k], want_nudged[k], rtol=1e-10, atol=1e-12) for k in want if k != "psi_argmax"):
+            continue  # ill-conditioned: one ulp of x0 moves the metrics (test_scan_metrics counts these too)
+        compared += 1
+        assert bool(got["decay_defined"][i]) == want["decay_defined"], i
+        assert bool(got["growing"][i]) == want["growing"], i
+        np.testing.assert_allclose(got["decay_rate"][i], want["decay_rate"], rtol=1e-7, atol=1e-9, err_msg=str(i))
+        np.testing.assert_allclose(got["control_effort"][i], want["control_effort"], rtol=1e-7, err_msg=str(i))
+        if want["psi_argmax"] is not None:
+            assert got["psi_argmax"][i] == want["psi_argmax"], i
+        seen_defined += want["decay_defined"]
+        seen_undefined += not want["decay_defined"]
+        # The oracle's settling step from its own numpy loop, and the excess over it.
+        oracle_settle = int(metrics.settle_step(numpy_oracle_x(phi, g1, g2, d, x0[i], STEPS), TOL))
+        assert got["oracle_settle_step"][i] == oracle_settle, i
+        assert got["excess_settle"][i] == want["censored_settle"] - oracle_settle, i
+    assert compared >= 50 and seen_defined >= 20 and seen_undefined >= 3, (compared, seen_defined, seen_undefined)
+
+
+def test_rate_columns_are_finite(draws):
+    *_, got = draws
+    for name in ("decay_rate", "control_effort", "excess_settle", "oracle_settle_step"):
+        assert np.all(np.isfinite(got[name])), name
+
+
+def run_one(plant, config, x0, steps, bound=1e12):
+    params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
+    out = kernel.batch_metrics(
+        params,
+        start,
+        None,
+        n_steps=steps,
+        history_length=history,
+        settings=MetricSettings(TOL, bound),
+        scenario=jd.Scenario(),
+    )
+    return {name: np.asarray(value)[0] for name, value in out.items()}
+
+
+@pytest.mark.parametrize("p, d, rate", [(5, 0, 0.126), (5, 5, 0.247), (10, 5, 0.077), (10, 10, 0.096)])
+def test_section4_decay_rates_are_the_issues_slopes(p, d, rate):
+    """Issue 14: the slope of log10 |x_k| over steps 150-399 of the Section 4 runs (x0 = 2), to 3 digits:
+    "convergence speed increases as d and p approach each other"."""
+    out = run_one(jd.paper.plant(d), jd.paper.config(p), 2.0, 400)
+    assert out["decay_defined"] and round(float(out["decay_rate"]), 3) == rate
+
+
+def test_undefined_rates_and_growing_draws():
+    rest = run_one(jd.paper.plant(3), jd.paper.config(5), 0.0, 50)
+    assert not rest["decay_defined"] and rest["decay_rate"] == 0.0 and rest["control_effort"] == 0.0
+    assert rest["oracle_settle_step"] == 0 and rest["excess_settle"] == 0
+    # No input path, adaptation held: x_k = 1.01^k grows slowly within the bound; not settled and growing.
+    slow = run_one(jd.DiscretePlant(1.01, 0.0, 0.0, 0), jd.RegulatorConfig(0, 0.5, 0.01, k0=1000), 1.0, 100)
+    assert metrics.OUTCOMES[slow["outcome"]] == "not_settled" and slow["growing"]
+    np.testing.assert_allclose(slow["decay_rate"], -np.log10(1.01), rtol=1e-12)
+    # A 0.99^k decay, too slow to settle to 1e-3 in 100 steps: not settled and not growing.
+    decaying = run_one(jd.DiscretePlant(0.99, 0.0, 0.0, 0), jd.RegulatorConfig(0, 0.5, 0.01, k0=1000), 1.0, 100)
+    assert metrics.OUTCOMES[decaying["outcome"]] == "not_settled" and not decaying["growing"]
+    # Diverged: no rate.
+    diverged = run_one(jd.DiscretePlant(1.3, 1.0, 0.5, 9), jd.RegulatorConfig(2, 0.5, 0.01), 1.0, 2000)
+    assert metrics.OUTCOMES[diverged["outcome"]] == "diverged" and not diverged["decay_defined"]
+    assert not diverged["growing"] and diverged["excess_settle"] == 2000 - diverged["oracle_settle_step"]
