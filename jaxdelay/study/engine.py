@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -91,8 +92,19 @@ def sharded_metrics(n_steps: int, history_length: int, settings: MetricSettings,
     return jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=P("draws"), out_specs=P("draws"), check_vma=False))
 
 
+class _Run(NamedTuple):
+    """One kernel of a sweep: the spec itself, or one of its ``[[variants]]``."""
+
+    scenario: Scenario
+    d_hat: object  # fixed_delay_rls's d_hat: "p", "d" or a whole number (None for other controllers)
+    p: object  # None (the draws' p), "d" (their true delay) or a whole number
+    n: int  # the padded length of theta for this kernel, p_max + 3
+    metrics: object  # the compiled, sharded metrics kernel
+
+
 class Engine:
-    """The compiled pieces of one sweep: the sampler, the metrics kernel sharded over ``devices``.
+    """The compiled pieces of one sweep: the sampler, the metrics kernel sharded over ``devices`` (one per
+    ``[[variants]]`` entry, each run on the same sampled draws).
 
     Args:
         spec: the study.
@@ -107,12 +119,18 @@ class Engine:
         self.devices = list(devices)
         #: Draws per kernel call (every device's chunk padded to whole blocks).
         self.call_size = -(-chunk_size // BLOCK) * BLOCK * len(self.devices)
-        self.n = spec.p_max + 3
         self.theta0 = spec.theta0  # built once (a nominal theta0 samples its plant)
         self.history_length = spec.history_length
         self.scenario = spec.scenario
         self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound)
-        self.metrics = self._compiled(self.scenario)
+        variants = spec.parsed_variants
+        #: The kernels: one per variant, or the spec's own (no ``variant`` column then).
+        self.runs = [self._run(v.scenario, v.d_hat, v.p) for v in variants] or [
+            self._run(spec.scenario, spec.d_hat, None)
+        ]
+        self.has_variants = bool(variants)
+        self.n = max(run.n for run in self.runs)
+        self.metrics = self.runs[0].metrics
         # The sensitivity re-runs: x0 nudged (same kernel) and, for a controller that runs (18), its other form.
         self.other_scenario = None
         if spec.sensitivity_threshold is not None and self.scenario.uses_rls:
@@ -125,10 +143,18 @@ class Engine:
     def _compiled(self, scenario: Scenario):
         return sharded_metrics(self.spec.n_steps, self.history_length, self.settings, tuple(self.devices), scenario)
 
+    def _run(self, scenario: Scenario, d_hat, p) -> _Run:
+        spec = self.spec
+        p_max = spec.p_max if p is None else (spec.d_max if p == "d" else p)
+        if d_hat == "d":  # theta0 must hold psi_{d+1} for fixed_delay_rls's initial guess
+            p_max = max(p_max, spec.d_max)
+        return _Run(scenario, d_hat, p, p_max + 3, self._compiled(scenario))
+
     @property
     def labels_assumptions(self) -> bool:
-        """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress."""
-        return self.scenario.controller != "paper" or bool(self.scenario.stresses)
+        """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress
+        (in any variant)."""
+        return any(run.scenario.controller != "paper" or bool(run.scenario.stresses) for run in self.runs)
 
     def sample(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """The sampled columns (numpy) of these draw indices."""
@@ -139,26 +165,41 @@ class Engine:
         columns = self.sample(indices)
         return columns, self.inputs(columns, indices, self.scenario)
 
-    def inputs(self, columns: dict, indices, scenario: Scenario):
+    def inputs(self, columns: dict, indices, scenario: Scenario, n: int | None = None, d_hat=None):
         """The kernel's padded inputs ``(params, start, stress)`` for sampled columns, for ``scenario``'s kernel
-        (``stress`` is None when it needs none)."""
-        params, start = draw_inputs(columns, n=self.n, rls=scenario.options.rls, theta0=self.theta0)
-        stress = self.stress_params(columns, indices) if scenario.needs_stress_params else None
+        (``stress`` is None when it needs none); ``n`` and ``d_hat`` default to the spec's."""
+        n = self.runs[0].n if n is None else n
+        params, start = draw_inputs(columns, n=n, rls=scenario.options.rls, theta0=self.theta0)
+        d_hat = self.runs[0].d_hat if d_hat is None else d_hat
+        stress = self.stress_params(columns, indices, d_hat) if scenario.needs_stress_params else None
         return params, start, stress
 
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws."""
+        """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws; with variants, every
+        variant's rows one after another (variant-major) with a ``variant`` column."""
+        if self.has_variants:
+            columns = self.sample(indices)
+            parts = [self.run_columns(columns, indices, run) for run in self.runs]
+            for v, part in enumerate(parts):
+                part["variant"] = np.full(len(indices), v, np.int64)
+            return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
         out = self.run_columns(self.sample(indices), indices)
         if self.spec.sensitivity_threshold is not None:
             out.update(self.sensitivity(indices, out))
         return out
 
-    def run_columns(self, columns: dict, indices: np.ndarray) -> dict[str, np.ndarray]:
+    def run_columns(self, columns: dict, indices: np.ndarray, run: _Run | None = None) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``self.call_size`` draws whose sampled columns are given: the
         spec's own draws (``run``) or draws chosen elsewhere (``jaxdelay.study.sobol``, through
         ``jaxdelay.study.sampler.compiled_given``). ``indices`` number them (the ``draw`` column, noise
-        streams); no rounding-sensitivity re-runs here (they re-sample by index)."""
-        metric_columns = jax.device_get(self.metrics(*self.inputs(columns, indices, self.scenario)))
+        streams); no rounding-sensitivity re-runs here (they re-sample by index). ``run``: which kernel
+        (default the first); a variant's ``p`` replaces the ``p`` column."""
+        run = self.runs[0] if run is None else run
+        if run.p is not None:
+            p = columns["d"] if run.p == "d" else np.full_like(columns["p"], run.p)
+            columns = {**columns, "p": np.asarray(p, columns["p"].dtype)}
+        inputs = self.inputs(columns, indices, run.scenario, run.n, run.d_hat)
+        metric_columns = jax.device_get(run.metrics(*inputs))
         metric_columns["settle_time"] = settle_time(metric_columns["settle_step"], self.spec.T)
         if self.labels_assumptions:
             metric_columns["assumption_broken"] = assumption_broken(columns, metric_columns, self.spec.n_steps)
@@ -199,11 +240,11 @@ class Engine:
         )
         return {"draw": indices.astype(np.int64), **{name: getattr(info, name) for name in TRAJECTORY_FIELDS}}
 
-    def stress_params(self, columns: dict, indices):
-        """The per-draw ``StressParams`` of these draws (stress columns absent: off)."""
+    def stress_params(self, columns: dict, indices, d_hat="p"):
+        """The per-draw ``StressParams`` of these draws (stress columns absent: off); ``d_hat``: ``"p"``,
+        ``"d"`` or a whole number."""
         spec, c = self.spec, columns
-        d_hat = spec.d_hat
-        values = {"d_hat": c["p"] if d_hat in (None, "p") else d_hat, "T": spec.T}
+        values = {"d_hat": c[d_hat] if d_hat in ("p", "d") else (c["p"] if d_hat is None else d_hat), "T": spec.T}
         values.update(
             {name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c}
         )
@@ -240,6 +281,8 @@ def column_dtypes(spec: SweepSpec) -> dict[str, np.dtype]:
     )
     dtypes = {"draw": np.dtype(np.int64), **{k: np.dtype(v.dtype) for k, v in {**columns, **metrics}.items()}}
     dtypes["settle_time"] = np.dtype(np.float64)
+    if engine.has_variants:
+        dtypes["variant"] = np.dtype(np.int64)
     if engine.labels_assumptions:
         dtypes["assumption_broken"] = np.dtype(bool)
     if spec.sensitivity_threshold is not None:

@@ -8,6 +8,7 @@ before a sweep starts.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from collections.abc import Mapping, Sequence
@@ -37,8 +38,10 @@ from jaxdelay.study.schema import (
 __all__ = [
     "MAX_P",
     "MAX_STEPS",
+    "MAX_VARIANTS",
     "Draws",
     "ParsedSpec",
+    "Variant",
     "freeze",
     "number",
     "parse_quantity",
@@ -59,6 +62,8 @@ MAX_P = 1000
 #: steps), and at about 1.8e5 steps per second per block of 64 draws (p = 5, one core) a kernel call of
 #: 10^8 steps already takes hours per block.
 MAX_STEPS = 10**8
+#: The most [[variants]] one spec may list (each compiles its own kernel).
+MAX_VARIANTS = 32
 
 
 def number(key: str, value, what: str = "a finite real number") -> float:
@@ -284,11 +289,11 @@ def _controller(controller, d_hat, draws: Draws, form: str):
             raise ValueError(f"d_hat applies to controller = 'fixed_delay_rls' only, got controller = {controller!r}")
     elif d_hat is None or d_hat == "p":
         d_hat = "p"
-    else:
+    elif d_hat != "d":  # "d": each draw's true delay (the known-delay adaptive regulator)
         d_hat = whole("d_hat", d_hat, 0) if not isinstance(d_hat, str) else d_hat
         if isinstance(d_hat, str) or d_hat > draws.smallest("p"):
             raise ValueError(
-                f'd_hat must be "p" or a whole number in [0, smallest p = {draws.smallest("p")}], got {d_hat!r}'
+                f'd_hat must be "p", "d" or a whole number in [0, smallest p = {draws.smallest("p")}], got {d_hat!r}'
             )
     if ("delay_change_step" in draws) != ("d_after" in draws):
         given, missing = (
@@ -377,6 +382,89 @@ def thaw(value):
     return value
 
 
+class Variant(NamedTuple):
+    """One [[variants]] entry as the engine runs it: every draw of the spec, with these overrides."""
+
+    name: str
+    scenario: Scenario  # the base spec's, with the variant's controller and regulator options
+    d_hat: object  # fixed_delay_rls's assumed delay: "p", "d" (the draw's true delay) or a whole number
+    p: object  # None (the draw's own p), "d" (the draw's true delay) or a whole number
+
+
+def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
+    """A variant's canonical ``d_hat``: ``"p"``, ``"d"`` or a whole number <= the smallest p it runs with."""
+    if controller != "fixed_delay_rls":
+        if d_hat is not None:
+            raise ValueError(f"{key}.d_hat applies to controller = 'fixed_delay_rls' only, got {controller!r}")
+        return None
+    if d_hat is None or d_hat in ("p", "d"):
+        return d_hat or "p"
+    smallest = draws.smallest("p") if p is None else (draws.smallest("d") if p == "d" else p)
+    if isinstance(d_hat, str) or whole(f"{key}.d_hat", d_hat, 0) > smallest:
+        raise ValueError(
+            f'{key}.d_hat must be "p", "d" or a whole number in [0, smallest p = {smallest}], got {d_hat!r}'
+        )
+    return int(d_hat)
+
+
+def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tuple[list[dict], list[Variant]]:
+    """Check a spec's ``[[variants]]``: ``(canonical tables, Variant s)``."""
+    if isinstance(variants, (str, bytes, Mapping)) or not isinstance(variants, Sequence) or not variants:
+        raise ValueError(f"variants must be a non-empty list of tables ([[variants]]), got {variants!r}")
+    if len(variants) > MAX_VARIANTS:
+        raise ValueError(f"variants: at most {MAX_VARIANTS} variants, got {len(variants)}")
+    canonical, out = [], []
+    for i, entry in enumerate(variants):
+        key = f"variants[{i}]"
+        if not isinstance(entry, Mapping):
+            raise ValueError(f"{key} must be a table with a name, got {entry!r}")
+        for name in entry:
+            if name not in SECTION_KEYS["variants"]:
+                raise ValueError(f"{key}.{name} is not a known key; allowed: {', '.join(SECTION_KEYS['variants'])}")
+        name = entry.get("name")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(
+                f"{key}.name must be a name of letters, digits and _ (not starting with a digit), got {name!r}"
+            )
+        if name in (v.name for v in out):
+            raise ValueError(f"{key}.name = {name!r} is already the name of another variant")
+        p = entry.get("p")
+        if p is not None and p != "d":
+            p = whole(f"{key}.p", p, 0, MAX_P) if not isinstance(p, str) else p
+            if isinstance(p, str):
+                raise ValueError(
+                    f'{key}.p must be "d" (the draw\'s true delay) or a whole number in [0, {MAX_P}], got {p!r}'
+                )
+        if p is not None and theta0 is not None and not isinstance(theta0, Mapping):
+            raise ValueError(
+                f"{key}.p: a variant cannot change p with a fixed regulator.theta0 vector (it has p + 3 entries)"
+            )
+        controller = _validate.choice(f"{key}.controller", entry.get("controller", base.controller), CONTROLLERS)
+        changes = {n: entry[n] for n in ("projection", "rls", "project_theta0") if n in entry}
+        try:
+            options = dataclasses.replace(base.options, **_choices(changes))
+            scenario = base.replace(controller=controller, options=options)
+        except ValueError as err:
+            raise ValueError(f"{key}: {err}") from err
+        inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
+        d_hat = _variant_d_hat(key, inherited, controller, draws, p)
+        out.append(Variant(name, scenario, d_hat, p))
+        canonical.append(
+            {
+                k: v
+                for k, v in {
+                    "name": name,
+                    "controller": controller,
+                    "d_hat": d_hat,
+                    "p": p,
+                    **_choices(changes),
+                }.items()
+                if v is not None
+            }
+        )
+    return canonical, out
+
+
 class ParsedSpec(NamedTuple):
     """A spec's canonical fields and what is derived from them (``parse_spec``)."""
 
@@ -385,10 +473,11 @@ class ParsedSpec(NamedTuple):
     form: str  # "continuous" or "discrete"
     replicates: int  # draws per grid cell (n_draws without a grid)
     scenario: Scenario  # the static kernel choices
+    variants: tuple = ()  # the Variant s of [[variants]]; empty without
 
 
 def parse_spec(
-    *, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sensitivity, grid, controller, d_hat, stress
+    *, seed, n_steps, T, n_draws, x0, plant, regulator, metrics, sensitivity, grid, controller, d_hat, stress, variants
 ) -> ParsedSpec:
     """Check the fields of a ``SweepSpec`` (``None`` = absent) and return their canonical form."""
     seed_ = whole("seed", 0 if seed is None else seed, 0, 2**63 - 1)
@@ -467,5 +556,13 @@ def parse_spec(
         controller=None if controller_ == CONTROLLERS[0] else controller_,
         d_hat=d_hat_,
         stress=section("stress") or None,
+        variants=None,
     )
-    return ParsedSpec(canonical, draws, form, replicates, scenario)
+    parsed_variants = ()
+    if variants is not None:
+        if sensitivity_ is not None:
+            raise ValueError(
+                "variants: a spec with [[variants]] cannot have [sensitivity] (not implemented for variants)"
+            )
+        canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0)
+    return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants))

@@ -138,7 +138,11 @@ class Results:
         # The summary's settling quantiles are over converged draws; a -1 among them would be silently wrong.
         if np.any((outcome == OUTCOMES.index("converged")) & (settle < 0)):
             raise ValueError("column 'settle_step' must be >= 0 wherever the outcome is 'converged'")
-        if "draw" in out:
+        if "draw" in out and "variant" in out:  # one row per draw and variant
+            pairs = np.stack([out["variant"], out["draw"]], axis=1)
+            if np.unique(pairs, axis=0).shape[0] != pairs.shape[0]:
+                raise ValueError("columns 'variant' and 'draw' must be unique together (one row per draw and variant)")
+        elif "draw" in out:
             _check_unique("column 'draw'", out["draw"])
         if "peak_ratio" in out and not np.all(np.isfinite(out["peak_ratio"])):
             raise ValueError("column 'peak_ratio' must be finite")
@@ -325,7 +329,8 @@ class Results:
                 ).astype(trajectories["draw"].dtype)
 
         if "draw" in columns:
-            order = np.argsort(columns["draw"], kind="stable")
+            key = (columns["draw"], columns["variant"]) if "variant" in columns else (columns["draw"],)
+            order = np.lexsort(key)
             columns = {name: col[order] for name, col in columns.items()}
             if trajectories is not None:
                 t_order = np.argsort(trajectories["draw"], kind="stable")
@@ -410,9 +415,26 @@ class Results:
         frame["outcome_name"] = pd.Categorical.from_codes(self.columns["outcome"], categories=list(OUTCOMES))
         return frame
 
-    def summary(self, confidence: float = 0.95) -> Summary:
+    @property
+    def variant_names(self) -> tuple[str, ...]:
+        """The names of the spec's ``[[variants]]`` (the ``variant`` column indexes them); empty without."""
+        return tuple(v["name"] for v in self.spec.get("variants") or ())
+
+    def variant(self, name: str) -> Results:
+        """The rows of variant ``name`` (one per draw); ``ValueError`` for a name the spec does not list."""
+        names = self.variant_names
+        if name not in names:
+            raise ValueError(f"variant must be one of {list(names)}, got {name!r}")
+        return self.select(self.columns["variant"] == names.index(name))
+
+    def summary(self, confidence: float = 0.95, variant: str | None = None) -> Summary:
         """Outcome rates with Wilson intervals and settling / peak-ratio quantiles, overall and per grid cell
-        (``jaxdelay.study.summary.summarize``)."""
+        (``jaxdelay.study.summary.summarize``). Results with variants need ``variant``: each one's rows are a
+        sweep of their own (a summary pooling them would count every draw once per variant)."""
+        if variant is not None or self.variant_names:
+            if variant is None:
+                raise ValueError(f"these results have variants {list(self.variant_names)}: pass variant=NAME")
+            return summarize(self.variant(variant).columns, self.grid_axes, confidence)
         return summarize(self.columns, self.grid_axes, confidence)
 
 

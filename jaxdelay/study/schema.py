@@ -126,8 +126,11 @@ SECTION_KEYS = {
         "controller",
         "d_hat",
         "stress",
+        "variants",
     ),
     "stress": STRESS_QUANTITIES,
+    # A [[variants]] table: a name and overrides of the controller and the regulator's static choices.
+    "variants": ("name", "controller", "d_hat", "p", "projection", "rls", "project_theta0"),
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
     "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls", "project_theta0"),
     "metrics": ("settle_tol", "divergence_bound"),

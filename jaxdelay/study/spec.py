@@ -48,13 +48,24 @@ Grid
 
 Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresses``)
     Top-level ``controller = "paper" | "oracle" | "fixed_delay_rls"`` (default ``"paper"``) and, for
-    ``fixed_delay_rls`` only, ``d_hat = "p"`` (default: each draw's p) or a whole number in ``[0, smallest
-    p]``. ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt,
-    continuous form only), ``delay_change_step`` and ``d_after`` (whole, together). A stress that is
+    ``fixed_delay_rls`` only, ``d_hat = "p"`` (default: each draw's p), ``"d"`` (each draw's true delay:
+    the known-delay adaptive regulator) or a whole number in ``[0, smallest p]``. ``[stress]`` takes
+    sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt, continuous form only),
+    ``delay_change_step`` and ``d_after`` (whole, together). A stress that is
     absent is off and not compiled in. Like the other quantities they may be grid axes. Every controller
     runs with every stress, ``[sensitivity]`` and the regulator options it has: ``projection`` is the
     paper's regulator's alone, ``rls`` also ``fixed_delay_rls``'s (``jaxdelay.options.CONTROLLER_OPTIONS``);
     another combination is a ``ValueError`` naming both keys.
+
+Variants on common draws
+    ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of
+    ``controller``, ``d_hat`` (as above), ``p`` (``"d"``: the regulator told each draw's true delay, or a
+    whole number) and the regulator options ``projection``, ``rls``, ``project_theta0``; what a variant
+    does not override is the spec's. Every draw runs under every variant with the same sampled plant, x0
+    and noise stream (common random numbers); the results have one row per draw and variant, with a
+    ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw. The ``p`` column
+    holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each variant compiles
+    one kernel. Not with ``[sensitivity]`` or kept trajectories (not implemented).
 
 Reproducibility
     Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
@@ -111,6 +122,7 @@ class SweepSpec:
     controller: object = None
     d_hat: object = None
     stress: object = None
+    variants: object = None
 
     def __post_init__(self):
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -236,6 +248,16 @@ class SweepSpec:
     def scenario(self) -> Scenario:
         """The static kernel choices: controller, regulator options, which stresses (``jaxdelay.options``)."""
         return self._parsed.scenario
+
+    @property
+    def parsed_variants(self) -> tuple:
+        """The ``jaxdelay.study.parse.Variant`` s of ``[[variants]]``, in order; empty without."""
+        return self._parsed.variants
+
+    @property
+    def variant_names(self) -> tuple[str, ...]:
+        """The variants' names (the ``variant`` column indexes them); empty without ``[[variants]]``."""
+        return tuple(v.name for v in self._parsed.variants)
 
     @property
     def history_length(self) -> int:

@@ -78,6 +78,10 @@ def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: floa
     ratio = columns["peak_ratio"][idx] if "peak_ratio" in columns else np.zeros(0)
     row["peak_ratio_median"] = quantile(ratio, 0.5)
     row["peak_ratio_p90"] = quantile(ratio, 0.9)
+    if "growing" in columns:  # not_settled split: growing (or not shown to decay) and decaying draws
+        k = int(np.count_nonzero(columns["growing"][idx]))
+        low, high = wilson_interval(k, n, confidence)
+        row.update(growing_count=k, growing_rate=float(k / n) if n else None, growing_low=low, growing_high=high)
     if "sensitive" in columns:  # a sweep with [sensitivity]: the rate is over all the cell's draws
         k = int(np.count_nonzero(columns["sensitive"][idx]))
         low, high = wilson_interval(k, n, confidence)
@@ -121,14 +125,16 @@ class Summary:
     def __str__(self) -> str:
         axes = [name for name, _ in self.grid_axes]
         sensitivity = bool(self.rows) and "sensitive_count" in self.rows[0]
-        header = ["cell", *axes, "n", *OUTCOMES, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
+        growing = bool(self.rows) and "growing_count" in self.rows[0]
+        outcomes = [*OUTCOMES[:2], "of which growing", *OUTCOMES[2:]] if growing else list(OUTCOMES)
+        header = ["cell", *axes, "n", *outcomes, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
         header += ["sensitive (checked)"] if sensitivity else []
         table = [header]
         for row in self.rows:
             cells = ["all" if row["cell"] is None else str(row["cell"])]
             cells += [_fmt(row[name], "{}") for name in axes]
             cells.append(str(row["n"]))
-            cells += [_rate(row, o) for o in OUTCOMES]
+            cells += [_rate(row, o) for o in (o.replace("of which ", "") for o in outcomes)]
             cells += [_fmt(row[k], "{:.1f}") for k in ("settle_median", "settle_p90")]
             cells += [_fmt(row[k], "{:.3g}") for k in ("peak_ratio_median", "peak_ratio_p90")]
             if sensitivity:

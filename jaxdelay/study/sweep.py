@@ -115,12 +115,16 @@ def run_sweep(
     keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
     if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
         raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
+    if keep.size and spec.parsed_variants:
+        raise ValueError("keep_trajectories is not available for a spec with [[variants]] (not implemented)")
     n_chunks = -(-spec.n_draws // chunk_size)
     mine = _my_chunks(n_chunks, process_index, process_count)
     if not mine:
         raise ValueError(f"process {process_index} has no chunks: {n_chunks} chunks for {process_count} processes")
     engine = Engine(spec, chunk_size, devices_)
-    rows = min(mine.stop * chunk_size, spec.n_draws) - mine.start * chunk_size
+    n_variants = len(engine.runs)  # one row per draw and variant
+    draws_here = min(mine.stop * chunk_size, spec.n_draws) - mine.start * chunk_size
+    rows = draws_here * n_variants
     kept_chunks = keep[(keep >= mine.start * chunk_size) & (keep < mine.stop * chunk_size)] // chunk_size
     most_kept = int(np.unique(kept_chunks, return_counts=True)[1].max(initial=0))
     check_resources(spec, engine, rows, len(mine), most_kept, kept_chunks.size, out, max_memory)
@@ -132,25 +136,25 @@ def run_sweep(
                 SweepDirectory(out, spec, chunk_size, keep, resume, mine, process_index, process_count)
             )
         start = time.perf_counter()
-        columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0], rows)
+        columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0], draws_here, n_variants)
         kept: list[dict] = []  # without out: the kept trajectories, chunk by chunk
         todo = []
         for chunk in mine:
             part = None
             if directory is not None and resume:
-                part = directory.read_chunk(chunk, _chunk_draws(chunk, chunk_size, spec.n_draws))
+                part = directory.read_chunk(chunk, np.tile(_chunk_draws(chunk, chunk_size, spec.n_draws), n_variants))
             if part is None:
                 todo.append(chunk)
             else:
                 columns.place(part.columns)
         bar = held.enter_context(
             tqdm(
-                total=columns.size,
+                total=draws_here,
                 unit="draw",
                 disable=not progress,
                 smoothing=0.1,
                 dynamic_ncols=True,
-                initial=columns.size - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo),
+                initial=draws_here - sum(_chunk_draws(c, chunk_size, spec.n_draws).size for c in todo),
             )
         )
         per_call = len(engine.devices)
@@ -163,7 +167,11 @@ def run_sweep(
             computed = engine.run(padded)
             offset = 0
             for chunk, draws in zip(group, wanted, strict=True):
-                part = {name: col[offset : offset + draws.size] for name, col in computed.items()}
+                # Each variant's rows of this chunk (computed is variant-major, call_size rows per variant).
+                rows_of = np.concatenate(
+                    [v * engine.call_size + offset + np.arange(draws.size) for v in range(n_variants)]
+                )
+                part = {name: col[rows_of] for name, col in computed.items()}
                 offset += draws.size
                 trajectories = _trajectories(engine, keep[np.isin(keep, draws)])
                 if directory is not None:
@@ -195,24 +203,28 @@ def _trajectories(engine: Engine, draws: np.ndarray) -> dict[str, np.ndarray] | 
 
 
 class _ColumnStore:
-    """This process's result columns, allocated once and filled chunk by chunk in draw order.
+    """This process's result columns, allocated once and filled chunk by chunk in draw order (with variants:
+    by variant, then draw).
 
     Keeping every chunk's columns and joining them at the end held the results two to three times over
     (the chunks, the joined copy, and its sort by draw): 0.66 KB per draw at 10^6 draws where the columns
     themselves take 0.19 KB (benchmarks/scaling.py).
     """
 
-    def __init__(self, first_draw: int, size: int):
-        self.first_draw, self.size = first_draw, size
+    def __init__(self, first_draw: int, n_draws: int, n_variants: int = 1):
+        self.first_draw, self.n_draws = first_draw, n_draws
+        self.size = n_draws * n_variants
         self.columns: dict[str, np.ndarray] | None = None
 
     def place(self, part: dict[str, np.ndarray]) -> None:
-        """Copy one chunk's columns (with their ``draw`` column) to where its draws belong."""
+        """Copy one chunk's columns (with their ``draw`` and any ``variant`` column) to where its rows belong."""
         if self.columns is None:
             self.columns = {name: np.empty((self.size, *col.shape[1:]), col.dtype) for name, col in part.items()}
-        at = int(part["draw"][0]) - self.first_draw
+        at = np.asarray(part["draw"]) - self.first_draw
+        if "variant" in part:
+            at = at + np.asarray(part["variant"]) * self.n_draws
         for name, column in self.columns.items():
-            column[at : at + part["draw"].size] = part[name]
+            column[at] = part[name]
 
 
 def _chunk_draws(chunk: int, chunk_size: int, n_draws: int) -> np.ndarray:
