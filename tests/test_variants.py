@@ -82,7 +82,11 @@ def test_the_told_variant_gets_the_true_delay_as_its_bound(results):
     assert (told.columns["outcome"] == 0).sum() >= (paper.columns["outcome"] == 0).sum()
 
 
-def test_chunk_size_and_resume_do_not_change_a_bit(results, tmp_path):
+def test_chunk_size_devices_and_resume_do_not_change_a_bit(results, tmp_path):
+    two = jd.run_sweep(spec(BASE + VARIANTS), chunk_size=5, devices=2, progress=False)
+    assert len(two.metadata["devices"]) == 2
+    for column, values in results.columns.items():
+        np.testing.assert_array_equal(two.columns[column], values, err_msg=column)
     out = tmp_path / "sweep"
     other = jd.run_sweep(spec(BASE + VARIANTS), out, chunk_size=7, devices=1, progress=False)
     for column, values in results.columns.items():
