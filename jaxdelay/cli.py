@@ -299,22 +299,31 @@ def _write_sweep_figures(results, out_dir: Path, out: TextIO) -> None:
     from jaxdelay import plots
 
     figures = []
-    if len(results.grid_axes) >= 2:
-        figures.append(("settle_heatmap.png", plots.plot_grid_heatmap(results, "settle_median")))
-        figures.append(("failure_heatmap.png", plots.plot_grid_heatmap(results, "failure_rate")))
-    figures.append(("outcome_rates.png", plots.plot_outcome_rates(results)))
+    # With variants, each variant's rows are a sweep of their own: one set of figures each.
+    for name in results.variant_names or [None]:
+        rows = results if name is None else results.variant(name)
+        suffix = "" if name is None else f"_{name}"
+        if len(results.grid_axes) >= 2:
+            figures.append((f"settle_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "settle_median")))
+            figures.append((f"failure_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "failure_rate")))
+        figures.append((f"outcome_rates{suffix}.png", plots.plot_outcome_rates(rows)))
     for name, (fig, _axes) in figures:
         print(f"wrote {plots.save(fig, out_dir / name)}", file=out)
 
 
 def _report(results, out: TextIO) -> None:
     meta = results.metadata
+    names = results.variant_names
+    rows = f"{len(results) // len(names)} draws x {len(names)} variants" if names else f"{len(results)} draws"
     print(
-        f"{len(results)} draws x {meta.get('n_steps')} steps, seed {meta.get('seed')}, {meta.get('precision')}, "
+        f"{rows} x {meta.get('n_steps')} steps, seed {meta.get('seed')}, {meta.get('precision')}, "
         f"{len(meta.get('devices', []))} device(s), {meta.get('wall_time_s')} s",
         file=out,
     )
-    print(results.summary(), file=out)
+    for name in names or [None]:
+        if name is not None:
+            print(f"\nvariant {name!r}:", file=out)
+        print(results.summary(variant=name), file=out)
 
 
 def _run_sweep(args, out: TextIO, err: TextIO) -> int:
@@ -370,6 +379,41 @@ def _run_merge(args, out: TextIO, err: TextIO) -> int:
     _report(results, out)
     print(f"wrote {args.dir / 'results.npz'}", file=out)
     _write_sweep_figures(results, args.dir, out)
+    return 0
+
+
+# --- jaxdelay compare ------------------------------------------------------------------------------------
+
+
+def _add_compare(subparsers) -> None:
+    from jaxdelay.study.compare import DEFAULT_METRIC
+
+    cmd = subparsers.add_parser(
+        "compare",
+        help="paired comparisons of a sweep's [[variants]] on common draws",
+        description="Per variant and grid cell, against the baseline variant: the median paired difference of a "
+        "metric with its exact 95% sign-test interval, the shares of draws better / same / worse, and McNemar's "
+        "exact test of failure. Writes compare_METRIC.json and compare_METRIC.png into DIR.",
+    )
+    cmd.add_argument("dir", type=Path, help="a sweep's output directory (with results.npz)")
+    cmd.add_argument("--metric", default=DEFAULT_METRIC, help=f"the column compared (default: {DEFAULT_METRIC})")
+    cmd.add_argument("--baseline", default=None, help="the baseline variant's name (default: the first variant)")
+    cmd.set_defaults(run=_run_compare)
+
+
+def _run_compare(args, out: TextIO, err: TextIO) -> int:
+    import json
+
+    from jaxdelay import plots
+    from jaxdelay.study.results import load_results
+
+    comparison = load_results(args.dir / "results.npz").compare(args.metric, args.baseline)
+    print(comparison, file=out)
+    path = args.dir / f"compare_{args.metric}.json"
+    path.write_text(json.dumps(comparison.to_dict(), indent=1) + "\n")
+    print(f"wrote {path}", file=out)
+    fig, _ = plots.plot_comparison(comparison)
+    print(f"wrote {plots.save(fig, args.dir / f'compare_{args.metric}.png')}", file=out)
     return 0
 
 
@@ -559,7 +603,7 @@ def _run_sobol(args, out: TextIO, err: TextIO) -> int:
 
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify, _add_worst, _add_sobol)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_compare, _add_falsify, _add_worst, _add_sobol)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,6 +23,7 @@ import numpy as np
 
 from jaxdelay._validate import common_length
 from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.compare import DEFAULT_METRIC, compare
 from jaxdelay.study.summary import SUMMARY_KEYS, Summary, summarize
 
 __all__ = ["Results", "load_results"]
@@ -426,6 +427,11 @@ class Results:
         if name not in names:
             raise ValueError(f"variant must be one of {list(names)}, got {name!r}")
         return self.select(self.columns["variant"] == names.index(name))
+
+    def compare(self, metric: str = DEFAULT_METRIC, baseline: str | None = None, confidence: float = 0.95):
+        """Paired comparisons of the variants against ``baseline`` (default: the first) on common draws:
+        ``jaxdelay.study.compare.compare``."""
+        return compare(self, metric, baseline, confidence)
 
     def summary(self, confidence: float = 0.95, variant: str | None = None) -> Summary:
         """Outcome rates with Wilson intervals and settling / peak-ratio quantiles, overall and per grid cell

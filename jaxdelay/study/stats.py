@@ -1,4 +1,5 @@
-"""Small statistics for sweep summaries: Wilson score intervals and a quantile that admits "no data".
+"""Small statistics for sweep summaries: Wilson score intervals, a quantile that admits "no data", and the
+exact paired tests of a comparison on common draws (the sign-test interval of a median, McNemar's test).
 
 Plain numpy and the standard library (no scipy). Neither function ever returns NaN or emits a numpy
 warning: an undefined quantity is reported as ``None`` (quantile of no values) or by the documented
@@ -7,13 +8,14 @@ convention (Wilson interval of 0 trials is ``(0, 1)``, i.e. nothing is known).
 
 from __future__ import annotations
 
+import math
 from statistics import NormalDist
 
 import numpy as np
 
 from jaxdelay._validate import non_negative_int
 
-__all__ = ["quantile", "wilson_interval"]
+__all__ = ["binomial_cdf_half", "mcnemar_exact", "median_interval", "quantile", "wilson_interval"]
 
 
 def wilson_interval(successes, n, confidence=0.95):
@@ -85,3 +87,50 @@ def quantile(values, q) -> float | None:
     if arr.size == 0:
         return None
     return float(np.quantile(arr, q))
+
+
+def binomial_cdf_half(k: int, n: int) -> float:
+    """``P(B <= k)`` for ``B ~ Binomial(n, 1/2)``, exactly (integer sums of binomial coefficients); 0 for
+    ``k < 0``, 1 for ``k >= n``."""
+    n = int(non_negative_int("n", n))
+    if k < 0:
+        return 0.0
+    if k >= n:
+        return 1.0
+    return sum(math.comb(n, i) for i in range(int(k) + 1)) / 2**n
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """McNemar's exact test (two-sided) of paired binary outcomes: ``b`` pairs where only the first fails,
+    ``c`` where only the second does. Under "no difference" each of the ``b + c`` discordant pairs falls
+    either way with probability 1/2, so the p-value is ``min(1, 2 P(B <= min(b, c)))``,
+    ``B ~ Binomial(b + c, 1/2)``; 1 when there is no discordant pair."""
+    b, c = int(non_negative_int("b", b)), int(non_negative_int("c", c))
+    return min(1.0, 2.0 * binomial_cdf_half(min(b, c), b + c)) if b + c else 1.0
+
+
+def median_interval(values, confidence: float = 0.95) -> tuple[float | None, float | None, float]:
+    """The distribution-free interval for the median of ``values`` from order statistics (the sign test's
+    interval): ``(x_(k), x_(n+1-k))`` in 1-based sorted order with the largest ``k`` such that
+    ``P(B <= k - 1) <= (1 - confidence) / 2`` for ``B ~ Binomial(n, 1/2)``.
+
+    Returns ``(low, high, achieved)``: ``achieved = 1 - 2 P(B <= k - 1)`` is the exact coverage, at least
+    ``confidence`` (discreteness makes it larger). With too few values for any such ``k`` (n <= 5 at 95 %)
+    the interval is ``(None, None)`` with ``achieved`` 0: nothing is known at that confidence.
+    """
+    arr = np.sort(np.asarray(values, dtype=np.float64))
+    if arr.ndim != 1 or not np.all(np.isfinite(arr)):
+        raise ValueError("values must be a 1-D array of finite numbers")
+    conf = float(confidence)
+    if not 0.0 < conf < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    n, alpha = arr.size, (1.0 - conf) / 2.0
+    # P(B <= k) accumulated exactly in integers (one binomial coefficient per step, not a sum per k).
+    k, term, below, total = 0, 1, 1, 2**n  # term = C(n, k), below = sum_{i <= k} C(n, i)
+    while k + 1 <= n // 2 and below / total <= alpha:  # P(B <= k) <= alpha: k + 1 is admissible
+        k += 1
+        term = term * (n - k + 1) // k
+        below += term
+    if k == 0:
+        return None, None, 0.0
+    return float(arr[k - 1]), float(arr[n - k]), 1.0 - 2 * (below - term) / total
