@@ -33,6 +33,7 @@ from jaxdelay.model import paper  # noqa: E402
 from jaxdelay.model.config import NominalTheta0, RegulatorConfig  # noqa: E402
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
 from jaxdelay.options import Options, Scenario  # noqa: E402
+from jaxdelay.study.compare import Comparison  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
 from jaxdelay.study.results import Results, load_results  # noqa: E402
 from jaxdelay.study.sobol import SobolResult, sobol  # noqa: E402
@@ -43,6 +44,7 @@ from jaxdelay.study.sweep import run_sweep  # noqa: E402
 
 __all__ = [
     "OUTCOMES",
+    "Comparison",
     "DiscretePlant",
     "NominalTheta0",
     "Options",
