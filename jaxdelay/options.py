@@ -37,12 +37,13 @@ PROJECTIONS = ("paper", "metric")
 #: (``jaxdelay.model.rls_ud``), equal in exact arithmetic and positive definite by construction.
 RLS_FORMS = ("covariance", "ud")
 #: What closes the loop (``jaxdelay.loop.controllers``); the first is the default.
-CONTROLLERS = ("paper", "oracle", "fixed_delay_rls")
+CONTROLLERS = ("paper", "oracle", "fixed_delay_rls", "multi_model")
 #: Which of ``Options``' fields each controller has; another field at a non-default value is an error.
 CONTROLLER_OPTIONS = {
     "paper": ("projection", "rls", "project_theta0"),
     "oracle": (),
     "fixed_delay_rls": ("rls", "project_theta0"),
+    "multi_model": ("project_theta0",),
 }
 #: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift and
 #: a delay change; each is compiled in only when a scenario has it.

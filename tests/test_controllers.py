@@ -184,7 +184,7 @@ def test_sweep_controllers_are_chunk_size_invariant(controller):
         (dict(d_hat=0), "d_hat applies to controller = 'fixed_delay_rls' only"),
         (
             dict(controller="fixed_delay_rls", d_hat=5),
-            r"d_hat must be \"p\" or a whole number in \[0, smallest p = 4\]",
+            r"d_hat must be \"p\", \"d\" or a whole number in \[0, smallest p = 4\]",
         ),
         (dict(controller="fixed_delay_rls", d_hat="q"), "d_hat must be"),
         (dict(controller="fixed_delay_rls", d_hat=-1), "d_hat must be a whole number >= 0"),

@@ -38,6 +38,16 @@ two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, th
     ``project_theta0 = False``), its covariance ``P0 I_3``, and it adapts for ``k > k0``, as the paper's
     regulator does.
 
+``multi_model``
+    The classical alternative when the delay is unknown: a bank of ``p + 1`` known-delay estimators, the
+    3-parameter RLS of ``fixed_delay_rls`` with ``d_hat = 0 .. p``, all fed the applied input; at each step
+    the certainty-equivalent law of one of them is applied: the one whose exponentially weighted a priori
+    prediction error ``J_j = lambda J_j + e_j^2`` is smallest, switching only when another model's index is
+    smaller by the hysteresis factor ``(1 + h) J_j < J_i`` (``MULTI_MODEL_FORGETTING`` lambda = 0.9,
+    ``MULTI_MODEL_HYSTERESIS`` h = 0.1: choices of this package). Multiple-model adaptive control with
+    switching in the sense of Narendra & Balakrishnan (IEEE TAC 1997) and Morse's supervisory control; it
+    starts with the model that assumes the bound, ``d_hat = p``. The (18) is the covariance form.
+
 ``ControlInfo`` feeds the metrics: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state
 ``z_k`` for the others; ``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true
 theta; ``fixed_delay_rls`` places its 3 estimates at ``phi``, ``psi_{d_hat}``, ``psi_{d_hat+1}``), so
@@ -54,12 +64,21 @@ import jax
 import jax.numpy as jnp
 
 from jaxdelay.loop.batching import gather
-from jaxdelay.loop.state import ControlInfo, FixedDelayState, OracleState, RegulatorState
+from jaxdelay.loop.state import ControlInfo, FixedDelayState, MultiModelState, OracleState, RegulatorState
 from jaxdelay.model import regulator as reg
 from jaxdelay.model import rls_ud
 from jaxdelay.model.metric_projection import project_metric
 
-__all__ = ["CONTROLLERS", "Controller", "covariance", "predict", "regulator_init", "regulator_step"]
+__all__ = [
+    "CONTROLLERS",
+    "MULTI_MODEL_FORGETTING",
+    "MULTI_MODEL_HYSTERESIS",
+    "Controller",
+    "covariance",
+    "predict",
+    "regulator_init",
+    "regulator_step",
+]
 
 
 class Controller(NamedTuple):
@@ -256,32 +275,113 @@ def _fixed_init(params, start, stress, scenario, memory):
     )
 
 
-def _fixed_step(params, stress, scenario, state, x_seen, k):
-    error = x_seen - reg.ordered_dot(state.theta, state.regressor)  # prediction error of the 3-parameter model
-    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](
-        state.theta, state.P, state.regressor, error
-    )  # (17) w/o L, (18)
+def _estimate(params, scenario, theta, P, regressor, x_seen, k):
+    """One step of the 3-parameter estimator of ``fixed_delay_rls``: (17) without L and (18) on the a priori
+    prediction error, ``phi_hat`` guarded at ``phi_min``, held for ``k <= k0``.
+
+    Returns ``(theta_k, P_k, error, phi guard acted)``."""
+    error = x_seen - reg.ordered_dot(theta, regressor)  # prediction error of the 3-parameter model
+    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](theta, P, regressor, error)  # (17) w/o L, (18)
     adapt = k > params.k0
     phi_hat = jnp.maximum(theta_rls[0], params.phi_min)
     guarded_phi = phi_hat != theta_rls[0]
-    theta = jnp.where(adapt, jnp.concatenate([phi_hat[None], theta_rls[1:]]), state.theta)
-    P = _where(adapt, P_rls, state.P)
+    theta_new = jnp.where(adapt, jnp.concatenate([phi_hat[None], theta_rls[1:]]), theta)
+    return theta_new, _where(adapt, P_rls, P), error, adapt & guarded_phi
+
+
+def _certainty_equivalent(params, theta, d_hat, x_seen, u_past):
+    """The oracle's law with estimates ``theta = [phi, gamma1, gamma2]`` and delay ``d_hat``: ``(u, z, guard
+    on the denominator acted)``."""
     phi_hat, g1_hat, g2_hat = theta[0], theta[1], theta[2]
     floor = jnp.minimum(params.phi_min, 1.0) * params.gamma_min
     denominator = phi_hat * g1_hat + g2_hat
-    guarded_den = denominator < floor
-    z = predict(phi_hat, g1_hat, g2_hat, stress.d_hat, x_seen, state.u_past)
-    u = -phi_hat * z / jnp.maximum(denominator, floor)
+    z = predict(phi_hat, g1_hat, g2_hat, d_hat, x_seen, u_past)
+    return -phi_hat * z / jnp.maximum(denominator, floor), z, denominator < floor
+
+
+def _regressor(x_seen, history, d_hat):
+    """``[x_k, u_{k-d_hat}, u_{k-d_hat-1}]`` from ``history = [u_k, u_{k-1}, ...]``."""
+    return jnp.stack([x_seen, gather(history, d_hat), gather(history, d_hat + 1)])
+
+
+def _fixed_step(params, stress, scenario, state, x_seen, k):
+    theta, P, _, guarded_phi = _estimate(params, scenario, state.theta, state.P, state.regressor, x_seen, k)
+    u, z, guarded_den = _certainty_equivalent(params, theta, stress.d_hat, x_seen, state.u_past)
     history = _shift(u, state.u_past)
-    regressor = jnp.stack([x_seen, gather(history, stress.d_hat), gather(history, stress.d_hat + 1)])
     info = ControlInfo(
         eta=z,
         eta_hat=z,
-        theta_hat=_theta_coordinates(phi_hat, g1_hat, g2_hat, stress.d_hat, params.mask),
+        theta_hat=_theta_coordinates(theta[0], theta[1], theta[2], stress.d_hat, params.mask),
         V=jnp.zeros_like(z),
-        projected=(adapt & guarded_phi) | guarded_den,
+        projected=guarded_phi | guarded_den,
     )
-    return FixedDelayState(theta=theta, P=P, regressor=regressor, u_past=history), u, info
+    state = FixedDelayState(theta=theta, P=P, regressor=_regressor(x_seen, history, stress.d_hat), u_past=history)
+    return state, u, info
+
+
+# --- multi_model ---------------------------------------------------------------------------------------
+
+#: ``multi_model``'s forgetting factor of the prediction-error index ``J_j = lambda J_j + e_j^2``, and its
+#: hysteresis: it switches from model i to the best model j only when ``(1 + h) J_j < J_i``. Choices of this
+#: package (the switching literature leaves both to the designer), not the paper's.
+MULTI_MODEL_FORGETTING = 0.9
+MULTI_MODEL_HYSTERESIS = 0.1
+
+
+def _delays(x, n_models):
+    """``[0, 1, .., n_models - 1]`` as per-model delays of the batch shape of ``x``: shape ``(M, *x.shape)``."""
+    return jnp.broadcast_to(jnp.arange(n_models).reshape(-1, *([1] * jnp.ndim(x))), (n_models, *jnp.shape(x)))
+
+
+def _multi_init(params, start, stress, scenario, memory):
+    del stress
+    x0 = jnp.asarray(start.x0, start.theta0.dtype)
+    theta0 = start.theta0
+    n_models = theta0.shape[0] - 2  # d_hat = 0 .. p_max
+    d = _delays(x0, n_models)
+    psi = jnp.stack([theta0[1:-1], theta0[2:]], axis=1)  # model j starts from psi_j, psi_{j+1} of theta0
+    phi = jnp.broadcast_to(theta0[0], d.shape)
+    if scenario.options.project_theta0:
+        phi = jnp.maximum(phi, params.phi_min)
+    theta = jnp.concatenate([phi[:, None], psi], axis=1)  # (M, 3, ...)
+    batch_axes = (1,) * x0.ndim
+    P = jnp.broadcast_to(start.P0[0, 0] * jnp.eye(3).reshape(1, 3, 3, *batch_axes), (n_models, 3, 3, *x0.shape))
+    p = jnp.sum(params.mask, axis=0).astype(d.dtype) - 3  # the draw's own bound
+    return MultiModelState(
+        theta=theta,
+        P=P,
+        regressor=jnp.zeros_like(theta),
+        index=jnp.zeros((n_models, *x0.shape), x0.dtype),
+        active=p,  # start with the model that assumes the bound, d_hat = p
+        u_past=jnp.zeros((memory, *x0.shape), x0.dtype),
+    )
+
+
+def _multi_step(params, stress, scenario, state, x_seen, k):
+    del stress
+    n_models = state.theta.shape[0]
+    delays = _delays(x_seen, n_models)
+    bank = jax.vmap(lambda th, P, r: _estimate(params, scenario, th, P, r, x_seen, k))
+    theta, P, error, guarded_phi = bank(state.theta, state.P, state.regressor)
+    p = jnp.sum(params.mask, axis=0).astype(delays.dtype) - 3
+    index = MULTI_MODEL_FORGETTING * state.index + error * error
+    ranked = jnp.where(delays <= p, index, jnp.inf)  # only the models d_hat = 0 .. p of this draw
+    best = jnp.argmin(ranked, axis=0)
+    current = gather(ranked, state.active)
+    active = jnp.where((1.0 + MULTI_MODEL_HYSTERESIS) * gather(ranked, best) < current, best, state.active)
+    chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
+    u, z, guarded_den = _certainty_equivalent(params, chosen, active, x_seen, state.u_past)
+    history = _shift(u, state.u_past)
+    regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
+    info = ControlInfo(
+        eta=z,
+        eta_hat=z,
+        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, params.mask),
+        V=jnp.zeros_like(z),
+        projected=gather(guarded_phi, active) | guarded_den,
+    )
+    state = MultiModelState(theta=theta, P=P, regressor=regressor, index=index, active=active, u_past=history)
+    return state, u, info
 
 
 #: Every controller by name, in ``jaxdelay.options.CONTROLLERS`` order (tests/test_layout.py checks they agree).
@@ -291,5 +391,6 @@ CONTROLLERS = {
         Controller("paper", _paper_init, _paper_step),
         Controller("oracle", _oracle_init, _oracle_step),
         Controller("fixed_delay_rls", _fixed_init, _fixed_step),
+        Controller("multi_model", _multi_init, _multi_step),
     )
 }

@@ -17,6 +17,7 @@ __all__ = [
     "DrawParams",
     "FixedDelayState",
     "LoopState",
+    "MultiModelState",
     "OracleState",
     "PlantState",
     "RegulatorState",
@@ -89,6 +90,17 @@ class FixedDelayState(NamedTuple):
     theta: jax.Array  # shape=(3,): [phi_hat, gamma1_hat, gamma2_hat]_{k-1}, phi_hat guarded
     P: object  # P_{k-1} of (18) for the 3-parameter model, shape (3, 3); for rls="ud" its factors
     regressor: jax.Array  # shape=(3,): [x_{k-1}, u_{k-1-d_hat}, u_{k-2-d_hat}] (0 before step 1)
+    u_past: jax.Array  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded
+
+
+class MultiModelState(NamedTuple):
+    """What ``multi_model`` carries: ``M = p_max + 1`` estimators of ``fixed_delay_rls``'s kind, ``d_hat = j``."""
+
+    theta: jax.Array  # shape=(M, 3): each model's [phi_hat, gamma1_hat, gamma2_hat]_{k-1}
+    P: jax.Array  # shape=(M, 3, 3): each model's P_{k-1} of (18)
+    regressor: jax.Array  # shape=(M, 3): [x_{k-1}, u_{k-1-j}, u_{k-2-j}] of model j
+    index: jax.Array  # shape=(M,): J_j, the exponentially weighted squared prediction error
+    active: jax.Array  # shape=(), int: the model whose law is applied
     u_past: jax.Array  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded
 
 
