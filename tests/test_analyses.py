@@ -30,6 +30,7 @@ SCRIPTS = (
     "baselines",
     "stresses",
     "projection_fix",
+    "cost_of_the_bound",
 )
 
 
