@@ -43,6 +43,14 @@ class UsageError(Exception):
     """A bad command line, already formatted as ``prog: error: message``."""
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: ...)" to an option's help only where the help does not already state its default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        return text if "default" in text else super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
     """An ArgumentParser that raises ``UsageError`` instead of printing usage and exiting.
 
@@ -108,7 +116,7 @@ def _add_paper(subparsers) -> None:
             "settling step, peak |x|, peak |u| and final |x| per case, and write six PNG figures "
             "fig2_eta_p5_d5.png .. fig7_x_p10.png."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/paper"), help="directory for the figures")
     cmd.add_argument("--steps", type=_whole_number_at_least(1), default=400, help="horizon in steps")
@@ -218,7 +226,7 @@ def _add_sweep(subparsers) -> None:
             "regulator, and write DIR/results.npz, a settling-time heatmap and an outcome-rate plot. Finished "
             "chunks are saved as they complete, so an interrupted sweep continues with --resume."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
@@ -251,6 +259,13 @@ def _add_sweep(subparsers) -> None:
     group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
     group.add_argument("--num-processes", type=_whole_number_at_least(1), help="processes in the run")
     group.add_argument("--process-id", type=_whole_number_at_least(0), help="this process's index")
+    cmd.add_argument(
+        "--by",
+        default=None,
+        metavar="COLUMN",
+        help="group the outcome-rate figure by this column, binned if it has many values, e.g. x0 or a "
+        "(default: p - d, or the first grid axis)",
+    )
     cmd.set_defaults(run=_run_sweep)
 
 
@@ -295,7 +310,7 @@ def _start_jax(args, default_devices: int | None) -> None:
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
 
 
-def _write_sweep_figures(results, out_dir: Path, out: TextIO) -> None:
+def _write_sweep_figures(results, out_dir: Path, out: TextIO, by: str | None = None) -> None:
     from jaxdelay import plots
 
     figures = []
@@ -306,12 +321,12 @@ def _write_sweep_figures(results, out_dir: Path, out: TextIO) -> None:
         if len(results.grid_axes) >= 2:
             figures.append((f"settle_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "settle_median")))
             figures.append((f"failure_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "failure_rate")))
-        figures.append((f"outcome_rates{suffix}.png", plots.plot_outcome_rates(rows)))
+        figures.append((f"outcome_rates{suffix}.png", plots.plot_outcome_rates(rows, by=by)))
     for name, (fig, _axes) in figures:
         print(f"wrote {plots.save(fig, out_dir / name)}", file=out)
 
 
-def _report(results, out: TextIO) -> None:
+def _report(results, out: TextIO, long: bool = False) -> None:
     meta = results.metadata
     names = results.variant_names
     rows = f"{len(results) // len(names)} draws x {len(names)} variants" if names else f"{len(results)} draws"
@@ -320,10 +335,14 @@ def _report(results, out: TextIO) -> None:
         f"{len(meta.get('devices', []))} device(s), {meta.get('wall_time_s')} s",
         file=out,
     )
+    from jaxdelay.study.summary import compact
+
     for name in names or [None]:
         if name is not None:
             print(f"\nvariant {name!r}:", file=out)
-        print(results.summary(variant=name), file=out)
+        summary = results.summary(variant=name)
+        short = None if long else compact(summary)
+        print(summary if short is None else short, file=out)
 
 
 def _run_sweep(args, out: TextIO, err: TextIO) -> int:
@@ -348,13 +367,16 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
         return 0
     _report(results, out)
     print(f"wrote {args.out / 'results.npz'}", file=out)
-    _write_sweep_figures(results, args.out, out)
+    _write_sweep_figures(results, args.out, out, args.by)
     return 0
 
 
 def _add_show(subparsers) -> None:
     cmd = subparsers.add_parser("show", help="print the summary of saved sweep results")
     cmd.add_argument("path", type=Path, help="a sweep's output directory or its results.npz")
+    cmd.add_argument(
+        "--long", action="store_true", help="the per-cell table with Wilson intervals and quantiles, not the grid"
+    )
     cmd.set_defaults(run=_run_show)
 
 
@@ -362,7 +384,7 @@ def _run_show(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay.study.results import load_results
 
     path = args.path / "results.npz" if args.path.is_dir() else args.path
-    _report(load_results(path), out)
+    _report(load_results(path), out, long=args.long)
     return 0
 
 
@@ -431,7 +453,7 @@ def _add_falsify(subparsers) -> None:
             "minimal counterexample and a spec that reproduces it. Exit code 0: every draw satisfies the "
             "requirement; 1: a counterexample was found; 2: a bad spec or requirement."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML): the region to search")
     cmd.add_argument(
@@ -491,7 +513,7 @@ def _add_worst(subparsers) -> None:
             "the worst plants with both values and a spec that reproduces the worst. Exit code 0 when the "
             "search ran, 2 for a bad spec or argument."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML): the box to search")
     cmd.add_argument("--objective", choices=tuple(OBJECTIVES), default="log_peak_ratio", help="what to maximise")
@@ -563,7 +585,7 @@ def _add_sobol(subparsers) -> None:
             "(not converged) and of log10(1 + settle step) (censored at the horizon where not converged). "
             "Writes DIR/sobol.json and the bar chart DIR/sobol.png. Needs SALib: pip install 'jaxdelay[gsa]'."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML) without [grid] or [sensitivity]")
     cmd.add_argument("--n", type=_power_of_two, default=1024, help="SALib's base sample size N, a power of 2")

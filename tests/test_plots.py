@@ -265,7 +265,7 @@ def test_outcome_rates_by_a_grid_axis(results):
 
 
 def test_outcome_rates_rejects_bad_by(results):
-    with pytest.raises(ValueError, match=r"by must be one of \['p - d', 'p', 'd'\], got 'q'"):
+    with pytest.raises(ValueError, match=r"by must be one of \['p - d', 'p', 'd'\] or a numeric column, got 'q'"):
         plots.plot_outcome_rates(results, by="q")
     bare = Results({"outcome": np.array([0, 2], dtype=np.int8), "settle_step": np.array([3, -1])})
     with pytest.raises(ValueError, match="grid axis or 'p' and 'd' columns"):

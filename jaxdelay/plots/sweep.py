@@ -123,7 +123,15 @@ def _bound_segments(yvals, xvals, x: str, y: str):
     return segments, sides
 
 
-def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, title=None, annotate=None):
+def _figure(ax, figsize):
+    """``(fig, ax)``: the given axes and their figure (to compose figures of one's own), or a new figure."""
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, title=None, annotate=None, ax=None):
     """One summary value per cell of two grid axes of a sweep, as a heatmap.
 
     Args:
@@ -138,6 +146,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
             the draws of all values of the others are pooled into each (y, x) cell (the summary is taken
             over the pooled draws, not averaged over cells), and the title says so.
         title: figure title (suptitle).
+        ax: draw into these matplotlib axes (a figure of one's own); default a new figure.
         annotate: write each cell's value in it; ``None`` = when neither axis has more than 15 values.
 
     Cells without a value (no converged draw for a settling step, no draws for a rate) are hatched grey,
@@ -172,8 +181,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         shown.mask = masked.mask  # the non-positive ones take the bottom colour, the missing ones stay masked
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
 
-    fig = Figure(figsize=_SWEEP_FIGSIZE, layout="constrained")
-    ax = fig.add_subplot()
+    fig, ax = _figure(ax, _SWEEP_FIGSIZE)
     # The missing cells are transparent in the image and show this hatched background.
     ax.add_patch(Rectangle((-0.5, -0.5), nx, ny, zorder=0, **_MISSING_STYLE))
     image = ax.imshow(shown, cmap=cmap, norm=norm, origin="lower", aspect="auto", interpolation="nearest", zorder=1)
@@ -262,15 +270,17 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     return fig, np.array([ax, cbar.ax])
 
 
-def plot_outcome_rates(results, *, by=None, title=None):
+def plot_outcome_rates(results, *, by=None, title=None, ax=None):
     """The share of each outcome (``jaxdelay.loop.metrics.OUTCOMES``) per value of one grouping, as stacked bars.
 
     Args:
         results: a ``jaxdelay.study.results.Results``.
         by: ``"p - d"`` (the delay bound minus the plant delay, per draw; offered when there are ``p``
             and ``d`` columns, and the default then; negative = delay beyond the bound, shaded), a grid
-            axis name, or ``"p"`` / ``"d"``. Default: ``"p - d"`` if available, else the first grid axis.
+            axis name, or any numeric column (binned into at most 8 quantile bins when it has more than
+            12 values). Default: ``"p - d"`` if available, else the first grid axis.
         title: figure title (suptitle).
+        ax: draw into these matplotlib axes (a figure of one's own); default a new figure.
 
     Counts come from the per-draw columns. The converged share (the bottom of each bar) carries its
     Wilson 95% interval (``jaxdelay.study.stats.wilson_interval``) and each bar is labelled with its number of
@@ -284,8 +294,7 @@ def plot_outcome_rates(results, *, by=None, title=None):
     rates = counts / np.maximum(n, 1)[:, None]
     xs = np.arange(groups.size)
 
-    fig = Figure(figsize=_RATES_FIGSIZE, layout="constrained")
-    ax = fig.add_subplot()
+    fig, ax = _figure(ax, _RATES_FIGSIZE)
     handles = []
     if by == "p - d" and np.any(groups < 0):
         beyond = Patch(facecolor="0.9", label="p - d < 0: delay beyond the bound")
@@ -326,7 +335,9 @@ def plot_outcome_rates(results, *, by=None, title=None):
     ax.set_ylim(0.0, 1.13 if many else 1.08)
     ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.grid(True, axis="y", alpha=0.3, zorder=0)
-    _category_ticks(ax.xaxis, groups.tolist(), max_labels=40)
+    # Binned columns are keyed by their bins' lower edges: three digits say enough.
+    labels = [float(f"{g:.3g}") for g in groups.tolist()] if groups.dtype.kind == "f" else groups.tolist()
+    _category_ticks(ax.xaxis, labels, max_labels=40)
     ax.tick_params(which="minor", length=0)
     ax.set_xlabel(_axis_label(by))
     ax.set_ylabel("fraction of draws")

@@ -16,11 +16,14 @@ from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.study.stats import quantile, wilson_interval
 
 __all__ = [
+    "BINS",
     "CELL_VALUES",
+    "GROUPS_MAX",
     "SUMMARY_KEYS",
     "CellGrid",
     "Summary",
     "cell_grid",
+    "compact",
     "group_keys",
     "outcome_counts",
     "summarize",
@@ -149,6 +152,43 @@ class Summary:
         return "\n".join([title, *lines])
 
 
+def compact(summary: Summary) -> str | None:
+    """The summary of a two-axis grid as one small table: the first axis down, the second across, each cell
+    ``converged % / median settle`` (``-`` where nothing converged); on a ``p`` x ``d`` grid the cells with
+    ``d > p`` (outside Assumption 1) are marked ``*``. None for any other grid (the full table serves)."""
+    if len(summary.grid_axes) != 2:
+        return None
+    (y, yvals), (x, xvals) = summary.grid_axes
+    beyond_bound = {y, x} == {"p", "d"}
+    cells = {row["cell"]: row for row in summary.rows[1:]}
+    table = [[f"{y} \\ {x}", *map(str, xvals)]]
+    for i, yv in enumerate(yvals):
+        line = [str(yv)]
+        for j, xv in enumerate(xvals):
+            row = cells[i * len(xvals) + j]
+            rate, settle = row["converged_rate"], row["settle_median"]
+            text = "-" if rate is None else f"{100 * rate:.0f}% / {'-' if settle is None else f'{settle:.0f}'}"
+            p, d = (yv, xv) if y == "p" else (xv, yv)
+            line.append(text + ("*" if beyond_bound and d > p else ""))
+        table.append(line)
+    widths = [max(len(line[j]) for line in table) for j in range(len(table[0]))]
+    lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)) for line in table]
+    overall = summary.rows[0]
+    head = (
+        f"All {overall['n']} draws: converged {_rate(overall, 'converged')}, median settle "
+        f"{_fmt(overall['settle_median'], '{:.1f}')} steps"
+        + (
+            f"; not settled {_rate(overall, 'not_settled')}, growing {_rate(overall, 'growing')}"
+            if "growing_count" in overall
+            else ""
+        )
+        + ". Per cell: converged % / median settling step of the "
+        "converged draws" + ("; * = d > p, outside Assumption 1" if beyond_bound else "") + " (per-cell table "
+        "with intervals: jaxdelay show --long)"
+    )
+    return "\n".join([head, *lines])
+
+
 def _rate(row: dict, name: str) -> str:
     rate = row[f"{name}_rate"]
     return (
@@ -243,24 +283,45 @@ def group_keys(results, by=None):
     """``(by, key per draw)``: the grouping ``outcome_counts`` uses.
 
     ``by`` is ``"p - d"`` (offered when there are ``p`` and ``d`` columns, and the default then), a grid
-    axis name, or ``"p"`` / ``"d"``; default: ``"p - d"`` if available, else the first grid axis.
+    axis name, or any numeric column; default: ``"p - d"`` if available, else the first grid axis. A column
+    with more than ``GROUPS_MAX`` distinct values is binned into at most ``BINS`` quantile bins, each draw
+    keyed by the lower edge of its bin.
     """
     cols = results.columns
     names = [name for name, _ in results.grid_axes]
     allowed = (["p - d"] if "p" in cols and "d" in cols else []) + names
     allowed += [c for c in ("p", "d") if c in cols and c not in names]
+    if by is not None and by not in allowed and by in cols and _numeric(cols[by]):
+        return by, _binned(np.asarray(cols[by]))
     if by is None:
         if not allowed:
             raise ValueError("grouping the draws needs a grid axis or 'p' and 'd' columns")
         by = allowed[0]
     if by not in allowed:
-        raise ValueError(f"by must be one of {allowed}, got {by!r}")
+        raise ValueError(f"by must be one of {allowed} or a numeric column, got {by!r}")
     if by == "p - d":
         return by, cols["p"] - cols["d"]
     if by in names:
         position = np.unravel_index(cols["cell"], _shape(results.grid_axes))
         return by, np.asarray(results.grid_axes[names.index(by)][1])[position[names.index(by)]]
     return by, cols[by]
+
+
+#: ``group_keys`` bins a column with more distinct values than this into ``BINS`` quantile bins.
+GROUPS_MAX, BINS = 12, 8
+
+
+def _numeric(column) -> bool:
+    return column.dtype != np.bool_ and np.issubdtype(column.dtype, np.number)
+
+
+def _binned(values: np.ndarray) -> np.ndarray:
+    """Each value's bin, keyed by its lower edge: at most ``BINS`` quantile bins when there are more than
+    ``GROUPS_MAX`` distinct values, else the values themselves."""
+    if np.unique(values).size <= GROUPS_MAX:
+        return values
+    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, BINS + 1))[:-1])
+    return edges[np.searchsorted(edges, values, side="right") - 1]
 
 
 def outcome_counts(results, by=None):

@@ -10,6 +10,7 @@ directory for the whole sweep), so an interrupted sweep continues with ``resume=
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 from datetime import UTC, datetime
 
@@ -147,8 +148,11 @@ def run_sweep(
                 todo.append(chunk)
             else:
                 columns.place(part.columns)
+        # To a log file (stderr not a terminal), every redraw would be a line: one every 30 s there.
+        interactive = sys.stderr.isatty()
         bar = held.enter_context(
             tqdm(
+                mininterval=0.1 if interactive else 30.0,
                 total=draws_here,
                 unit="draw",
                 disable=not progress,
