@@ -60,13 +60,17 @@ def spec(seed: int, size: dict) -> dict:
     }
 
 
+def within_bound(columns) -> np.ndarray:
+    """Whether each row's cell has d <= p (the cell's p: a told variant's p column is d)."""
+    return columns["d"] <= np.array(PS)[columns["cell"] // len(DS)]
+
+
 def failure_by_variant(results) -> dict:
     out = {}
     for name in results.variant_names:
         rows = results.variant(name)
         failed = rows.columns["outcome"] != C.CONVERGED
-        within = rows.columns["d"] <= np.array([PS[int(c) // len(DS)] for c in rows.columns["cell"]])
-        out[name] = {"all": C.rate_of(failed), "d<=p": C.rate_of(failed[within])}
+        out[name] = {"all": C.rate_of(failed), "d<=p": C.rate_of(failed[within_bound(rows.columns)])}
     return out
 
 
@@ -125,6 +129,12 @@ def main(argv=None):
         if metric == "excess_settle":
             fig, _ = plots.plot_comparison(comparison)
             run.figure(fig, "cost_of_the_bound_excess_settle.png")
+    inside = results.select(within_bound(results.columns))  # Assumption 1 holds for every variant
+    for metric in METRICS:
+        for name, row in overall(inside.compare(metric, baseline="paper")).items():
+            text = f"median {row['median']} [{row['low']}, {row['high']}]" if row["median"] is not None else "-"
+            text += f"; failure {row['fail']:.4f} vs {row['fail_baseline']:.4f}, McNemar p = {row['mcnemar_p']:.3g}"
+            run.report(f"d <= p: {name} - paper: {metric}", row, text + f" (b {row['b']}, c {row['c']})")
     switching = results.compare("excess_settle", baseline="multi_model")
     row = overall(switching)["paper"]
     run.report("paper - multi_model: excess_settle", row, f"median {row['median']} [{row['low']}, {row['high']}]")
