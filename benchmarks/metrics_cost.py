@@ -4,6 +4,9 @@ timed alternately in one process on the same draws, medians of the repeats.
 
     python benchmarks/metrics_cost.py                 # p 5 and 10, 4096 draws, 500 steps, 7 repeats
     python benchmarks/metrics_cost.py --quick         # p 5, 1024 draws, 200 steps, 3 repeats
+
+It also times a sweep with k [[variants]] against the k sweeps of one variant each (same draws, compiled
+before timing, medians): the ratio says whether k variants cost k times one, not more.
 """
 
 from __future__ import annotations
@@ -50,6 +53,33 @@ def measure(p: int, n_draws: int, n_steps: int, repeats: int) -> dict:
     return {"p": p, "without_ns": 1e9 * without / steps, "with_ns": 1e9 * with_ / steps, "ratio": with_ / without}
 
 
+VARIANTS = [
+    {"name": "paper"},
+    {"name": "told_d", "p": "d"},
+    {"name": "known_delay", "controller": "fixed_delay_rls", "d_hat": "d"},
+    {"name": "oracle", "controller": "oracle"},
+]
+
+
+def variants_cost(p: int, n_draws: int, n_steps: int, repeats: int) -> dict:
+    base = spec_dict(p, n_draws, n_steps)
+    together = jd.SweepSpec.from_dict({**base, "variants": VARIANTS})
+    alone = [jd.SweepSpec.from_dict({**base, "variants": [v]}) for v in VARIANTS]
+
+    def timed(spec):
+        start = time.perf_counter()
+        jd.run_sweep(spec, progress=False)
+        return time.perf_counter() - start
+
+    for spec in (together, *alone):
+        timed(spec)  # compile
+    t_together, t_alone = [], []
+    for _ in range(repeats):
+        t_together.append(timed(together))
+        t_alone.append(sum(timed(spec) for spec in alone))
+    return {"together": statistics.median(t_together), "alone": statistics.median(t_alone)}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="p 5, 1024 draws, 200 steps, 3 repeats")
@@ -61,6 +91,11 @@ def main(argv=None):
     for p in ps:
         r = measure(p, n_draws, n_steps, repeats)
         print(f"{r['p']:<3} {r['without_ns']:>20.2f} {r['with_ns']:>7.2f} {r['ratio']:>9.3f}")
+    v = variants_cost(ps[0], n_draws, n_steps, repeats)
+    print(
+        f"{len(VARIANTS)} variants in one sweep: {v['together']:.2f} s; the {len(VARIANTS)} one-variant sweeps: "
+        f"{v['alone']:.2f} s; ratio {v['together'] / v['alone']:.3f} (p = {ps[0]})"
+    )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,9 @@ Rates and costs (``MetricSettings.rates``, on by default):
   count it), so the column is a lower bound there; it can be negative by a step or two (the oracle is
   deadbeat on the delay-free state (8), not on x).
 
-The accumulator is ``init(x0, scenario, theta_true)``, ``update(acc, info, k, threshold, params, settings, clipped)``
-once per step, and ``finish(acc, x0, n_steps, params, scenario)``: ``jaxdelay.loop.kernel.rollout_metrics``
+The accumulator is ``init(x0, scenario, theta_true, settings)``, ``update(acc, info, k, threshold, params,
+settings, clipped, rate_start)`` once per step, and ``finish(acc, x0, n_steps, params, scenario, threshold,
+history_length)``: ``jaxdelay.loop.kernel.rollout_metrics``
 folds them into the scan, and any other rollout can too.
 """
 
@@ -84,6 +85,7 @@ __all__ = [
     "RateSums",
     "finish",
     "init",
+    "oracle_settle_step",
     "rate_window_start",
     "settle_threshold",
     "theta_error",
@@ -140,8 +142,6 @@ class RateSums(NamedTuple):
     s_y: jax.Array  # shape=(), float: sum of (log10 |x_k| - y_first) over the window
     s_ky: jax.Array  # shape=(), float: sum of (k - start) (log10 |x_k| - y_first)
     effort: jax.Array  # shape=(), float: sum of u_k^2
-    oracle_power: jax.Array  # shape=(), float: phi^min(k, d + 1) x0
-    oracle_violation: jax.Array  # shape=(), int: the oracle's last step above the settling threshold, or -1
 
 
 def settle_threshold(x0, settings: MetricSettings):
@@ -157,7 +157,7 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
     rate = None
     if settings is not None and settings.rates:
         x0 = jnp.asarray(x0, zero_f.dtype)
-        rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f, x0, zero_i - 1)
+        rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f)
     return Accumulator(
         alive=~false,
         diverge_step=zero_i - 1,
@@ -209,13 +209,11 @@ def update(
         V_prev=jnp.where(normal, info.V, acc.V_prev),
         theta_hat=jnp.where(normal, info.theta_hat, acc.theta_hat),
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
-        rate=None
-        if acc.rate is None
-        else _update_rates(acc.rate, info, k, normal, abs_x, threshold, params, rate_start),
+        rate=None if acc.rate is None else _update_rates(acc.rate, info, k, normal, abs_x, rate_start),
     )
 
 
-def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, threshold, params, rate_start) -> RateSums:
+def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, rate_start) -> RateSums:
     """Fold step k into the rate sums; ``normal``: the step is before the divergence step."""
     in_range = normal & (k >= rate_start)
     below = abs_x <= RATE_FLOOR
@@ -223,13 +221,6 @@ def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, threshold, para
     y = jnp.log10(jnp.where(counts, abs_x, 1.0))  # the where keeps log10(0) out of every branch
     y_first = jnp.where(counts & (r.steps == 0), y, r.y_first)
     dy = jnp.where(counts, y - y_first, 0.0)
-    # The oracle's x_k in closed form (module docstring); a NaN (phi gamma1 + gamma2 = 0) violates.
-    d = params.d
-    oracle_x = jnp.where(
-        k <= d,
-        r.oracle_power,
-        jnp.where(k == d + 1, r.oracle_power * params.gamma2 / (params.phi * params.gamma1 + params.gamma2), 0.0),
-    )
     return RateSums(
         steps=r.steps + counts,
         closed=r.closed | (in_range & below),
@@ -237,13 +228,34 @@ def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, threshold, para
         s_y=r.s_y + dy,
         s_ky=r.s_ky + r.steps * dy,
         effort=r.effort + jnp.where(normal, info.u * info.u, 0.0),
-        oracle_power=jnp.where(k <= d, r.oracle_power * params.phi, r.oracle_power),
-        oracle_violation=jnp.where(~(jnp.abs(oracle_x) <= threshold), k, r.oracle_violation),
     )
 
 
-def finish(acc: Accumulator, x0, n_steps: int, params, scenario) -> dict[str, jax.Array]:
-    """The per-draw metric columns from the final accumulator."""
+def oracle_settle_step(x0, params, threshold, n_steps: int, history_length: int):
+    """The oracle's settling step on the draw's plant, from its trajectory in closed form (module docstring):
+    the last of the steps ``k <= d + 1`` above ``threshold``, plus one (``-1`` if that is the horizon). Run once
+    per draw after the scan (inside it, the same arithmetic cost 15-20 % of a step at p = 5), over the
+    ``min(history_length, n_steps)`` steps that can hold a violation (``history_length >= d + 2``); a NaN
+    (``phi gamma1 + gamma2 = 0``) violates."""
+    d = params.d
+    denominator = params.phi * params.gamma1 + params.gamma2
+
+    def body(k, carry):
+        power, last = carry  # power = phi^min(k, d + 1) x0
+        x = jnp.where(k <= d, power, jnp.where(k == d + 1, power * params.gamma2 / denominator, 0.0))
+        last = jnp.where(~(jnp.abs(x) <= threshold), k, last)
+        return jnp.where(k <= d, power * params.phi, power), last
+
+    start = (jnp.asarray(x0, threshold.dtype), jnp.zeros(threshold.shape, jnp.int64) - 1)
+    _, last = jax.lax.fori_loop(0, min(history_length, n_steps), body, start)
+    return jnp.where(last + 1 < n_steps, last + 1, -1)
+
+
+def finish(
+    acc: Accumulator, x0, n_steps: int, params, scenario, threshold=None, history_length: int = 0
+) -> dict[str, jax.Array]:
+    """The per-draw metric columns from the final accumulator; with the rate sums, ``threshold`` (the settling
+    threshold) and ``history_length`` (the plant's, ``>= d + 2``) give the oracle's settling step."""
     settled_from = acc.last_violation + 1
     settle_step = jnp.where(acc.alive & (settled_from < n_steps), settled_from, -1)
     outcome = jnp.where(
@@ -276,11 +288,12 @@ def finish(acc: Accumulator, x0, n_steps: int, params, scenario) -> dict[str, ja
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
     if acc.rate is not None:
-        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params))
+        oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
+        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params, oracle))
     return {name: _finite(value) for name, value in out.items()}
 
 
-def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params) -> dict[str, jax.Array]:
+def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, oracle_settle) -> dict[str, jax.Array]:
     """The rate and cost columns (module docstring)."""
     r = acc.rate
     m = r.steps.astype(r.s_y.dtype)
@@ -288,8 +301,6 @@ def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params) 
     spread = jnp.where(defined, m * (m * m - 1.0) / 12.0, 1.0)  # sum of (k - mean k)^2 over the window
     slope = (r.s_ky - 0.5 * (m - 1.0) * r.s_y) / spread
     decay_rate = jnp.where(defined, -slope, 0.0)
-    oracle_from = r.oracle_violation + 1
-    oracle_settle = jnp.where(oracle_from < n_steps, oracle_from, -1)
     censored = jnp.where(settle_step >= 0, settle_step, n_steps)
     psi = jnp.where(params.mask[1:] > 0, acc.theta_hat[1:], -jnp.inf)
     return {

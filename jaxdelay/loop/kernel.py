@@ -127,7 +127,7 @@ def rollout_metrics(
         _noise(stress, scenario, n_steps),
         length=n_steps,
     )
-    return accumulate.finish(acc, x0, n_steps, params, scenario)
+    return accumulate.finish(acc, x0, n_steps, params, scenario, threshold, history_length)
 
 
 def batch_metrics(
