@@ -117,3 +117,18 @@ def test_a_summary_needs_the_variant(results):
 def test_bad_variants_are_errors_naming_the_key(text, match):
     with pytest.raises(ValueError, match=match):
         spec(BASE + text)
+
+
+def test_the_resource_check_counts_one_row_per_draw_and_variant(monkeypatch):
+    from jaxdelay.study import sweep
+
+    seen = {}
+
+    def check(spec, engine, rows, *args):
+        seen["rows"] = rows
+        raise ValueError("stop here")  # nothing runs
+
+    monkeypatch.setattr(sweep, "check_resources", check)
+    with pytest.raises(ValueError, match="stop here"):
+        jd.run_sweep(spec(BASE + VARIANTS), devices=1, progress=False)
+    assert seen["rows"] == 5 * spec(BASE).n_draws
