@@ -132,3 +132,14 @@ def test_the_resource_check_counts_one_row_per_draw_and_variant(monkeypatch):
     with pytest.raises(ValueError, match="stop here"):
         jd.run_sweep(spec(BASE + VARIANTS), devices=1, progress=False)
     assert seen["rows"] == 5 * spec(BASE).n_draws
+
+
+def test_falsify_worst_case_and_sobol_refuse_variants():
+    with_variants = spec(BASE + VARIANTS)
+    for run in (
+        lambda: jd.worst_case(with_variants, budget=10),
+        lambda: jd.sobol(with_variants, 8),
+        lambda: __import__("jaxdelay.falsify.shrink", fromlist=["falsify"]).falsify(with_variants, "settle_step >= 0"),
+    ):
+        with pytest.raises(ValueError, match=r"without \[\[variants\]\]"):
+            run()

@@ -442,6 +442,7 @@ def falsify(
     """
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    spec.refuse_variants("falsify")
     if isinstance(max_draws, bool) or not isinstance(max_draws, (int, np.integer)) or max_draws < 1:
         raise ValueError(f"max_draws must be a whole number >= 1, got {max_draws!r}")
     if isinstance(max_shrink_runs, bool) or not isinstance(max_shrink_runs, (int, np.integer)) or max_shrink_runs < 0:

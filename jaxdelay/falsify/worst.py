@@ -482,6 +482,7 @@ _NOTHING_TO_SEARCH = (
 def _check_objective(spec, objective) -> None:
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    spec.refuse_variants("the worst-case search")
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     if spec.scenario.controller != "paper":

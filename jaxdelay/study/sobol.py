@@ -92,6 +92,7 @@ def _check_spec(spec: SweepSpec) -> list[str]:
     """The random quantities of a spec the indices can be computed for; a ``ValueError`` otherwise."""
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    spec.refuse_variants("sobol")
     if spec.grid_axes:
         raise ValueError(
             "grid: Sobol' indices need distributions, not a grid design; give each axis as { choice = [...] } "

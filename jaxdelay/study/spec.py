@@ -254,6 +254,13 @@ class SweepSpec:
         """The ``jaxdelay.study.parse.Variant`` s of ``[[variants]]``, in order; empty without."""
         return self._parsed.variants
 
+    def refuse_variants(self, what: str) -> None:
+        """``ValueError`` if the spec has ``[[variants]]``: ``what`` runs one controller per draw."""
+        if self.parsed_variants:
+            raise ValueError(
+                f"{what} takes a spec without [[variants]] (one row per draw); run each variant as a spec of its own"
+            )
+
     @property
     def variant_names(self) -> tuple[str, ...]:
         """The variants' names (the ``variant`` column indexes them); empty without ``[[variants]]``."""
