@@ -294,11 +294,17 @@ def test_cli_sweep_writes_results_and_figures_and_show_reads_them(tmp_path, caps
     assert main(["sweep", config, "--out", out, "--devices", 2, "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "48 draws x 120 steps" in printed
-    assert len([line for line in printed.splitlines() if "] " in line]) == 1 + 12, "an overall row and one per cell"
+    # The compact p x d table: a header row and one row per p, cells d > p marked.
+    lines = printed.splitlines()
+    table = lines[lines.index(next(line for line in lines if line.split()[:3] == ["p", "\\", "d"])) :][:4]
+    assert [line.split()[0] for line in table] == ["p", "1", "2", "3"] and "*" in table[1]
     for name in ("results.npz", "settle_heatmap.png", "failure_heatmap.png", "outcome_rates.png"):
         assert (out / name).stat().st_size > 1000, name
     assert main(["show", out]) == 0
     assert "48 draws x 120 steps" in capsys.readouterr().out
+    assert main(["show", out, "--long"]) == 0
+    long = capsys.readouterr().out
+    assert len([line for line in long.splitlines() if "] " in line]) == 1 + 12, "an overall row and one per cell"
     assert main(["sweep", config, "--out", out, "--devices", 2, "--no-progress"]) == 2  # refuses to clobber
     assert "already holds a sweep" in capsys.readouterr().err
 
