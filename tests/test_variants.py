@@ -143,3 +143,19 @@ def test_falsify_worst_case_and_sobol_refuse_variants():
     ):
         with pytest.raises(ValueError, match=r"without \[\[variants\]\]"):
             run()
+
+
+def test_each_variant_compiles_once_for_the_whole_sweep():
+    import jax
+
+    from jaxdelay.study.engine import Engine
+
+    first = spec(BASE + VARIANTS)
+    jd.run_sweep(first, chunk_size=10, devices=1, progress=False)  # several calls per variant
+    engine = Engine(first, 10, [jax.devices()[0]])
+    kernels = {id(run.metrics): run.metrics for run in engine.runs}
+    compiled = sum(f._cache_size() for f in kernels.values())
+    # One compiled kernel per distinct (scenario, width), whatever the number of calls.
+    assert compiled == len({(run.scenario, run.n) for run in engine.runs})
+    jd.run_sweep(spec(BASE.replace("seed = 3", "seed = 4") + VARIANTS), chunk_size=10, devices=1, progress=False)
+    assert sum(f._cache_size() for f in kernels.values()) == compiled
