@@ -260,7 +260,9 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         fig.legend(handles=handles, loc="outside lower center", fontsize=8, frameon=False, handlelength=2.5)
 
     cbar = fig.colorbar(image, ax=ax, pad=0.02)
-    cbar.set_label(cbar_label)
+    T = results.spec.get("T")
+    # Where the spec has T, the label says what a step is in seconds (the settle_time column holds them).
+    cbar.set_label(f"{cbar_label}; 1 step = {T:g} s" if kind == "step" and T else cbar_label)
     n_cell = np.unique(counts)
     n_text = f"{n_cell[0]} draws per cell" if n_cell.size == 1 else f"{n_cell.min()}-{n_cell.max()} draws per cell"
     pooled_text = f", pooled over {', '.join(pooled)}" if pooled else ""
