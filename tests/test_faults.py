@@ -524,7 +524,8 @@ def test_fixed_delay_rls_with_a_whole_d_hat_and_tau_p(tmp_path):
     fixed = {"controller": "fixed_delay_rls", "d_hat": 5}
     spec = SweepSpec.from_dict({**small_spec().to_dict(), **fixed, "regulator": {"tau_p": 0.8}})
     assert spec.d_hat == 5 and spec.p_max == 8
-    with pytest.raises(ValueError, match=r"d_hat must be \"p\" or a whole number in \[0, smallest p = 8\], got 9"):
+    message = r"d_hat must be \"p\", \"d\" or a whole number in \[0, smallest p = 8\], got 9"
+    with pytest.raises(ValueError, match=message):
         SweepSpec.from_dict({**spec.to_dict(), "d_hat": 9})
     assert len(run(spec=spec)) == 24
 
