@@ -152,3 +152,22 @@ def test_undefined_rates_and_growing_draws():
     diverged = run_one(jd.DiscretePlant(1.3, 1.0, 0.5, 9), jd.RegulatorConfig(2, 0.5, 0.01), 1.0, 2000)
     assert metrics.OUTCOMES[diverged["outcome"]] == "diverged" and not diverged["decay_defined"]
     assert not diverged["growing"] and diverged["excess_settle"] == 2000 - diverged["oracle_settle_step"]
+
+
+def test_the_oracle_controller_settles_exactly_when_the_closed_form_says(draws):
+    """The kernel's own oracle, run on the same draws: its settling step is the closed form's, excess 0."""
+    plant, config, x0, _ = draws
+    params, start, history, _ = build_draws(plant, config, x0)
+    got = jax.device_get(
+        kernel.batch_metrics(
+            params,
+            start,
+            None,
+            n_steps=STEPS,
+            history_length=history,
+            settings=MetricSettings(TOL, BOUND),
+            scenario=jd.Scenario(controller="oracle"),
+        )
+    )
+    np.testing.assert_array_equal(got["settle_step"], got["oracle_settle_step"])
+    assert np.all(got["excess_settle"] == 0) and np.all(got["oracle_settle_step"] >= 0)
