@@ -58,6 +58,17 @@ def expected(run, x0, n_steps=STEPS, start=START):
     }
 
 
+def metrics_of(plant, config, x0, steps=STEPS, bound=BOUND, controller="paper"):
+    """The kernel's metric columns (numpy) for these draws."""
+    params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
+    settings, scenario = MetricSettings(TOL, bound), jd.Scenario(controller)
+    return jax.device_get(
+        kernel.batch_metrics(
+            params, start, None, n_steps=steps, history_length=history, settings=settings, scenario=scenario
+        )
+    )
+
+
 @pytest.fixture(scope="module")
 def draws():
     rng = np.random.default_rng(14)
@@ -65,19 +76,7 @@ def draws():
     plant = jd.discretize(rng.uniform(-1, 1.5, n), rng.uniform(0.5, 20, n), rng.uniform(0, 1.0, n), T)
     config = jd.RegulatorConfig(p=rng.integers(1, 9, n), phi_min=0.5, gamma_min=0.01, P0=rng.uniform(1, 10, n))
     x0 = rng.uniform(-5, 5, n)
-    params, start, history, _ = build_draws(plant, config, x0)
-    got = jax.device_get(
-        kernel.batch_metrics(
-            params,
-            start,
-            None,
-            n_steps=STEPS,
-            history_length=history,
-            settings=MetricSettings(TOL, BOUND),
-            scenario=jd.Scenario(),
-        )
-    )
-    return plant, config, x0, got
+    return plant, config, x0, metrics_of(plant, config, x0)
 
 
 def test_rate_columns_match_numpy_on_reference_trajectories(draws):
@@ -116,17 +115,7 @@ def test_rate_columns_are_finite(draws):
 
 
 def run_one(plant, config, x0, steps, bound=1e12):
-    params, start, history, _ = build_draws(plant, config, np.atleast_1d(x0))
-    out = kernel.batch_metrics(
-        params,
-        start,
-        None,
-        n_steps=steps,
-        history_length=history,
-        settings=MetricSettings(TOL, bound),
-        scenario=jd.Scenario(),
-    )
-    return {name: np.asarray(value)[0] for name, value in out.items()}
+    return {name: value[0] for name, value in metrics_of(plant, config, x0, steps, bound).items()}
 
 
 @pytest.mark.parametrize("p, d, rate", [(5, 0, 0.126), (5, 5, 0.247), (10, 5, 0.077), (10, 10, 0.096)])
@@ -157,17 +146,6 @@ def test_undefined_rates_and_growing_draws():
 def test_the_oracle_controller_settles_exactly_when_the_closed_form_says(draws):
     """The kernel's own oracle, run on the same draws: its settling step is the closed form's, excess 0."""
     plant, config, x0, _ = draws
-    params, start, history, _ = build_draws(plant, config, x0)
-    got = jax.device_get(
-        kernel.batch_metrics(
-            params,
-            start,
-            None,
-            n_steps=STEPS,
-            history_length=history,
-            settings=MetricSettings(TOL, BOUND),
-            scenario=jd.Scenario(controller="oracle"),
-        )
-    )
+    got = metrics_of(plant, config, x0, controller="oracle")
     np.testing.assert_array_equal(got["settle_step"], got["oracle_settle_step"])
     assert np.all(got["excess_settle"] == 0) and np.all(got["oracle_settle_step"] >= 0)
