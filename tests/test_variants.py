@@ -159,3 +159,14 @@ def test_each_variant_compiles_once_for_the_whole_sweep():
     assert compiled == len({(run.scenario, run.n) for run in engine.runs})
     jd.run_sweep(spec(BASE.replace("seed = 3", "seed = 4") + VARIANTS), chunk_size=10, devices=1, progress=False)
     assert sum(f._cache_size() for f in kernels.values()) == compiled
+
+
+def test_process_shards_merge_by_variant_then_draw(results, tmp_path):
+    out = tmp_path / "run"
+    for index in (0, 1):
+        jd.run_sweep(
+            spec(BASE + VARIANTS), out, chunk_size=7, devices=1, progress=False, process_index=index, process_count=2
+        )
+    merged = jd.merge(out)
+    for column, values in results.columns.items():
+        np.testing.assert_array_equal(merged.columns[column], values, err_msg=column)
