@@ -43,6 +43,14 @@ class UsageError(Exception):
     """A bad command line, already formatted as ``prog: error: message``."""
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: ...)" to an option's help only where the help does not already state its default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        return text if "default" in text else super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
     """An ArgumentParser that raises ``UsageError`` instead of printing usage and exiting.
 
@@ -108,7 +116,7 @@ def _add_paper(subparsers) -> None:
             "settling step, peak |x|, peak |u| and final |x| per case, and write six PNG figures "
             "fig2_eta_p5_d5.png .. fig7_x_p10.png."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/paper"), help="directory for the figures")
     cmd.add_argument("--steps", type=_whole_number_at_least(1), default=400, help="horizon in steps")
@@ -218,7 +226,7 @@ def _add_sweep(subparsers) -> None:
             "regulator, and write DIR/results.npz, a settling-time heatmap and an outcome-rate plot. Finished "
             "chunks are saved as they complete, so an interrupted sweep continues with --resume."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", nargs="?", type=Path, help="sweep spec (TOML); omit for the default study")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sweep"), help="output directory")
@@ -251,6 +259,13 @@ def _add_sweep(subparsers) -> None:
     group.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
     group.add_argument("--num-processes", type=_whole_number_at_least(1), help="processes in the run")
     group.add_argument("--process-id", type=_whole_number_at_least(0), help="this process's index")
+    cmd.add_argument(
+        "--by",
+        default=None,
+        metavar="COLUMN",
+        help="group the outcome-rate figure by this column, binned if it has many values, e.g. x0 or a "
+        "(default: p - d, or the first grid axis)",
+    )
     cmd.set_defaults(run=_run_sweep)
 
 
@@ -295,26 +310,39 @@ def _start_jax(args, default_devices: int | None) -> None:
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
 
 
-def _write_sweep_figures(results, out_dir: Path, out: TextIO) -> None:
+def _write_sweep_figures(results, out_dir: Path, out: TextIO, by: str | None = None) -> None:
     from jaxdelay import plots
 
     figures = []
-    if len(results.grid_axes) >= 2:
-        figures.append(("settle_heatmap.png", plots.plot_grid_heatmap(results, "settle_median")))
-        figures.append(("failure_heatmap.png", plots.plot_grid_heatmap(results, "failure_rate")))
-    figures.append(("outcome_rates.png", plots.plot_outcome_rates(results)))
+    # With variants, each variant's rows are a sweep of their own: one set of figures each.
+    for name in results.variant_names or [None]:
+        rows = results if name is None else results.variant(name)
+        suffix = "" if name is None else f"_{name}"
+        if len(results.grid_axes) >= 2:
+            figures.append((f"settle_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "settle_median")))
+            figures.append((f"failure_heatmap{suffix}.png", plots.plot_grid_heatmap(rows, "failure_rate")))
+        figures.append((f"outcome_rates{suffix}.png", plots.plot_outcome_rates(rows, by=by)))
     for name, (fig, _axes) in figures:
         print(f"wrote {plots.save(fig, out_dir / name)}", file=out)
 
 
-def _report(results, out: TextIO) -> None:
+def _report(results, out: TextIO, long: bool = False) -> None:
     meta = results.metadata
+    names = results.variant_names
+    rows = f"{len(results) // len(names)} draws x {len(names)} variants" if names else f"{len(results)} draws"
     print(
-        f"{len(results)} draws x {meta.get('n_steps')} steps, seed {meta.get('seed')}, {meta.get('precision')}, "
+        f"{rows} x {meta.get('n_steps')} steps, seed {meta.get('seed')}, {meta.get('precision')}, "
         f"{len(meta.get('devices', []))} device(s), {meta.get('wall_time_s')} s",
         file=out,
     )
-    print(results.summary(), file=out)
+    from jaxdelay.study.summary import compact
+
+    for name in names or [None]:
+        if name is not None:
+            print(f"\nvariant {name!r}:", file=out)
+        summary = results.summary(variant=name)
+        short = None if long else compact(summary)
+        print(summary if short is None else short, file=out)
 
 
 def _run_sweep(args, out: TextIO, err: TextIO) -> int:
@@ -339,13 +367,16 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
         return 0
     _report(results, out)
     print(f"wrote {args.out / 'results.npz'}", file=out)
-    _write_sweep_figures(results, args.out, out)
+    _write_sweep_figures(results, args.out, out, args.by)
     return 0
 
 
 def _add_show(subparsers) -> None:
     cmd = subparsers.add_parser("show", help="print the summary of saved sweep results")
     cmd.add_argument("path", type=Path, help="a sweep's output directory or its results.npz")
+    cmd.add_argument(
+        "--long", action="store_true", help="the per-cell table with Wilson intervals and quantiles, not the grid"
+    )
     cmd.set_defaults(run=_run_show)
 
 
@@ -353,7 +384,7 @@ def _run_show(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay.study.results import load_results
 
     path = args.path / "results.npz" if args.path.is_dir() else args.path
-    _report(load_results(path), out)
+    _report(load_results(path), out, long=args.long)
     return 0
 
 
@@ -373,6 +404,41 @@ def _run_merge(args, out: TextIO, err: TextIO) -> int:
     return 0
 
 
+# --- jaxdelay compare ------------------------------------------------------------------------------------
+
+
+def _add_compare(subparsers) -> None:
+    from jaxdelay.study.compare import DEFAULT_METRIC
+
+    cmd = subparsers.add_parser(
+        "compare",
+        help="paired comparisons of a sweep's [[variants]] on common draws",
+        description="Per variant and grid cell, against the baseline variant: the median paired difference of a "
+        "metric with its exact 95% sign-test interval, the shares of draws better / same / worse, and McNemar's "
+        "exact test of failure. Writes compare_METRIC.json and compare_METRIC.png into DIR.",
+    )
+    cmd.add_argument("dir", type=Path, help="a sweep's output directory (with results.npz)")
+    cmd.add_argument("--metric", default=DEFAULT_METRIC, help=f"the column compared (default: {DEFAULT_METRIC})")
+    cmd.add_argument("--baseline", default=None, help="the baseline variant's name (default: the first variant)")
+    cmd.set_defaults(run=_run_compare)
+
+
+def _run_compare(args, out: TextIO, err: TextIO) -> int:
+    import json
+
+    from jaxdelay import plots
+    from jaxdelay.study.results import load_results
+
+    comparison = load_results(args.dir / "results.npz").compare(args.metric, args.baseline)
+    print(comparison, file=out)
+    path = args.dir / f"compare_{args.metric}.json"
+    path.write_text(json.dumps(comparison.to_dict(), indent=1) + "\n")
+    print(f"wrote {path}", file=out)
+    fig, _ = plots.plot_comparison(comparison)
+    print(f"wrote {plots.save(fig, args.dir / f'compare_{args.metric}.png')}", file=out)
+    return 0
+
+
 # --- jaxdelay falsify ------------------------------------------------------------------------------------
 
 
@@ -387,7 +453,7 @@ def _add_falsify(subparsers) -> None:
             "minimal counterexample and a spec that reproduces it. Exit code 0: every draw satisfies the "
             "requirement; 1: a counterexample was found; 2: a bad spec or requirement."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML): the region to search")
     cmd.add_argument(
@@ -447,7 +513,7 @@ def _add_worst(subparsers) -> None:
             "the worst plants with both values and a spec that reproduces the worst. Exit code 0 when the "
             "search ran, 2 for a bad spec or argument."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML): the box to search")
     cmd.add_argument("--objective", choices=tuple(OBJECTIVES), default="log_peak_ratio", help="what to maximise")
@@ -519,7 +585,7 @@ def _add_sobol(subparsers) -> None:
             "(not converged) and of log10(1 + settle step) (censored at the horizon where not converged). "
             "Writes DIR/sobol.json and the bar chart DIR/sobol.png. Needs SALib: pip install 'jaxdelay[gsa]'."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     cmd.add_argument("config", type=Path, help="sweep spec (TOML) without [grid] or [sensitivity]")
     cmd.add_argument("--n", type=_power_of_two, default=1024, help="SALib's base sample size N, a power of 2")
@@ -559,7 +625,7 @@ def _run_sobol(args, out: TextIO, err: TextIO) -> int:
 
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_falsify, _add_worst, _add_sobol)
+_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_compare, _add_falsify, _add_worst, _add_sobol)
 
 
 def build_parser() -> argparse.ArgumentParser:

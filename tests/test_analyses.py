@@ -32,6 +32,7 @@ SCRIPTS = (
     "stresses",
     "projection_fix",
     "defaults",
+    "cost_of_the_bound",
 )
 
 

@@ -49,5 +49,5 @@ def test_mcnemar_exact_is_exact_for_large_counts():
 
 @pytest.mark.parametrize(("b", "c"), [(-1, 3), (2.5, 1), (1, float("nan"))])
 def test_mcnemar_exact_rejects_non_counts(b, c):
-    with pytest.raises(ValueError, match="only_"):
+    with pytest.raises(ValueError, match=r"^[bc] must be a whole number >= 0"):
         mcnemar_exact(b, c)
