@@ -4,8 +4,9 @@ One sweep (``jd.run_sweep``) on a grid p = 1..12 x d = 0..12: every cell gets it
 the paper's example (a ~ U[0, 1), b ~ U[5, 25), sub-sample delay fraction ~ U[0, 1), x0 ~ U[-5, 5), T = 0.1)
 and the paper's regulator settings. Per cell: median and 90th-percentile settling step of the converged
 draws (settled = |x_j| <= 1e-3 |x0| for every later j), failure rate (1 - converged rate) with its Wilson
-95% interval, median peak ratio max|x|/|x0|. The cells d > p (delay beyond the bound) come with the grid and
-are reported separately.
+95% interval, median peak ratio max|x|/|x0|, median decay rate (decades per step, ``decay_rate``) and
+median settling step beyond the known-plant oracle's (``excess_settle``). The cells d > p (delay beyond the
+bound) come with the grid and are reported separately.
 
     python analyses/mismatch_heatmap.py [--quick] [--out DIR]
 """
@@ -69,6 +70,9 @@ def cell_rows(results: jd.Results) -> list[dict]:
                 "excess_over_drift_median": C.quantiles(excess)[0],
                 "closed_loop_peak_share": float(np.mean(excess > 1.05)),
                 "n_projection_median": float(np.median(c["n_projection"][m])),
+                # The paper's "convergence speed" is a rate: decades per step, median over the draws with one.
+                "decay_rate_median": row["decay_rate_median"],
+                "excess_settle_median": row["excess_settle_median"],
             }
         )
     return rows
@@ -167,6 +171,9 @@ def main(argv=None) -> int:
     run.report("trend_fixed_p_median_vs_mismatch", trend(rows, "p", "mismatch", "settle_median"))
     run.report("trend_fixed_p_p90_vs_mismatch", trend(rows, "p", "mismatch", "settle_p90"))
     run.report("trend_fixed_d_median_vs_p", trend(rows, "d", "p", "settle_median"))
+    # "The convergence speed increases as d and p approach each other": the decay rate should fall with p - d.
+    run.report("trend_fixed_p_decay_rate_vs_mismatch", trend(rows, "p", "mismatch", "decay_rate_median"))
+    run.report("trend_fixed_p_excess_settle_vs_mismatch", trend(rows, "p", "mismatch", "excess_settle_median"))
     run.report("trend_fixed_p_peak_ratio_vs_d", trend(rows, "p", "d", "peak_ratio_median"))
     # The excursion separated: the open-loop drift phi^(d+1) against what the closed loop adds.
     run.report("trend_fixed_p_excess_over_drift_vs_d", trend(rows, "p", "d", "excess_over_drift_median"))
@@ -183,7 +190,7 @@ def main(argv=None) -> int:
         seq = [(r["d"], r["settle_median"]) for r in inside if r["p"] == p]
         run.report(f"settle_median_p{p}_by_d", seq)
 
-    for value in ("settle_median", "settle_p90", "failure_rate"):
+    for value in ("settle_median", "settle_p90", "failure_rate", "decay_rate_median", "excess_settle_median"):
         fig, _ = plots.plot_grid_heatmap(
             results,
             value,

@@ -44,12 +44,18 @@ def make_results(grid=GRID, cell_outcomes=CELL_OUTCOMES, seed=0, pd_columns=True
     settle = np.where(outcome == CONV, rng.integers(0, 400, n), -1).astype(np.int64)
     # Ratios near 1 for converged draws, huge for the rest, so the log colour scale is exercised.
     peak_ratio = np.where(outcome == CONV, 1.0 + rng.random(n), 10.0 ** rng.uniform(8, 12, n))
+    # A rate for the draws that did not fail (some negative: growing), none for the failed ones; an excess
+    # over the oracle's settling that can be negative by a step or two.
+    decay_defined = (outcome == CONV) | (outcome == NOT_SETTLED)
     columns = {
         "draw": np.arange(n, dtype=np.int64),
         "cell": cell,
         "outcome": outcome,
         "settle_step": settle,
         "peak_ratio": peak_ratio,
+        "decay_defined": decay_defined,
+        "decay_rate": np.where(decay_defined, rng.uniform(-0.05, 0.3, n), 0.0),
+        "excess_settle": np.where(outcome == CONV, rng.integers(-2, 60, n), 400).astype(np.int64),
     }
     if pd_columns:  # the p and d of each draw, as on the 3 x 4 GRID
         i_p, i_d = np.unravel_index(cell, (len(P_VALUES), len(D_VALUES)))
@@ -108,6 +114,23 @@ def test_heatmap_image_is_the_summary_masked_where_missing(results, value):
     assert missing.any() and not missing.all()  # the fixture really has missing cells for every value
     np.testing.assert_array_equal(np.ma.getmaskarray(image), missing)
     np.testing.assert_allclose(np.asarray(image[~missing]), expected[~missing], rtol=1e-12)
+
+
+def test_decay_rate_and_excess_settle_maps_are_medians_of_their_draws(results):
+    """Computed here from the columns: the decay rate over the draws with one, the excess over converged draws."""
+    c = results.columns
+    for value, column, use in (
+        ("decay_rate_median", "decay_rate", c["decay_defined"]),
+        ("excess_settle_median", "excess_settle", c["outcome"] == CONV),
+    ):
+        image = plots.plot_grid_heatmap(results, value)[1][0].images[0].get_array()
+        for cell in range(len(P_VALUES) * len(D_VALUES)):
+            i, j = divmod(cell, len(D_VALUES))
+            chosen = c[column][(c["cell"] == cell) & use]
+            if chosen.size:
+                assert image[i, j] == pytest.approx(float(np.median(chosen)), rel=1e-12)
+            else:
+                assert np.ma.getmaskarray(image)[i, j]
 
 
 def test_missing_cells_are_not_zero_and_are_explained(results):

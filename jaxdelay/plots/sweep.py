@@ -44,7 +44,8 @@ _RATE_CONFIDENCE = 0.95
 
 # value -> (kind, what it is (axes title), colourbar label, why a cell can lack it). kind: "step" (log: the
 # d <= p cells settle in tens of steps, the d > p ones in hundreds, and a linear scale makes the former one
-# shade), "rate" (linear on [0, 1]) or "ratio" (log). "failure_rate" is 1 - converged_rate.
+# shade), "rate" (linear on [0, 1]), "ratio" (log) or "linear" (linear over the values shown: a decay rate, an
+# excess over the oracle's settling, which can be 0 or negative). "failure_rate" is 1 - converged_rate.
 _HEATMAP = {
     "settle_median": (
         "step",
@@ -75,7 +76,21 @@ _HEATMAP = {
         r"peak ratio $\max\,|x_k|\,/\,|x_0|$ (90th percentile, log scale)",
         "no peak_ratio data",
     ),
+    "decay_rate_median": (
+        "linear",
+        "Median decay rate",
+        r"decay rate, decades per step (median over draws with a rate: $-$slope of $\log_{10}|x_k|$)",
+        "no draw with a decay rate",
+    ),
+    "excess_settle_median": (
+        "linear",
+        "Median settling step beyond the known-plant oracle's",
+        "settling step minus the oracle's on the same draw (median over converged draws)",
+        "no converged draw",
+    ),
 }
+#: Values taken over the converged draws only: censored where some draws of a cell did not converge.
+_CENSORABLE = ("settle_median", "settle_p90", "excess_settle_median")
 #: The summary values ``plot_grid_heatmap`` can show.
 HEATMAP_VALUES = tuple(_HEATMAP)
 
@@ -158,6 +173,9 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
             scale fixed to [0, 1]), ``"peak_ratio_median"``, ``"peak_ratio_p90"`` (log colour scale; a
             non-positive ratio, from ``x0 = 0``, takes the bottom colour). Settling steps are drawn on a log
             colour scale too, so that cells of tens and of hundreds of steps are told apart.
+            ``"decay_rate_median"`` (decades per step, over the draws with ``decay_defined``) and
+            ``"excess_settle_median"`` (settling step minus the oracle's, over the converged draws) need a
+            sweep with the rate columns and use a linear scale over the values shown.
         x, y: grid axis names for the columns and rows; by default ``y`` is the first grid axis and ``x``
             the second (for the default study: rows ``p``, columns ``d``). With more than two grid axes
             the draws of all values of the others are pooled into each (y, x) cell (the summary is taken
@@ -188,6 +206,11 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     if kind == "rate":
         norm = Normalize(0.0, 1.0)
         shown = masked
+    elif kind == "linear":  # a rate or a difference of steps: may be 0 or negative, so no log scale
+        lo = float(finite.min()) if finite.size else 0.0
+        hi = float(finite.max()) if finite.size else 1.0
+        norm = Normalize(lo, hi if hi > lo else lo + 1.0)
+        shown = masked
     else:
         positive = finite[finite > 0]
         lo = float(positive.min()) if positive.size else 1.0
@@ -216,7 +239,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         annotate = nx <= _ANNOTATE_MAX and ny <= _ANNOTATE_MAX
     # A settling quantile over the converged draws of a cell where some did not converge is censored: the
     # draws that never settled would have pushed it up. Such cells are outlined, annotated or not.
-    censored = (kind == "step") & np.isfinite(values) & (converged < counts)
+    censored = (value in _CENSORABLE) & np.isfinite(values) & (converged < counts)
     partial = bool(np.any(censored))
     for i, j in zip(*np.nonzero(censored), strict=True):
         ax.add_patch(_censored_patch(j, i))
@@ -225,7 +248,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
             color = _text_color(cmap(norm(float(shown[i, j]))))
             # A settling quantile of a few converged draws says little: show how many it is taken over.
-            below = kind == "step" and converged[i, j] < counts[i, j]
+            below = value in _CENSORABLE and converged[i, j] < counts[i, j]
             ax.text(
                 j,
                 i + (0.1 if below else 0.0),

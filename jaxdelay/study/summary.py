@@ -29,7 +29,14 @@ __all__ = [
     "summarize",
 ]
 
-_QUANTILE_KEYS = ("settle_median", "settle_p90", "peak_ratio_median", "peak_ratio_p90")
+_QUANTILE_KEYS = (
+    "settle_median",
+    "settle_p90",
+    "peak_ratio_median",
+    "peak_ratio_p90",
+    "decay_rate_median",
+    "excess_settle_median",
+)
 #: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
 SUMMARY_KEYS = frozenset(
     ("cell", "n", *_QUANTILE_KEYS, *(f"{o}_{s}" for o in OUTCOMES for s in ("count", "rate", "low", "high")))
@@ -75,12 +82,20 @@ def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: floa
         row[f"{name}_rate"] = float(counts[o] / n) if n else None
         row[f"{name}_low"] = float(low[o])
         row[f"{name}_high"] = float(high[o])
-    settle = columns["settle_step"][idx][outcome == OUTCOMES.index("converged")]
+    converged = outcome == OUTCOMES.index("converged")
+    settle = columns["settle_step"][idx][converged]
     row["settle_median"] = quantile(settle, 0.5)
     row["settle_p90"] = quantile(settle, 0.9)
     ratio = columns["peak_ratio"][idx] if "peak_ratio" in columns else np.zeros(0)
     row["peak_ratio_median"] = quantile(ratio, 0.5)
     row["peak_ratio_p90"] = quantile(ratio, 0.9)
+    # The rate columns (issue 14), where the sweep has them: the decay rate over the draws that have one,
+    # the excess over the oracle's settling over the converged draws (as the settling quantiles).
+    if "decay_rate" in columns:
+        rate = columns["decay_rate"][idx][columns["decay_defined"][idx]]
+        row["decay_rate_median"] = quantile(rate, 0.5)
+    if "excess_settle" in columns:
+        row["excess_settle_median"] = quantile(columns["excess_settle"][idx][converged], 0.5)
     if "growing" in columns:  # not_settled split: growing (or not shown to decay) and decaying draws
         k = int(np.count_nonzero(columns["growing"][idx]))
         low, high = wilson_interval(k, n, confidence)
@@ -214,6 +229,8 @@ CELL_VALUES = (
     "non_finite_rate",
     "peak_ratio_median",
     "peak_ratio_p90",
+    "decay_rate_median",
+    "excess_settle_median",
 )
 
 
@@ -273,7 +290,7 @@ def cell_grid(results, value: str, x=None, y=None) -> CellGrid:
         if value == "failure_rate":
             v = None if row["converged_rate"] is None else 1.0 - row["converged_rate"]
         else:
-            v = row[value]
+            v = row.get(value)  # None where the sweep lacks the column (a rate from a sweep before issue 14)
         if v is not None:
             values[at] = v
     return CellGrid(values, counts, converged, y, x, yvals, xvals, pooled)
