@@ -122,7 +122,9 @@ class Summary:
     cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if
     ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
     step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
-    no value to take a quantile of. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
+    no value to take a quantile of. Results with the rate columns add ``decay_rate_median`` (over the draws
+    with ``decay_defined``), ``excess_settle_median`` (over the converged draws) and the ``growing_*`` counts
+    of the not-settled draws that do not decay. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
     ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``, ``sensitive_high`` (over all of the row's
     draws) and ``sensitivity_checked_count`` (draws that were re-run).
     """
