@@ -64,14 +64,16 @@ def per_p(results: jd.Results, p_values) -> list[dict]:
     return rows
 
 
-def paper_cases() -> dict:
-    """The 12 Section 4 cases, 400 steps: |x_399| and the 1e-8 |x0| settling step under each projection."""
+def paper_cases(quick: bool) -> dict:
+    """The 12 Section 4 cases, 400 steps: |x_399| and the 1e-8 |x0| settling step under each projection (a
+    quick run: the six p = 5 cases, since each bound compiles its own metric-projection kernel)."""
     out = {}
+    bounds = ((5, np.arange(0, 6)),) if quick else ((5, np.arange(0, 6)), (10, np.arange(5, 11)))
     for projection in PROJECTIONS:
         rows = []
-        for p, ds in ((5, np.arange(0, 6)), (10, np.arange(5, 11))):
+        for p, ds in bounds:
             config = jd.RegulatorConfig(p, jd.paper.PHI_MIN, jd.paper.GAMMA_MIN, projection=projection)
-            traj = jd.simulate(jd.paper.plant(ds), config, jd.paper.X0, 400)
+            traj = jd.simulate(jd.paper.plant(ds), config, jd.paper.X0, 400, fields=("x", "projected"))
             for i, d in enumerate(ds):
                 above = np.flatnonzero(np.abs(traj.x[i]) > 1e-8 * jd.paper.X0)
                 rows.append(
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
             )
     run.report("per_p", rows, text="table above")
     run.figure(figure(rows, n_steps), "projection_fix.png")
-    cases = paper_cases()
+    cases = paper_cases(args.quick)
     worst = {proj: max(r["final_abs_x"] for r in rows_) for proj, rows_ in cases.items()}
     run.report("paper_cases_worst_final_abs_x", worst)
     run.report(

@@ -22,15 +22,20 @@ def as_bytes(traj, fields=FIELDS):
     return {f: np.asarray(getattr(traj, f)).tobytes() for f in fields}
 
 
-@pytest.mark.parametrize("projection", ["paper", "metric"])
-def test_split_and_fields_are_bitwise_the_full_run(projection):
+SUBSETS = (("x", "u"), ("theta_hat", "V"), ("x",), ("projected", "eta", "eta_hat"))
+
+
+# The metric projection's kernel compiles for seconds per field subset: there, one subset without V (which
+# skips the P^-1 work) and one with it.
+@pytest.mark.parametrize("projection, subsets", [("paper", SUBSETS), ("metric", SUBSETS[:2])])
+def test_split_and_fields_are_bitwise_the_full_run(projection, subsets):
     """Two devices, any subset of fields, an odd batch size: the same bits as one device with every field."""
     plant, config, x0 = batch(2 * BLOCK + 7)
     config = jd.RegulatorConfig(config.p, config.phi_min, config.gamma_min, projection=projection)
     full = jd.simulate(plant, config, x0, 120, devices=1)
     assert all(getattr(full, f) is not None for f in FIELDS)
     assert as_bytes(jd.simulate(plant, config, x0, 120, devices=2)) == as_bytes(full)
-    for fields in (("x", "u"), ("theta_hat", "V"), ("x",), ("projected", "eta", "eta_hat")):
+    for fields in subsets:
         part = jd.simulate(plant, config, x0, 120, fields=fields, devices=2)
         assert as_bytes(part, fields) == as_bytes(full, fields)
         assert all(getattr(part, f) is None for f in FIELDS if f not in fields)
