@@ -66,6 +66,23 @@ def test_compare_on_a_hand_made_table():
     assert against_new["median"] == 1.0 and (against_new["b"], against_new["c"]) == (3, 1)
 
 
+def test_a_p_value_below_the_float_range_is_printed_as_such():
+    """1100 draws where only the baseline fails: p = 2 / 2**1100 ~ 1.5e-331, 0.0 as a float, not "0"."""
+    n = 1100
+    columns = {
+        "draw": np.tile(np.arange(n), 2),
+        "variant": np.repeat([0, 1], n),
+        "cell": np.zeros(2 * n, np.int64),
+        "outcome": np.repeat(np.array([2, 0], np.int8), n),
+        "settle_step": np.repeat([-1, 5], n),
+        "excess_settle": np.repeat([100, 5], n),
+    }
+    comparison = jd.Results(columns, spec={"n_steps": 100, "variants": [{"name": "a"}, {"name": "b"}]}).compare()
+    (row,) = comparison.rows
+    assert (row["b"], row["c"]) == (0, n) and row["mcnemar_p"] == 0.0
+    assert f"<1e-300 (0/{n})" in str(comparison)
+
+
 def test_compare_rejects_bad_arguments():
     with pytest.raises(ValueError, match="baseline must be one of"):
         hand_made().compare(baseline="nope")

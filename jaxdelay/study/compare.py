@@ -159,7 +159,9 @@ class Comparison:
             shares = (row["better"], row["same"], row["worse"])
             cells.append("-" if shares[0] is None else "/".join(f"{100 * s:.0f}" for s in shares))
             cells.append("-" if row["fail"] is None else f"{100 * row['fail']:.1f} ({100 * row['fail_baseline']:.1f})")
-            cells.append(f"{row['mcnemar_p']:.3g} ({row['b']}/{row['c']})")
+            # An exact p-value below float64's range comes out as 0.0 (thousands of discordant draws): say so.
+            p_value = f"{row['mcnemar_p']:.3g}" if row["mcnemar_p"] > 0 else "<1e-300"
+            cells.append(f"{p_value} ({row['b']}/{row['c']})")
             table.append(cells)
         widths = [max(len(line[j]) for line in table) for j in range(len(header))]
         lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
