@@ -43,6 +43,9 @@ CONVERGED = jd.OUTCOMES.index("converged")
 #: [0.5, 2.6), the paper's 2.1), sub-sample delay fraction ~ U[0, 1) (so both gamma1, gamma2 > 0 and the
 #: sampled zero -gamma2/gamma1 anywhere on the negative axis), x0 ~ U[-5, 5) (the paper's 2), T = 0.1.
 T = 0.1
+#: The sweeps' classes as every script counts them: settled to SETTLE_TOL |x0|, diverged past DIVERGENCE_BOUND.
+SETTLE_TOL = 1e-3
+DIVERGENCE_BOUND = 1e12
 AROUND_PAPER = {
     "a": {"uniform": [0.0, 1.0]},
     "b": {"uniform": [5.0, 25.0]},
@@ -170,7 +173,7 @@ def study(
     grid: dict | None = None,
     n_draws: int | None = None,
     x0=None,
-    settle_tol: float = 1e-3,
+    settle_tol: float = SETTLE_TOL,
 ) -> jd.Results:
     """A sweep around the paper's example with the given overrides (see ``AROUND_PAPER``)."""
     spec = {
@@ -180,7 +183,7 @@ def study(
         "x0": X0_AROUND_PAPER if x0 is None else x0,
         "plant": plant,
         "regulator": {k: v for k, v in {**PAPER_REGULATOR, **regulator}.items() if k not in (grid or {})},
-        "metrics": {"settle_tol": settle_tol, "divergence_bound": 1e12},
+        "metrics": {"settle_tol": settle_tol, "divergence_bound": DIVERGENCE_BOUND},
     }
     if grid is not None:
         spec["grid"] = grid
@@ -200,11 +203,12 @@ def outcome_counts(outcome) -> dict:
 
 
 def outcome_name(x: np.ndarray) -> np.ndarray:
-    """Per trajectory (last axis steps): "diverged" (|x| past 1e12 max(1, |x0|) or non-finite), "converged"
-    (settled to 1e-3 |x0| within the horizon), else "not_settled": the sweeps' classes, from a full run."""
+    """Per trajectory (last axis steps): "diverged" (|x| past DIVERGENCE_BOUND max(1, |x0|) or non-finite),
+    "converged" (settled to SETTLE_TOL |x0| within the horizon), else "not_settled": the sweeps' classes, from a
+    full run."""
     with np.errstate(invalid="ignore"):
-        bounded = np.all(np.abs(x) <= 1e12 * np.maximum(1.0, np.abs(x[..., :1])), axis=-1)
-    settled = metrics.settle_step(x, 1e-3) >= 0
+        bounded = np.all(np.abs(x) <= DIVERGENCE_BOUND * np.maximum(1.0, np.abs(x[..., :1])), axis=-1)
+    settled = metrics.settle_step(x, SETTLE_TOL) >= 0
     return np.where(~bounded, "diverged", np.where(settled, "converged", "not_settled"))
 
 

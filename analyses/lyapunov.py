@@ -25,12 +25,10 @@ from matplotlib.figure import Figure
 
 import jaxdelay as jd
 from jaxdelay import reference
-from jaxdelay.loop import metrics
 
 import _common as C
 
 REL = 1e-9  # the package's threshold for a rise (n_lyapunov_increase)
-SETTLE_TOL = 1e-3
 #: Theorem 1 counterexamples inside Assumptions 1-3 pinned in tests/test_properties.py:
 #: (phi, gamma1, gamma2, d), p, x0, P0. They need the package's defaults: phi_min = 0.5 with the paper's
 #: theta0 passed through L at k = 0 (at phi_min = 0.05 all five converge; analyses/defaults.py).
@@ -47,12 +45,6 @@ def rises(V: np.ndarray) -> np.ndarray:
     """``[..., k-1]`` is True where V_k > V_{k-1} (1 + REL), k >= 1."""
     with np.errstate(invalid="ignore"):
         return np.diff(V, axis=-1) > REL * np.abs(V[..., :-1])
-
-
-def outcome_ok(x: np.ndarray) -> np.ndarray:
-    """Converged as the sweeps count it: settled to SETTLE_TOL |x0| within the horizon, never past 1e12."""
-    finite = np.all(np.isfinite(x), axis=-1) & np.all(np.abs(x) <= 1e12 * np.maximum(1.0, np.abs(x[..., :1])), axis=-1)
-    return finite & (metrics.settle_step(x, SETTLE_TOL) >= 0)
 
 
 def random_draws(rng, n: int) -> dict:
@@ -88,7 +80,7 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
         acc["off_proj"].append((up & ~proj).sum(axis=-1))
         acc["max_rel"].append(rel.max(axis=-1))
         acc["max_over_V0"].append(over)
-        acc["ok"].append(outcome_ok(tr.x[keep]))
+        acc["ok"].append(C.outcome_name(tr.x[keep]) == "converged")
         with np.errstate(invalid="ignore"):
             acc["blew_up"].append(~np.all(np.abs(tr.x[keep]) <= 1e12, axis=-1))
         acc["first_rise"].append(np.where(up.any(axis=-1), np.argmax(up, axis=-1) + 1, -1))
@@ -101,7 +93,7 @@ def census(run, rng, n_draws: int, n_steps: int, batch: int):
             "p": "1..10",
             "d": "0..p",
             "rise": f"V_k > V_(k-1) (1 + {REL:g})",
-            "settle_tol": SETTLE_TOL,
+            "settle_tol": C.SETTLE_TOL,
         },
     )
     run.report("draws_with_a_rise", C.rate_of(r["any"]), C.fmt_rate(C.rate_of(r["any"])))
@@ -225,7 +217,7 @@ def smallest_counterexample(run, n_steps: int):
         "euclid_rls": float(np.sum((theta - rls) ** 2)),
         "euclid_L": float(np.sum((theta - after) ** 2)),
         "kernel_V": [float(tr.V[i, k - 1]), float(tr.V[i, k])],
-        "converges": bool(outcome_ok(tr.x[i])[()]),
+        "converges": bool(C.outcome_name(tr.x[i]) == "converged"),
     }
     run.report(
         "smallest_counterexample",
@@ -305,7 +297,7 @@ def loop(plant, p, x0, P0, n_steps, *, metric: bool):
         u[k + d + 2] = -th[0] * eta_hat / beta[0]
         zeta = np.array([x] + [past(k, i) for i in range(p + 2)])
         x = phi * x + g1 * past(k, d) + g2 * past(k, d + 1)
-        if not np.isfinite(x) or abs(x) > 1e12 * max(1.0, abs(x0)):
+        if not np.isfinite(x) or abs(x) > C.DIVERGENCE_BOUND * max(1.0, abs(x0)):
             xs[k + 1 :], Vs[k + 1 :] = np.nan, np.nan
             break
     return xs, Vs
@@ -319,7 +311,7 @@ def counterfactual(run, n_steps: int, cases: dict):
             xs, Vs = loop(plant, p, x0, P0, n_steps, metric=metric)
             up = rises(Vs)
             row[label] = {
-                "converged": bool(outcome_ok(xs[None])[0]),
+                "converged": bool(C.outcome_name(xs) == "converged"),
                 "n_V_rises": int(up.sum()),
                 "final_abs_x": float(np.abs(xs[-1])) if np.isfinite(xs[-1]) else None,
                 "diverge_step": int(np.argmax(~np.isfinite(xs))) if not np.all(np.isfinite(xs)) else -1,
