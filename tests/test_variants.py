@@ -82,19 +82,92 @@ def test_the_told_variant_gets_the_true_delay_as_its_bound(results):
     assert (told.columns["outcome"] == 0).sum() >= (paper.columns["outcome"] == 0).sum()
 
 
-def test_chunk_size_devices_and_resume_do_not_change_a_bit(results, tmp_path):
-    two = jd.run_sweep(spec(BASE + VARIANTS), chunk_size=5, devices=2, progress=False)
+def assert_invariant(text, results, tmp_path):
+    """Chunk size, devices, an out directory and a resume change no bit of ``results`` (``text``'s sweep)."""
+    two = jd.run_sweep(spec(text), chunk_size=5, devices=2, progress=False)
     assert len(two.metadata["devices"]) == 2
     for column, values in results.columns.items():
         np.testing.assert_array_equal(two.columns[column], values, err_msg=column)
     out = tmp_path / "sweep"
-    other = jd.run_sweep(spec(BASE + VARIANTS), out, chunk_size=7, devices=1, progress=False)
+    other = jd.run_sweep(spec(text), out, chunk_size=7, devices=1, progress=False)
     for column, values in results.columns.items():
         np.testing.assert_array_equal(other.columns[column], values, err_msg=column)
     chunk_path(out, 2).unlink()
-    resumed = jd.run_sweep(spec(BASE + VARIANTS), out, devices=1, progress=False, resume=True)
+    resumed = jd.run_sweep(spec(text), out, devices=1, progress=False, resume=True)
     for column, values in results.columns.items():
         np.testing.assert_array_equal(resumed.columns[column], values, err_msg=column)
+
+
+def test_chunk_size_devices_and_resume_do_not_change_a_bit(results, tmp_path):
+    assert_invariant(BASE + VARIANTS, results, tmp_path)
+
+
+# Stresses the spec has, off (noise_std = 0, a bound no input reaches, a delay change after the horizon), which
+# variants override; and the rounding-sensitivity re-runs, which every variant makes on its own rows.
+STRESS = """
+[stress]
+noise_std = 0.0
+u_max = 1e300
+delay_change_step = 1000
+d_after = 0
+"""
+SENSITIVITY = "[sensitivity]\npeak_ratio_above = 2.0\n"
+# name -> (overrides in the [[variants]] table, the same as [stress] lines of a spec of its own)
+STRESSED = {
+    "clean": ("", ""),
+    "noisy": ("noise_std = 0.05\n", "noise_std = 0.05\n"),
+    "saturated": ("u_max = { uniform = [0.5, 3.0] }\n", "u_max = { uniform = [0.5, 3.0] }\n"),
+    "jump": ("delay_change_step = 60\nd_after = 6\n", "delay_change_step = 60\nd_after = 6\n"),
+    "known_noisy": ('controller = "fixed_delay_rls"\nd_hat = "d"\nnoise_std = 0.05\n', "noise_std = 0.05\n"),
+}
+STRESSED_TEXT = (
+    BASE
+    + STRESS
+    + SENSITIVITY
+    + "".join(f'[[variants]]\nname = "{name}"\n{table}' for name, (table, _) in STRESSED.items())
+    + '[[variants]]\nname = "told_noisy"\np = "d"\nnoise_std = 0.05\n'
+)
+
+
+def alone_with_stress(name: str) -> str:
+    """The spec that runs variant ``name`` of ``STRESSED_TEXT`` on its own: its [stress] lines replace the spec's."""
+    lines = STRESSED[name][1]
+    controller = 'controller = "fixed_delay_rls"\nd_hat = "d"\n' if name == "known_noisy" else ""
+    overridden = {line.split(" = ")[0] for line in lines.splitlines()}
+    kept = "".join(line + "\n" for line in STRESS.strip().splitlines()[1:] if line.split(" = ")[0] not in overridden)
+    return controller + BASE + "[stress]\n" + kept + lines + SENSITIVITY
+
+
+@pytest.fixture(scope="module")
+def stressed():
+    return jd.run_sweep(spec(STRESSED_TEXT), chunk_size=10, devices=1, progress=False)
+
+
+def test_variants_override_stresses_on_common_draws_bitwise_as_their_own_specs(stressed):
+    """Each variant's rows, stress overrides and sensitivity re-runs included, are what the spec with that
+    [stress] alone gives: the same plant, x0 and noise stream per draw."""
+    for name in STRESSED:
+        alone = jd.run_sweep(spec(alone_with_stress(name)), chunk_size=10, devices=1, progress=False)
+        mine = stressed.variant(name)
+        assert set(mine.columns) == set(alone.columns) | {"variant"}
+        for column, values in alone.columns.items():
+            np.testing.assert_array_equal(mine.columns[column], values, err_msg=f"{name}: {column}")
+
+
+def test_stress_overrides_act_and_the_stresses_at_off_run_as_the_unstressed_spec(stressed):
+    clean, noisy, saturated = (stressed.variant(n).columns for n in ("clean", "noisy", "saturated"))
+    assert (clean["n_saturated"] == 0).all() and (saturated["n_saturated"] > 0).any()
+    assert (noisy["noise_std"] == 0.05).all() and not np.array_equal(noisy["control_effort"], clean["control_effort"])
+    assert ((saturated["u_max"] >= 0.5) & (saturated["u_max"] < 3.0)).all()
+    np.testing.assert_array_equal(stressed.variant("told_noisy").columns["p"], clean["d"])
+    plain = jd.run_sweep(spec(BASE + SENSITIVITY), chunk_size=10, devices=1, progress=False)
+    for column, values in plain.columns.items():
+        np.testing.assert_array_equal(clean[column], values, err_msg=column)
+    assert stressed.variant("noisy").columns["sensitivity_checked"].any()
+
+
+def test_stress_overrides_with_sensitivity_are_chunk_device_and_resume_invariant(stressed, tmp_path):
+    assert_invariant(STRESSED_TEXT, stressed, tmp_path)
 
 
 def test_a_summary_needs_the_variant(results):
@@ -112,11 +185,32 @@ def test_a_summary_needs_the_variant(results):
         ('[[variants]]\nname = "a"\nfoo = 1\n', r"variants\[0\].foo is not a known key"),
         ('[[variants]]\nname = "a"\ncontroller = "oracle"\nprojection = "metric"\n', "no meaning with controller"),
         ('[[variants]]\nname = "1a"\n', "name must be a name"),
+        ('[[variants]]\nname = "a"\nnoise_std = 0.1\n', r"variants\[0\].noise_std: the spec has no stress.noise_std"),
+        ('[[variants]]\nname = "a"\nd = 1\n', r"variants\[0\].d is not a known key"),
     ],
 )
 def test_bad_variants_are_errors_naming_the_key(text, match):
     with pytest.raises(ValueError, match=match):
         spec(BASE + text)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ('[[variants]]\nname = "a"\nnoise_std = -0.1\n', r"variants\[0\].noise_std must be >= 0"),
+        ('[[variants]]\nname = "a"\nu_max = { uniform = [0.0, 1.0] }\n', r"variants\[0\].u_max must be > 0"),
+        ('[[variants]]\nname = "a"\nd_after = 1.5\n', r"variants\[0\].d_after must be a whole number"),
+    ],
+)
+def test_bad_stress_overrides_are_errors_naming_the_key(text, match):
+    with pytest.raises(ValueError, match=match):
+        spec(BASE + STRESS + text)
+
+
+def test_a_grid_axis_stress_cannot_be_overridden():
+    text = BASE.replace("d = [0, 2, 4]", "d = [0, 2, 4]\nnoise_std = [0.0, 0.1]")
+    with pytest.raises(ValueError, match=r"variants\[0\].noise_std: stress.noise_std is a grid axis"):
+        spec(text + '[[variants]]\nname = "a"\nnoise_std = 0.2\n')
 
 
 def test_the_resource_check_counts_one_row_per_draw_and_variant(monkeypatch):

@@ -27,6 +27,7 @@ from jaxdelay.loop.batching import BLOCK
 from jaxdelay.loop.inputs import draw_inputs
 from jaxdelay.loop.stresses import noise_keys, stress_params
 from jaxdelay.options import Scenario
+from jaxdelay.study.sampler import compiled_overrides
 from jaxdelay.study.schema import QUANTITY_ID
 from jaxdelay.study.spec import SweepSpec
 
@@ -98,13 +99,17 @@ class _Run(NamedTuple):
     scenario: Scenario
     d_hat: object  # fixed_delay_rls's d_hat: "p", "d" or a whole number (None for other controllers)
     p: object  # None (the draws' p), "d" (their true delay) or a whole number
+    stress: tuple  # ((name, Distribution), ...): a variant's [stress] overrides, () for none
     n: int  # the padded length of theta for this kernel, p_max + 3
     metrics: object  # the compiled, sharded metrics kernel
+    other_rls: Scenario | None  # the sensitivity re-run with the other form of (18); None without one
+    metrics_other_rls: object  # its compiled kernel (None without)
 
 
 class Engine:
     """The compiled pieces of one sweep: the sampler, the metrics kernel sharded over ``devices`` (one per
-    ``[[variants]]`` entry, each run on the same sampled draws).
+    ``[[variants]]`` entry, each run on the same sampled draws) and the kernels of the rounding-sensitivity
+    re-runs (per variant).
 
     Args:
         spec: the study.
@@ -125,30 +130,28 @@ class Engine:
         self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound)
         variants = spec.parsed_variants
         #: The kernels: one per variant, or the spec's own (no ``variant`` column then).
-        self.runs = [self._run(v.scenario, v.d_hat, v.p) for v in variants] or [
-            self._run(spec.scenario, spec.d_hat, None)
+        self.runs = [self._run(v.scenario, v.d_hat, v.p, v.stress) for v in variants] or [
+            self._run(spec.scenario, spec.d_hat, None, ())
         ]
         self.has_variants = bool(variants)
         self.n = max(run.n for run in self.runs)
         self.metrics = self.runs[0].metrics
-        # The sensitivity re-runs: x0 nudged (same kernel) and, for a controller that runs (18), its other form.
-        self.other_scenario = None
-        if spec.sensitivity_threshold is not None and self.scenario.uses_rls:
-            options = self.scenario.options
-            self.other_scenario = self.scenario.replace(
-                options=dataclasses.replace(options, rls=_OTHER_RLS[options.rls])
-            )
-            self.metrics_other_rls = self._compiled(self.other_scenario)
 
     def _compiled(self, scenario: Scenario):
         return sharded_metrics(self.spec.n_steps, self.history_length, self.settings, tuple(self.devices), scenario)
 
-    def _run(self, scenario: Scenario, d_hat, p) -> _Run:
+    def _run(self, scenario: Scenario, d_hat, p, stress: tuple) -> _Run:
         spec = self.spec
         p_max = spec.p_max if p is None else (spec.d_max if p == "d" else p)
         if d_hat == "d":  # theta0 must hold psi_{d+1} for fixed_delay_rls's initial guess
             p_max = max(p_max, spec.d_max)
-        return _Run(scenario, d_hat, p, p_max + 3, self._compiled(scenario))
+        # The sensitivity re-runs: x0 nudged (same kernel) and, for a controller that runs (18), its other form.
+        other = None
+        if spec.sensitivity_threshold is not None and scenario.uses_rls:
+            options = scenario.options
+            other = scenario.replace(options=dataclasses.replace(options, rls=_OTHER_RLS[options.rls]))
+        compiled = self._compiled(scenario)
+        return _Run(scenario, d_hat, p, stress, p_max + 3, compiled, other, other and self._compiled(other))
 
     @property
     def labels_assumptions(self) -> bool:
@@ -160,10 +163,23 @@ class Engine:
         """The sampled columns (numpy) of these draw indices."""
         return jax.device_get(self.spec.sample(jnp.asarray(indices, dtype=jnp.int64)))
 
-    def draws(self, indices: np.ndarray):
-        """Sampled columns (numpy) and the kernel's inputs ``(params, start, stress)`` for these draw indices."""
-        columns = self.sample(indices)
-        return columns, self.inputs(columns, indices, self.scenario)
+    def draws(self, indices: np.ndarray, run: _Run | None = None):
+        """Sampled columns (numpy) as ``run`` (default the first kernel) sees them (``run_draws``) and its
+        inputs ``(params, start, stress)`` for these draw indices."""
+        run = self.runs[0] if run is None else run
+        columns = self.run_draws(self.sample(indices), indices, run)
+        return columns, self.inputs(columns, indices, run.scenario, run.n, run.d_hat)
+
+    def run_draws(self, columns: dict, indices, run: _Run) -> dict:
+        """Sampled columns as ``run``'s variant sees them: its ``p`` in the ``p`` column and its ``[stress]``
+        overrides drawn (``jaxdelay.study.sampler.compiled_overrides``); the rest common to every variant."""
+        if run.p is not None:
+            p = columns["d"] if run.p == "d" else np.full_like(columns["p"], run.p)
+            columns = {**columns, "p": np.asarray(p, columns["p"].dtype)}
+        if run.stress:
+            drawn = compiled_overrides(self.spec.seed, run.stress)(jnp.asarray(indices, jnp.int64))
+            columns = {**columns, **jax.device_get(drawn)}
+        return columns
 
     def inputs(self, columns: dict, indices, scenario: Scenario, n: int | None = None, d_hat=None):
         """The kernel's padded inputs ``(params, start, stress)`` for sampled columns, for ``scenario``'s kernel
@@ -177,27 +193,25 @@ class Engine:
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``len(indices) == self.call_size`` draws; with variants, every
         variant's rows one after another (variant-major) with a ``variant`` column."""
-        if self.has_variants:
-            columns = self.sample(indices)
-            parts = [self.run_columns(columns, indices, run) for run in self.runs]
-            for v, part in enumerate(parts):
+        columns = self.sample(indices)
+        parts = []
+        for v, run in enumerate(self.runs):
+            part = self.run_columns(columns, indices, run)
+            if self.spec.sensitivity_threshold is not None:
+                part.update(self.sensitivity(indices, part, run))
+            if self.has_variants:
                 part["variant"] = np.full(len(indices), v, np.int64)
-            return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
-        out = self.run_columns(self.sample(indices), indices)
-        if self.spec.sensitivity_threshold is not None:
-            out.update(self.sensitivity(indices, out))
-        return out
+            parts.append(part)
+        return parts[0] if len(parts) == 1 else {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
 
     def run_columns(self, columns: dict, indices: np.ndarray, run: _Run | None = None) -> dict[str, np.ndarray]:
         """Columns (parameters and metrics) for ``self.call_size`` draws whose sampled columns are given: the
         spec's own draws (``run``) or draws chosen elsewhere (``jaxdelay.study.sobol``, through
         ``jaxdelay.study.sampler.compiled_given``). ``indices`` number them (the ``draw`` column, noise
         streams); no rounding-sensitivity re-runs here (they re-sample by index). ``run``: which kernel
-        (default the first); a variant's ``p`` replaces the ``p`` column."""
+        (default the first), whose variant's overrides replace their columns (``run_draws``)."""
         run = self.runs[0] if run is None else run
-        if run.p is not None:
-            p = columns["d"] if run.p == "d" else np.full_like(columns["p"], run.p)
-            columns = {**columns, "p": np.asarray(p, columns["p"].dtype)}
+        columns = self.run_draws(columns, indices, run)
         inputs = self.inputs(columns, indices, run.scenario, run.n, run.d_hat)
         metric_columns = jax.device_get(run.metrics(*inputs))
         metric_columns["settle_time"] = settle_time(metric_columns["settle_step"], self.spec.T)
@@ -205,8 +219,9 @@ class Engine:
             metric_columns["assumption_broken"] = assumption_broken(columns, metric_columns, self.spec.n_steps)
         return {"draw": np.asarray(indices, dtype=np.int64), **columns, **metric_columns}
 
-    def sensitivity(self, indices: np.ndarray, metric_columns: dict) -> dict[str, np.ndarray]:
-        """``sensitivity_checked`` (peak_ratio above the setting) and ``sensitive`` for these draws.
+    def sensitivity(self, indices: np.ndarray, metric_columns: dict, run: _Run | None = None) -> dict[str, np.ndarray]:
+        """``sensitivity_checked`` (peak_ratio above the setting) and ``sensitive`` for these draws under
+        ``run`` (default the first kernel; with variants each variant checks its own rows).
 
         A checked draw is re-run with changes that should not matter: ``x0 (1 + X0_NUDGE)`` and, for a
         controller that runs (18), the other form of (18); it is sensitive when a re-run lands in another
@@ -214,16 +229,18 @@ class Engine:
         (checked draws first, padded with copies of the first), so nothing recompiles and a draw's re-runs
         do not depend on the chunk it is in.
         """
+        run = self.runs[0] if run is None else run
         checked = metric_columns["peak_ratio"] > self.spec.sensitivity_threshold
         sensitive = np.zeros(checked.shape, bool)
         chosen = np.flatnonzero(checked)
         if chosen.size:
             padded = np.concatenate([chosen, np.full(self.call_size - chosen.size, chosen[0])])
             original = outcome_class(metric_columns["outcome"][chosen])
-            columns, (params, start, stress) = self.draws(indices[padded])  # sampled once for every re-run
-            reruns = [self.metrics(params, start._replace(x0=start.x0 * (1.0 + X0_NUDGE)), stress)]
-            if self.other_scenario is not None:
-                reruns.append(self.metrics_other_rls(*self.inputs(columns, indices[padded], self.other_scenario)))
+            columns, (params, start, stress) = self.draws(indices[padded], run)  # sampled once for every re-run
+            reruns = [run.metrics(params, start._replace(x0=start.x0 * (1.0 + X0_NUDGE)), stress)]
+            if run.other_rls is not None:
+                other = self.inputs(columns, indices[padded], run.other_rls, run.n, run.d_hat)
+                reruns.append(run.metrics_other_rls(*other))
             for rerun in reruns:
                 outcome = jax.device_get(rerun["outcome"])[: chosen.size]
                 sensitive[chosen] |= outcome_class(outcome) != original

@@ -389,6 +389,7 @@ class Variant(NamedTuple):
     scenario: Scenario  # the base spec's, with the variant's controller and regulator options
     d_hat: object  # fixed_delay_rls's assumed delay: "p", "d" (the draw's true delay) or a whole number
     p: object  # None (the draw's own p), "d" (the draw's true delay) or a whole number
+    stress: tuple = ()  # ((name, Distribution), ...): the [stress] quantities it samples otherwise
 
 
 def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
@@ -405,6 +406,28 @@ def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
             f'{key}.d_hat must be "p", "d" or a whole number in [0, smallest p = {smallest}], got {d_hat!r}'
         )
     return int(d_hat)
+
+
+def _variant_stress(key: str, entry: Mapping, draws: Draws) -> tuple:
+    """A variant's ``[stress]`` overrides, ``((name, Distribution), ...)`` in ``QUANTITIES`` order.
+
+    Only a stress the spec itself has can be overridden: every variant then compiles the same stresses in
+    (a value that means "off", such as ``noise_std = 0``, runs bitwise as the unstressed loop) and every
+    variant's rows have the same columns. A grid axis cannot be overridden: it defines the draw's cell."""
+    out = []
+    for name in (n for n in QUANTITIES if QUANTITIES[n].section == "stress" and n in entry):
+        where = f"{key}.{name}"
+        if name in draws.axes:
+            raise ValueError(
+                f"{where}: stress.{name} is a grid axis (it defines the cells); a variant cannot change it"
+            )
+        if name not in draws.dists:
+            raise ValueError(
+                f"{where}: the spec has no stress.{name} to override; set one in [stress] (a value that is off, such "
+                "as noise_std = 0, drift = 0 or a delay_change_step past the horizon, runs as without it)"
+            )
+        out.append((name, parse_quantity(QUANTITIES[name], where, entry[name])))
+    return tuple(out)
 
 
 def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tuple[list[dict], list[Variant]]:
@@ -448,7 +471,8 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
             raise ValueError(f"{key}: {err}") from err
         inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
         d_hat = _variant_d_hat(key, inherited, controller, draws, p)
-        out.append(Variant(name, scenario, d_hat, p))
+        stress = _variant_stress(key, entry, draws)
+        out.append(Variant(name, scenario, d_hat, p, stress))
         canonical.append(
             {
                 k: v
@@ -458,6 +482,7 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
                     "d_hat": d_hat,
                     "p": p,
                     **_choices(changes),
+                    **{n: dist.to_value() for n, dist in stress},
                 }.items()
                 if v is not None
             }
@@ -560,9 +585,5 @@ def parse_spec(
     )
     parsed_variants = ()
     if variants is not None:
-        if sensitivity_ is not None:
-            raise ValueError(
-                "variants: a spec with [[variants]] cannot have [sensitivity] (not implemented for variants)"
-            )
         canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0)
     return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants))

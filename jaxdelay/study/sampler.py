@@ -18,7 +18,16 @@ import numpy as np
 from jaxdelay.model.plant import zoh
 from jaxdelay.study.schema import QUANTITY_ID, STRESS_QUANTITIES, Distribution
 
-__all__ = ["columns", "compiled_given", "compiled_sampler", "derived", "draw", "given", "sample_quantity"]
+__all__ = [
+    "columns",
+    "compiled_given",
+    "compiled_overrides",
+    "compiled_sampler",
+    "derived",
+    "draw",
+    "given",
+    "sample_quantity",
+]
 
 
 def sample_quantity(dist: Distribution, key):
@@ -48,9 +57,24 @@ def draw(i, *, seed: int, replicates: int, sources, form: str, T: float) -> dict
         where = jnp.unravel_index(cell, tuple(len(axis.params) for axis in axes.values()))
         for (name, axis), j in zip(axes.items(), where, strict=True):
             v[name] = jnp.asarray(axis.params, jnp.int64 if axis.integer else jnp.float64)[j]
-    for name, dist in sources.dists.items():
-        v[name] = sample_quantity(dist, jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
+    v.update(_sampled(draw_key, sources.dists.items()))
     return columns(v, cell, form=form, T=T)
+
+
+def _sampled(draw_key, dists) -> dict:
+    """Each ``(name, Distribution)`` of ``dists`` drawn from its own subkey of ``draw_key``."""
+    return {
+        name: sample_quantity(dist, jax.random.fold_in(draw_key, QUANTITY_ID[name]) if dist.random else None)
+        for name, dist in dists
+    }
+
+
+@functools.lru_cache(maxsize=64)
+def compiled_overrides(seed: int, dists: tuple):
+    """Draw indices -> the quantities ``dists`` (``((name, Distribution), ...)``: a ``[[variants]]`` entry's
+    stress overrides), each from the subkey the full sampler gives it, so a variant's value of a quantity is
+    the one a spec setting it so would draw; compiled, shared by equal arguments."""
+    return jax.jit(jax.vmap(lambda i: _sampled(jax.random.fold_in(jax.random.key(seed), i), dists)))
 
 
 def given(values: dict, *, sources, form: str, T: float) -> dict:

@@ -129,8 +129,9 @@ SECTION_KEYS = {
         "variants",
     ),
     "stress": STRESS_QUANTITIES,
-    # A [[variants]] table: a name and overrides of the controller and the regulator's static choices.
-    "variants": ("name", "controller", "d_hat", "p", "projection", "rls", "project_theta0"),
+    # A [[variants]] table: a name and overrides of the controller, the regulator's static choices and the
+    # values of the spec's stresses.
+    "variants": ("name", "controller", "d_hat", "p", "projection", "rls", "project_theta0", *STRESS_QUANTITIES),
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
     "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls", "project_theta0"),
     "metrics": ("settle_tol", "divergence_bound"),

@@ -60,12 +60,16 @@ Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresse
 Variants on common draws
     ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of
     ``controller``, ``d_hat`` (as above), ``p`` (``"d"``: the regulator told each draw's true delay, or a
-    whole number) and the regulator options ``projection``, ``rls``, ``project_theta0``; what a variant
-    does not override is the spec's. Every draw runs under every variant with the same sampled plant, x0
-    and noise stream (common random numbers); the results have one row per draw and variant, with a
-    ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw. The ``p`` column
-    holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each variant compiles
-    one kernel. Not with ``[sensitivity]`` or kept trajectories (not implemented).
+    whole number), the regulator options ``projection``, ``rls``, ``project_theta0`` and the values of the
+    spec's ``[stress]`` quantities (numbers or distributions; only a stress the spec has, and not a grid
+    axis: every variant compiles the same stresses, and ``noise_std = 0`` in ``[stress]`` is off for the
+    variants that keep it); what a variant does not override is the spec's. Every draw runs under every
+    variant with the same sampled plant, x0 and noise stream (common random numbers; an overridden stress
+    quantity is drawn from the subkey the spec's own would use); the results have one row per draw and
+    variant, with a ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw.
+    The ``p`` column holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each
+    variant compiles one kernel; with ``[sensitivity]`` each variant re-runs its own checked rows. Not with
+    kept trajectories (not implemented).
 
 Reproducibility
     Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
@@ -268,8 +272,10 @@ class SweepSpec:
 
     @property
     def history_length(self) -> int:
-        """Past inputs the plant keeps: the largest delay before and after a change, plus 2."""
-        return max(self.d_max, int(self.sources.largest("d_after")) if "d_after" in self.sources else 0) + 2
+        """Past inputs the plant keeps: the largest delay before and after a change (in any variant), plus 2."""
+        after = [int(self.sources.largest("d_after"))] if "d_after" in self.sources else []
+        after += [int(dist.bounds()[1]) for v in self.parsed_variants for name, dist in v.stress if name == "d_after"]
+        return max([self.d_max, *after]) + 2
 
     @property
     def options(self) -> Options:
