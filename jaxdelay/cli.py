@@ -460,7 +460,8 @@ def _add_falsify(subparsers) -> None:
         "--require",
         required=True,
         metavar="EXPR",
-        help="what every draw must satisfy, e.g. 'settle_step <= 300 and settle_step >= 0': column names "
+        help="what every draw must satisfy, e.g. 'settle_step <= 300 and settle_step >= 0', or in seconds "
+        "'settle_time <= 1.5 and settle_time >= 0' (settle_step T; -1 where not settled): column names "
         "(parameters and metrics; outcome names such as converged are constants), numbers, + - * / // %% **, "
         "comparisons, and/or/not",
     )

@@ -107,6 +107,20 @@ def test_a_callable_requirement_works_and_is_checked():
     assert result.counterexample["outcome_name"] == "converged"  # the requirement decides, not the outcome
 
 
+def test_a_requirement_in_seconds_finds_the_draws_the_same_one_in_steps_finds():
+    """settle_time is settle_step T: a bound of s steps is a bound of s T seconds (T = 0.05 here)."""
+    spec = SweepSpec.from_toml_text(PAPER.format(p=10, ds=list(range(0, 11))).replace("seed = 0", "T = 0.05"))
+    steps = jd.run_sweep(spec, None, chunk_size=11, devices=1, progress=False).columns["settle_step"]
+    s = int(np.median(steps[steps >= 0]))
+    in_steps = falsify.falsify(spec, f"settle_step >= 0 and settle_step <= {s}", shrink=False)
+    in_seconds = falsify.falsify(spec, f"settle_time >= 0 and settle_time <= {s} * 0.05", shrink=False)
+    assert 0 < in_seconds.n_failures < len(steps)
+    np.testing.assert_array_equal(in_seconds.failures.columns["draw"], in_steps.failures.columns["draw"])
+    np.testing.assert_array_equal(
+        in_seconds.failures.columns["settle_time"], in_seconds.failures.columns["settle_step"] * 0.05
+    )
+
+
 COLUMNS = {
     "settle_step": np.array([10, 350, -1]),
     "d": np.array([0, 2, 5]),

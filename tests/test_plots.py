@@ -314,6 +314,46 @@ def test_outcome_rates_by_a_grid_axis(results):
     assert [t.get_text() for t in axes[0].texts if t.get_gid() == "group-n"] == ["n=12", "n=12", "n=9"]
 
 
+def test_outcome_rates_split_not_settled_into_decaying_and_growing():
+    plain = make_results()
+    columns = dict(plain.columns)
+    columns["growing"] = (columns["outcome"] == NOT_SETTLED) & (columns["decay_rate"] <= 0.0)
+    columns["growing"][np.flatnonzero(columns["outcome"] == NOT_SETTLED)[0]] = True  # at least one growing
+    fig, axes = plots.plot_outcome_rates(Results(columns, grid_axes=GRID), by="d")
+    key = columns["d"]
+    groups = np.unique(key)
+    n = np.array([np.sum(key == g) for g in groups])
+    not_settled = columns["outcome"] == NOT_SETTLED
+    expected = {
+        "not_settled, decaying": [np.sum((key == g) & not_settled & ~columns["growing"]) for g in groups],
+        "not_settled, growing": [np.sum((key == g) & columns["growing"]) for g in groups],
+    }
+    bars = {c.get_label(): c for c in axes[0].containers if isinstance(c, BarContainer)}
+    assert list(bars) == ["converged", "not_settled, decaying", "not_settled, growing", "diverged", "non_finite"]
+    for label, count in expected.items():
+        np.testing.assert_allclose([patch.get_height() for patch in bars[label].patches], np.array(count) / n)
+    assert sum(expected["not_settled, growing"]) >= 1 and bars["not_settled, growing"].patches[0].get_hatch() == "///"
+    tops = [bars["non_finite"].patches[i].get_y() + bars["non_finite"].patches[i].get_height() for i in range(4)]
+    np.testing.assert_allclose(tops, 1.0)
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "not_settled, growing" in legend and "not_settled" not in legend
+
+
+def test_step_axes_give_a_step_in_seconds_where_the_spec_has_T(results):
+    timed = Results(results.columns, spec={"T": 0.02}, grid_axes=GRID)
+    _, axes = plots.plot_grid_heatmap(timed)
+    assert axes[0].get_xlabel() == "d (plant delay, steps); 1 step = 0.02 s"
+    assert axes[0].get_ylabel() == "p (regulator's delay bound, steps); 1 step = 0.02 s"
+    _, axes = plots.plot_outcome_rates(timed)
+    assert axes[0].get_xlabel().endswith("steps); 1 step = 0.02 s")
+    _, axes = plots.plot_outcome_rates(timed, by="settle_step")
+    assert axes[0].get_xlabel() == "settle_step; 1 step = 0.02 s"
+    _, axes = plots.plot_outcome_rates(timed, by="peak_ratio")  # not in steps
+    assert axes[0].get_xlabel() == "peak_ratio"
+    _, axes = plots.plot_grid_heatmap(results)  # no spec, no T
+    assert "1 step" not in axes[0].get_xlabel()
+
+
 def test_outcome_rates_rejects_bad_by(results):
     with pytest.raises(ValueError, match=r"by must be one of \['p - d', 'p', 'd'\] or a numeric column, got 'q'"):
         plots.plot_outcome_rates(results, by="q")

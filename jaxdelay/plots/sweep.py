@@ -4,7 +4,7 @@
 * ``plot_grid_heatmap``: one summary value (settling step, outcome rate, peak ratio) per cell of two grid
   axes, cells without a value hatched grey, the ``d = p`` bound outlined when the axes are ``p`` and ``d``;
 * ``plot_outcome_rates``: stacked outcome rates per value of ``p - d`` (or a grid axis), with Wilson
-  intervals on the converged rate.
+  intervals on the converged rate and the not-settled share split into decaying and growing draws.
 
 Each builds a fresh ``matplotlib.figure.Figure`` (no pyplot, no global state), like ``jaxdelay.plots.paper``.
 """
@@ -40,6 +40,7 @@ _AXIS_LABELS = {
     "p - d": "p - d (delay bound minus plant delay, steps)",
 }
 _OUTCOME_COLORS = {"converged": "#1b9e77", "not_settled": "#e6ab02", "diverged": "#b2182b", "non_finite": "#4d4d4d"}
+_GROWING_COLOR = "#d95f02"  # not settled and growing: between not_settled's yellow and diverged's red
 _RATE_CONFIDENCE = 0.95
 
 # value -> (kind, what it is (axes title), colourbar label, why a cell can lack it). kind: "step" (log: the
@@ -95,8 +96,28 @@ _CENSORABLE = ("settle_median", "settle_p90", "excess_settle_median")
 HEATMAP_VALUES = tuple(_HEATMAP)
 
 
-def _axis_label(name: str) -> str:
-    return _AXIS_LABELS.get(name, name)
+#: Columns (and groupings) counted in sampling steps: their axes say what a step is in seconds.
+_STEP_COLUMNS = (
+    "p",
+    "d",
+    "p - d",
+    "k0",
+    "settle_step",
+    "oracle_settle_step",
+    "excess_settle",
+    "diverge_step",
+    "delay_change_step",
+    "d_after",
+    "psi_argmax",
+)
+
+
+def _axis_label(name: str, results) -> str:
+    """The axis label of a column or grouping; one counted in steps also gives a step in seconds where the
+    results' spec has the sampling period T, so that both units can be read off."""
+    label = _AXIS_LABELS.get(name, name)
+    T = results.spec.get("T")
+    return f"{label}; 1 step = {T:g} s" if T and name in _STEP_COLUMNS else label
 
 
 def _fmt_cell(v: float, kind: str) -> str:
@@ -232,8 +253,8 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
     _category_ticks(ax.yaxis, yvals)
     ax.grid(True, which="minor", color="white", lw=0.8)
     ax.tick_params(which="minor", length=0)
-    ax.set_xlabel(_axis_label(x))
-    ax.set_ylabel(_axis_label(y))
+    ax.set_xlabel(_axis_label(x, results))
+    ax.set_ylabel(_axis_label(y, results))
 
     if annotate is None:
         annotate = nx <= _ANNOTATE_MAX and ny <= _ANNOTATE_MAX
@@ -332,17 +353,33 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
         title: figure title (suptitle).
         ax: draw into these matplotlib axes (a figure of one's own); default a new figure.
 
-    Counts come from the per-draw columns. The converged share (the bottom of each bar) carries its
+    Counts come from the per-draw columns. With a ``growing`` column (a sweep's results) the not-settled share
+    is two segments, ``"not_settled, decaying"`` and ``"not_settled, growing"`` (hatched). The converged share
+    (the bottom of each bar) carries its
     Wilson 95% interval (``jaxdelay.study.stats.wilson_interval``) and each bar is labelled with its number of
     draws.
 
     Returns:
         ``(fig, axes)`` with ``axes = [bars]``.
     """
-    by, groups, counts = outcome_counts(results, by)
+    by, groups, counts, growing = outcome_counts(results, by)
     n = counts.sum(axis=1)
     rates = counts / np.maximum(n, 1)[:, None]
     xs = np.arange(groups.size)
+    # (label, share, colour, hatch) from the bottom up; with a growing column the not-settled share is split,
+    # so that a short horizon cannot pass growing draws off as slow ones.
+    segments = [(name, rates[:, o], _OUTCOME_COLORS[name], None) for o, name in enumerate(OUTCOMES)]
+    if growing is not None:
+        o = OUTCOMES.index("not_settled")
+        segments[o : o + 1] = [
+            (
+                "not_settled, decaying",
+                (counts[:, o] - growing) / np.maximum(n, 1),
+                _OUTCOME_COLORS["not_settled"],
+                None,
+            ),
+            ("not_settled, growing", growing / np.maximum(n, 1), _GROWING_COLOR, "///"),
+        ]
 
     fig, ax = _figure(ax, _RATES_FIGSIZE)
     handles = []
@@ -351,10 +388,11 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
         ax.axvspan(-0.5, int(np.sum(groups < 0)) - 0.5, zorder=0, facecolor="0.9", edgecolor="none")
         handles.append(beyond)
     bottom = np.zeros(groups.size)
-    for o, name in enumerate(OUTCOMES):
-        bars = ax.bar(xs, rates[:, o], 0.78, bottom=bottom, color=_OUTCOME_COLORS[name], label=name, zorder=2)
+    for o, (label, share, color, hatch) in enumerate(segments):
+        hatched = {} if hatch is None else {"hatch": hatch, "edgecolor": "white", "linewidth": 0.0}
+        bars = ax.bar(xs, share, 0.78, bottom=bottom, color=color, label=label, zorder=2, **hatched)
         handles.insert(o, bars)
-        bottom += rates[:, o]
+        bottom += share
     low, high = wilson_interval(counts[:, 0], n, _RATE_CONFIDENCE)
     conv = rates[:, 0]
     interval = ax.errorbar(
@@ -368,7 +406,7 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
         zorder=3,
         label=f"converged: Wilson {100 * _RATE_CONFIDENCE:g}% interval",
     )
-    handles.insert(len(OUTCOMES), interval)
+    handles.insert(len(segments), interval)
     many = groups.size > 16
     for xi, ni in zip(xs, n, strict=True):
         ax.text(
@@ -389,7 +427,7 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
     labels = [float(f"{g:.3g}") for g in groups.tolist()] if groups.dtype.kind == "f" else groups.tolist()
     _category_ticks(ax.xaxis, labels, max_labels=40)
     ax.tick_params(which="minor", length=0)
-    ax.set_xlabel(_axis_label(by))
+    ax.set_xlabel(_axis_label(by, results))
     ax.set_ylabel("fraction of draws")
     ax.set_title(f"Outcome of the draws by {by} ({int(n.sum())} draws)", fontsize=10)
     fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)

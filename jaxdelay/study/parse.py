@@ -318,22 +318,25 @@ def _metrics(metrics: Mapping) -> dict[str, float]:
     return {"settle_tol": settle_tol, "divergence_bound": bound}
 
 
-def _choices(regulator: Mapping) -> dict:
-    """The regulator's static options (``Options`` fields) that differ from their defaults (the defaults are
-    left implicit)."""
+def _options_given(regulator: Mapping) -> dict:
+    """The regulator's static options (``Options`` fields) that ``regulator`` gives, checked."""
     out = {}
     for name, allowed in REGULATOR_CHOICES.items():
         if name in regulator:
-            value = _validate.choice(f"regulator.{name}", regulator[name], allowed)
-            if value != allowed[0]:
-                out[name] = value
+            out[name] = _validate.choice(f"regulator.{name}", regulator[name], allowed)
     if "project_theta0" in regulator:
         value = regulator["project_theta0"]
         if not isinstance(value, bool):
             raise ValueError(f"regulator.project_theta0 must be true or false, got {value!r}")
-        if not value:
-            out["project_theta0"] = False
+        out["project_theta0"] = value
     return out
+
+
+def _choices(regulator: Mapping) -> dict:
+    """The regulator's static options (``Options`` fields) that differ from their defaults (the defaults are
+    left implicit)."""
+    default = Options()
+    return {name: value for name, value in _options_given(regulator).items() if value != getattr(default, name)}
 
 
 def _sensitivity(table: Mapping) -> dict[str, float]:
@@ -463,12 +466,18 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
                 f"{key}.p: a variant cannot change p with a fixed regulator.theta0 vector (it has p + 3 entries)"
             )
         controller = _validate.choice(f"{key}.controller", entry.get("controller", base.controller), CONTROLLERS)
-        changes = {n: entry[n] for n in ("projection", "rls", "project_theta0") if n in entry}
         try:
-            options = dataclasses.replace(base.options, **_choices(changes))
+            # A variant may set an option back to its default (projection = "paper" for an oracle variant
+            # of a spec with the metric projection); its canonical table holds what differs from the spec's.
+            options = dataclasses.replace(base.options, **_options_given(entry))
             scenario = base.replace(controller=controller, options=options)
         except ValueError as err:
             raise ValueError(f"{key}: {err}") from err
+        changes = {
+            f.name: getattr(options, f.name)
+            for f in dataclasses.fields(options)
+            if getattr(options, f.name) != getattr(base.options, f.name)
+        }
         inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
         d_hat = _variant_d_hat(key, inherited, controller, draws, p)
         stress = _variant_stress(key, entry, draws)
@@ -481,7 +490,7 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
                     "controller": controller,
                     "d_hat": d_hat,
                     "p": p,
-                    **_choices(changes),
+                    **changes,
                     **{n: dist.to_value() for n, dist in stress},
                 }.items()
                 if v is not None

@@ -344,10 +344,15 @@ def _binned(values: np.ndarray) -> np.ndarray:
 
 
 def outcome_counts(results, by=None):
-    """``(by, groups, counts)``: the sorted group values (``group_keys``) and, per group, how many draws
-    ended in each outcome of ``OUTCOMES`` (``counts`` of shape ``(len(groups), len(OUTCOMES))``)."""
+    """``(by, groups, counts, growing)``: the sorted group values (``group_keys``) and, per group, how many
+    draws ended in each outcome of ``OUTCOMES`` (``counts`` of shape ``(len(groups), len(OUTCOMES))``) and how
+    many of the not-settled ones are ``growing`` (``None`` without that column)."""
     by, key = group_keys(results, by)
     groups, inverse = np.unique(key, return_inverse=True)
     counts = np.zeros((groups.size, len(OUTCOMES)), dtype=np.int64)
     np.add.at(counts, (inverse.ravel(), results.columns["outcome"].astype(np.int64)), 1)
-    return by, groups, counts
+    growing = None
+    if "growing" in results.columns:
+        growing = np.bincount(inverse.ravel(), weights=results.columns["growing"], minlength=groups.size)
+        growing = growing.astype(np.int64)
+    return by, groups, counts, growing

@@ -117,7 +117,10 @@ def run_sweep(
     if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
         raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
     if keep.size and spec.parsed_variants:
-        raise ValueError("keep_trajectories is not available for a spec with [[variants]] (not implemented)")
+        raise ValueError(
+            "keep_trajectories is not available for a spec with [[variants]] (not implemented): keep them from a "
+            "spec of the variant's settings alone"
+        )
     n_chunks = -(-spec.n_draws // chunk_size)
     mine = _my_chunks(n_chunks, process_index, process_count)
     if not mine:
