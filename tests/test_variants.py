@@ -264,3 +264,19 @@ def test_process_shards_merge_by_variant_then_draw(results, tmp_path):
     merged = jd.merge(out)
     for column, values in results.columns.items():
         np.testing.assert_array_equal(merged.columns[column], values, err_msg=column)
+
+
+def test_a_variant_may_set_an_option_back_to_its_default():
+    """On a spec with the metric projection, a variant may ask for the paper's L (and the oracle, which has no
+    projection, needs it); the canonical table keeps what differs from the spec's, and reads back the same."""
+    inherited = BASE.replace("[grid]", '[regulator]\nprojection = "metric"\n[grid]')
+    metric = spec(
+        inherited
+        + '[[variants]]\nname = "m"\n[[variants]]\nname = "l"\nprojection = "paper"\n'
+        + '[[variants]]\nname = "o"\ncontroller = "oracle"\nprojection = "paper"\n'
+    )
+    assert [v.scenario.options.projection for v in metric.parsed_variants] == ["metric", "paper", "paper"]
+    assert [dict(v).get("projection") for v in metric.variants] == [None, "paper", "paper"]
+    assert jd.SweepSpec.from_dict(metric.to_dict()) == metric
+    with pytest.raises(ValueError, match="no meaning with controller = 'oracle'"):
+        spec(inherited + '[[variants]]\nname = "o"\ncontroller = "oracle"\n')
