@@ -10,23 +10,30 @@ traces and compiles its own kernel, and a choice that is off is not in the compi
 Combinations without a meaning are errors, not silent no-ops: the metric projection replaces the paper's
 L, which only the paper's regulator has; the U-D form replaces (18), which the paper's regulator and
 ``fixed_delay_rls`` run and the ``oracle`` does not (``CONTROLLER_OPTIONS``); whether the initial estimate
-passes through L belongs to the two that have an estimate to start from.
+passes through L belongs to the ones that have an estimate to start from; the forgetting factor and the
+hysteresis of its switching are ``multi_model``'s alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 
 from jaxdelay import _validate
 
 __all__ = [
     "CONTROLLERS",
     "CONTROLLER_OPTIONS",
+    "MULTI_MODEL_FORGETTING",
+    "MULTI_MODEL_HYSTERESIS",
+    "NUMBER_OPTIONS",
     "PROJECTIONS",
     "RLS_FORMS",
     "STRESSES",
     "Options",
     "Scenario",
+    "number_option",
 ]
 
 #: L of (17): ``"paper"`` is (19), (21), (22), clipping component by component (the Euclidean projection,
@@ -43,8 +50,29 @@ CONTROLLER_OPTIONS = {
     "paper": ("projection", "rls", "project_theta0"),
     "oracle": (),
     "fixed_delay_rls": ("rls", "project_theta0"),
-    "multi_model": ("project_theta0",),
+    "multi_model": ("project_theta0", "forgetting", "hysteresis"),
 }
+#: ``multi_model``'s defaults: the forgetting factor lambda of its prediction-error index
+#: ``J_j = lambda J_j + e_j^2`` and its hysteresis h (it switches from model i to the best model j only when
+#: ``(1 + h) J_j < J_i``). Choices of this package (the switching literature leaves both to the designer).
+MULTI_MODEL_FORGETTING = 0.9
+MULTI_MODEL_HYSTERESIS = 0.1
+#: The options that are numbers (``multi_model``'s): name -> (the allowed range in words, its test).
+NUMBER_OPTIONS = {
+    "forgetting": ("a number in (0, 1]", lambda v: 0.0 < v <= 1.0),
+    "hysteresis": ("a finite number >= 0", lambda v: 0.0 <= v < math.inf),
+}
+
+
+def number_option(key: str, name: str, value) -> float:
+    """``value`` of the numeric option ``name`` as a float; a ``ValueError`` naming ``key`` and the allowed
+    range when it is not a real number in that range."""
+    allowed, ok = NUMBER_OPTIONS[name]
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not ok(float(value)):
+        raise ValueError(f"{key} must be {allowed}, got {value!r}")
+    return float(value)
+
+
 #: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift and
 #: a delay change; each is compiled in only when a scenario has it.
 STRESSES = ("noise", "saturation", "drift", "delay_change")
@@ -64,17 +92,25 @@ class Options:
             The two differ only when ``theta0`` is outside the set: the paper's ``[0.1, 0.4, ..., 0.4]`` with
             ``phi_min >= 0.1`` (a choice the paper leaves open: it gives neither ``phi_min`` nor a rule for an
             infeasible start). ``fixed_delay_rls`` applies its guard ``phi_hat >= phi_min`` likewise.
+        forgetting: ``multi_model``'s forgetting factor lambda, in ``(0, 1]`` (default
+            ``MULTI_MODEL_FORGETTING``): how fast its prediction-error indices forget (1: never).
+        hysteresis: ``multi_model``'s hysteresis h, ``>= 0`` (default ``MULTI_MODEL_HYSTERESIS``): it
+            switches only to a model whose index is ``1 + h`` times smaller (0: always to the best).
     """
 
     projection: str = PROJECTIONS[0]
     rls: str = RLS_FORMS[0]
     project_theta0: bool = True
+    forgetting: float = MULTI_MODEL_FORGETTING
+    hysteresis: float = MULTI_MODEL_HYSTERESIS
 
     def __post_init__(self):
         _validate.choice("projection", self.projection, PROJECTIONS)
         _validate.choice("rls", self.rls, RLS_FORMS)
         if not isinstance(self.project_theta0, bool):
             raise ValueError(f"project_theta0 must be True or False, got {self.project_theta0!r}")
+        for name in NUMBER_OPTIONS:
+            object.__setattr__(self, name, number_option(name, name, getattr(self, name)))  # 1 and 1.0: one kernel
 
     def changed(self) -> tuple[str, ...]:
         """The fields that differ from their defaults."""

@@ -43,8 +43,10 @@ two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, th
     3-parameter RLS of ``fixed_delay_rls`` with ``d_hat = 0 .. p``, all fed the applied input; at each step
     the certainty-equivalent law of one of them is applied: the one whose exponentially weighted a priori
     prediction error ``J_j = lambda J_j + e_j^2`` is smallest, switching only when another model's index is
-    smaller by the hysteresis factor ``(1 + h) J_j < J_i`` (``MULTI_MODEL_FORGETTING`` lambda = 0.9,
-    ``MULTI_MODEL_HYSTERESIS`` h = 0.1: choices of this package). Multiple-model adaptive control with
+    smaller by the hysteresis factor ``(1 + h) J_j < J_i`` (``Options.forgetting`` lambda, default
+    ``jaxdelay.options.MULTI_MODEL_FORGETTING`` = 0.9, and ``Options.hysteresis`` h, default
+    ``MULTI_MODEL_HYSTERESIS`` = 0.1: choices of this package, a spec's ``regulator.forgetting`` and
+    ``regulator.hysteresis``). Multiple-model adaptive control with
     switching in the sense of Narendra & Balakrishnan (IEEE TAC 1997) and Morse's supervisory control; it
     starts with the model that assumes the bound, ``d_hat = p``. The (18) is the covariance form.
 
@@ -71,8 +73,6 @@ from jaxdelay.model.metric_projection import no_working_set, project_metric
 
 __all__ = [
     "CONTROLLERS",
-    "MULTI_MODEL_FORGETTING",
-    "MULTI_MODEL_HYSTERESIS",
     "Controller",
     "covariance",
     "predict",
@@ -329,12 +329,6 @@ def _fixed_step(params, stress, scenario, state, x_seen, k):
 
 # --- multi_model ---------------------------------------------------------------------------------------
 
-#: ``multi_model``'s forgetting factor of the prediction-error index ``J_j = lambda J_j + e_j^2``, and its
-#: hysteresis: it switches from model i to the best model j only when ``(1 + h) J_j < J_i``. Choices of this
-#: package (the switching literature leaves both to the designer), not the paper's.
-MULTI_MODEL_FORGETTING = 0.9
-MULTI_MODEL_HYSTERESIS = 0.1
-
 
 def _delays(x, n_models):
     """``[0, 1, .., n_models - 1]`` as per-model delays of the batch shape of ``x``: shape ``(M, *x.shape)``."""
@@ -372,11 +366,11 @@ def _multi_step(params, stress, scenario, state, x_seen, k):
     bank = jax.vmap(lambda th, P, r: _estimate(params, scenario, th, P, r, x_seen, k))
     theta, P, error, guarded_phi = bank(state.theta, state.P, state.regressor)
     p = jnp.sum(params.mask, axis=0).astype(delays.dtype) - 3
-    index = MULTI_MODEL_FORGETTING * state.index + error * error
+    index = scenario.options.forgetting * state.index + error * error
     ranked = jnp.where(delays <= p, index, jnp.inf)  # only the models d_hat = 0 .. p of this draw
     best = jnp.argmin(ranked, axis=0)
     current = gather(ranked, state.active)
-    active = jnp.where((1.0 + MULTI_MODEL_HYSTERESIS) * gather(ranked, best) < current, best, state.active)
+    active = jnp.where((1.0 + scenario.options.hysteresis) * gather(ranked, best) < current, best, state.active)
     chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
     u, z, guarded_den = _certainty_equivalent(params, chosen, active, x_seen, state.u_past)
     history = _shift(u, state.u_past)

@@ -19,7 +19,7 @@ from typing import NamedTuple
 from jaxdelay import _validate
 from jaxdelay.model.config import check_nominal
 from jaxdelay.model.plant import delay_bound_steps
-from jaxdelay.options import CONTROLLERS, Options, Scenario
+from jaxdelay.options import CONTROLLERS, NUMBER_OPTIONS, Options, Scenario, number_option
 from jaxdelay.study.schema import (
     CONTINUOUS,
     DISCRETE,
@@ -329,6 +329,9 @@ def _options_given(regulator: Mapping) -> dict:
         if not isinstance(value, bool):
             raise ValueError(f"regulator.project_theta0 must be true or false, got {value!r}")
         out["project_theta0"] = value
+    for name in NUMBER_OPTIONS:
+        if name in regulator:
+            out[name] = number_option(f"regulator.{name}", name, regulator[name])
     return out
 
 
