@@ -439,6 +439,24 @@ def _run_compare(args, out: TextIO, err: TextIO) -> int:
     return 0
 
 
+# --- one variant of a spec (falsify, worst, sobol) ----------------------------------------------------
+
+
+def _add_variant_argument(cmd) -> None:
+    cmd.add_argument(
+        "--variant",
+        metavar="NAME",
+        default=None,
+        help="for a spec with [[variants]]: run the spec with this variant applied (its controller, options "
+        "and stress values), as a spec of its own",
+    )
+
+
+def _one_variant(spec, args):
+    """The spec itself, or with ``--variant NAME`` that variant as a spec of its own."""
+    return spec if args.variant is None else spec.variant_spec(args.variant)
+
+
 # --- jaxdelay falsify ------------------------------------------------------------------------------------
 
 
@@ -472,6 +490,7 @@ def _add_falsify(subparsers) -> None:
     cmd.add_argument(
         "--max-shrink-runs", type=_whole_number_at_least(0), default=8, help="engine runs to spend shrinking"
     )
+    _add_variant_argument(cmd)
     _add_jax_arguments(cmd, devices_help="CPU devices to shard each run over, one core each (default: one)")
     cmd.set_defaults(run=_run_falsify)
 
@@ -485,7 +504,7 @@ def _run_falsify(args, out: TextIO, err: TextIO) -> int:
         text = args.config.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ValueError(f"cannot read {str(args.config)!r}: {exc.strerror or exc}") from None
-    spec = SweepSpec.from_toml_text(text, str(args.config))
+    spec = _one_variant(SweepSpec.from_toml_text(text, str(args.config)), args)
     result = falsify(
         spec,
         args.require,
@@ -524,6 +543,7 @@ def _add_worst(subparsers) -> None:
     cmd.add_argument("--starts", type=_whole_number_at_least(1), default=16, help="worst random draws to climb from")
     cmd.add_argument("--report", type=_whole_number_at_least(1), default=5, help="plants to confirm and print")
     cmd.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_variant_argument(cmd)
     _add_jax_arguments(cmd, devices_help="CPU devices for the random batch and the re-runs (default: one)")
     cmd.set_defaults(run=_run_worst)
 
@@ -535,7 +555,7 @@ def _run_worst(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay.study.spec import SweepSpec
 
     _start_jax(args, default_devices=None)
-    spec = SweepSpec.from_toml(args.config)
+    spec = _one_variant(SweepSpec.from_toml(args.config), args)
     bar = None
 
     def progress(iteration, n_iterations, worst):
@@ -592,6 +612,7 @@ def _add_sobol(subparsers) -> None:
     cmd.add_argument("--n", type=_power_of_two, default=1024, help="SALib's base sample size N, a power of 2")
     cmd.add_argument("--seed", type=_whole_number_at_least(0), default=None, help="sample seed (default: the spec's)")
     cmd.add_argument("--out", type=Path, default=Path("jaxdelay-out/sobol"), help="output directory")
+    _add_variant_argument(cmd)
     _add_jax_arguments(cmd, devices_help="CPU devices, one core each (default: every core)")
     cmd.set_defaults(run=_run_sobol)
 
@@ -603,7 +624,7 @@ def _run_sobol(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay.study import sobol
     from jaxdelay.study.spec import SweepSpec
 
-    spec = SweepSpec.from_toml(args.config)
+    spec = _one_variant(SweepSpec.from_toml(args.config), args)
     sobol.problem(spec)  # a spec without factors is refused before JAX starts
     _start_jax(args, default_devices=os.cpu_count() or 1)
     try:

@@ -228,6 +228,38 @@ def test_the_resource_check_counts_one_row_per_draw_and_variant(monkeypatch):
     assert seen["rows"] == 5 * spec(BASE).n_draws
 
 
+def test_a_variant_as_a_spec_of_its_own_is_the_spec_its_rows_are_of(results):
+    with_variants = spec(BASE + VARIANTS)
+    for name, settings in ALONE.items():
+        assert with_variants.variant_spec(name) == spec(settings + BASE), name
+    stressed = spec(STRESSED_TEXT)
+    for name in STRESSED:
+        assert stressed.variant_spec(name) == spec(alone_with_stress(name)), name
+    # The metric projection, in [regulator]: the variant's own spec runs its rows.
+    metric = with_variants.variant_spec("metric")
+    assert metric.options.projection == "metric" and not metric.parsed_variants
+    alone = jd.run_sweep(metric, chunk_size=10, devices=1, progress=False)
+    for column, values in alone.columns.items():
+        np.testing.assert_array_equal(results.variant("metric").columns[column], values, err_msg=column)
+
+
+def test_a_variant_spec_with_a_whole_number_p_replaces_the_bound():
+    fixed = spec(BASE.replace("p = [2, 4]\n", "").replace("[grid]", "[regulator]\np = 4\n[grid]"))
+    two = fixed.replace(variants=[{"name": "a"}, {"name": "p2", "p": 2}]).variant_spec("p2")
+    assert two.regulator["p"] == 2 and two == fixed.replace(regulator={"p": 2})
+
+
+def test_a_variant_no_spec_without_variants_can_say_is_refused_by_name():
+    with_variants = spec(BASE + VARIANTS)
+    with pytest.raises(ValueError, match="variant 'told_d' has p = \"d\", the draw's own delay"):
+        with_variants.variant_spec("told_d")
+    with pytest.raises(ValueError, match="variant must be one of \\['paper', 'told_d'"):
+        with_variants.variant_spec("nope")
+    on_axis = spec(BASE + '[[variants]]\nname = "a"\n[[variants]]\nname = "b"\np = 3\n')
+    with pytest.raises(ValueError, match="a p of its own on a grid axis p"):
+        on_axis.variant_spec("b")
+
+
 def test_falsify_worst_case_and_sobol_refuse_variants():
     with_variants = spec(BASE + VARIANTS)
     for run in (
@@ -235,7 +267,9 @@ def test_falsify_worst_case_and_sobol_refuse_variants():
         lambda: jd.sobol(with_variants, 8),
         lambda: __import__("jaxdelay.falsify.shrink", fromlist=["falsify"]).falsify(with_variants, "settle_step >= 0"),
     ):
-        with pytest.raises(ValueError, match=r"without \[\[variants\]\]"):
+        with pytest.raises(
+            ValueError, match=r"without \[\[variants\]\] \(one row per draw\): choose one of .* with --variant NAME"
+        ):
             run()
 
 
@@ -280,3 +314,24 @@ def test_a_variant_may_set_an_option_back_to_its_default():
     assert jd.SweepSpec.from_dict(metric.to_dict()) == metric
     with pytest.raises(ValueError, match="no meaning with controller = 'oracle'"):
         spec(inherited + '[[variants]]\nname = "o"\ncontroller = "oracle"\n')
+
+
+def test_the_cli_runs_falsify_with_one_variant(tmp_path):
+    import io
+
+    from jaxdelay import cli
+
+    config = tmp_path / "variants.toml"
+    config.write_text(BASE + VARIANTS)
+
+    def falsify(*extra):
+        out, err = io.StringIO(), io.StringIO()
+        code = cli.main(["falsify", str(config), "--require", "d >= 0", *extra], out=out, err=err)
+        return code, out.getvalue(), err.getvalue()
+
+    code, out, err = falsify("--variant", "known_delay")
+    assert (code, err) == (0, "") and "no counterexample: all 36 draws satisfy" in out
+    code, _, err = falsify()
+    assert code == 2 and "choose one of ['paper', 'told_d', 'known_delay', 'oracle', 'metric'] with --variant" in err
+    code, _, err = falsify("--variant", "told_d")
+    assert code == 2 and "only a sweep with [[variants]] runs it" in err

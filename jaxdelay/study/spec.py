@@ -262,8 +262,39 @@ class SweepSpec:
         """``ValueError`` if the spec has ``[[variants]]``: ``what`` runs one controller per draw."""
         if self.parsed_variants:
             raise ValueError(
-                f"{what} takes a spec without [[variants]] (one row per draw); run each variant as a spec of its own"
+                f"{what} takes a spec without [[variants]] (one row per draw): choose one of "
+                f"{list(self.variant_names)} with --variant NAME (SweepSpec.variant_spec(NAME))"
             )
+
+    def variant_spec(self, name: str) -> SweepSpec:
+        """The spec without ``[[variants]]`` that runs variant ``name`` alone: the same draws with its
+        controller, ``d_hat``, regulator options and ``[stress]`` values, and a whole-number ``p`` as
+        ``regulator.p``; the sweep of it gives that variant's rows of this spec's sweep.
+
+        ``ValueError`` for a name the spec does not list, and for a variant whose bound is the draw's own
+        delay (``p = "d"``) or that changes ``p`` where ``p`` is a grid axis: no spec without variants says so.
+        """
+        if name not in self.variant_names:
+            raise ValueError(f"variant must be one of {list(self.variant_names)}, got {name!r}")
+        variant = thaw(self.variants[self.variant_names.index(name)])
+        if variant.get("p") == "d" or ("p" in variant and "p" in self.sources.axes):
+            why = 'p = "d", the draw\'s own delay' if variant.get("p") == "d" else "a p of its own on a grid axis p"
+            raise ValueError(
+                f"variant {name!r} has {why}: only a sweep with [[variants]] runs it; choose another variant"
+            )
+        fields = self.to_dict()
+        del fields["variants"]
+        fields["controller"] = variant.pop("controller")
+        fields.pop("d_hat", None)
+        if "d_hat" in variant:
+            fields["d_hat"] = variant.pop("d_hat")
+        if "p" in variant:
+            fields["regulator"].pop("tau_p", None)
+            fields["regulator"]["p"] = variant.pop("p")
+        del variant["name"]
+        for key, value in variant.items():  # the regulator options and the stress values it overrides
+            fields["stress" if key in fields.get("stress", {}) else "regulator"][key] = value
+        return SweepSpec.from_dict(fields)
 
     @property
     def variant_names(self) -> tuple[str, ...]:
