@@ -27,7 +27,9 @@ Regulator options (fixed, not sampled; the same for every draw)
     ``projection = "paper" | "metric"``, ``rls = "covariance" | "ud"`` and ``project_theta0 = true | false``
     in ``[regulator]``, as in ``RegulatorConfig`` (``jaxdelay.options``). Canonical form and fingerprint hold
     them only when they differ from the defaults ``"paper"``, ``"covariance"`` and ``true``, so the specs
-    written before they existed keep their fingerprints (and their sweeps stay resumable).
+    written before they existed keep their fingerprints (and their sweeps stay resumable). ``forgetting``
+    (in ``(0, 1]``, default 0.9) and ``hysteresis`` (``>= 0``, default 0.1) are ``multi_model``'s switching
+    options (``jaxdelay.options.Options``), held likewise only when not the defaults.
 
 Initial estimate
     ``regulator.theta0``: absent (the paper's ``[0.1, 0.4, ..., 0.4]``, which fits only its own example's
@@ -69,7 +71,8 @@ Variants on common draws
     variant, with a ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw.
     The ``p`` column holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each
     variant compiles one kernel; with ``[sensitivity]`` each variant re-runs its own checked rows. Not with
-    kept trajectories (not implemented).
+    kept trajectories (not implemented). ``variant_spec(name)`` is one variant as a spec of its own (for
+    the falsifier, the worst-case search and Sobol' indices, which refuse ``[[variants]]``).
 
 Reproducibility
     Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
