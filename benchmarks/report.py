@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ("engine", "engine-compute", "numba", "numba-lite", "numba-1thread", "naive-jax", "reference")
+ORDER = ("engine", "engine-compute", "engine-lite", "numba", "numba-lite", "numba-1thread", "naive-jax", "reference")
 
 
 def _best(row) -> float:

@@ -5,6 +5,8 @@ a ~ U(-1, 1), b ~ U(0.5, 20), tau ~ U(0, p T), x0 ~ U(-5, 5), phi_min 0.5, gamma
 
   engine      ``jaxdelay.run_sweep(spec, None, progress=False)`` as a user calls it: metrics only, default
               chunk size, every core as an XLA device (``use_cpu_devices(os.cpu_count())``).
+  engine-lite the same with ``[metrics] lyapunov = false`` (no P^-1, no V (24): the two Lyapunov columns
+              read -1 / 0), to compare with ``numba-lite``, which skips the same work.
   numba       ``@njit(parallel=True)`` prange over draws (``_baselines.numba_batch``), the engine's metrics,
               Lyapunov ones included; ``numba-lite`` skips the Lyapunov work (P^-1, V, theta error);
               ``numba-1thread`` is ``numba`` with ``numba.set_num_threads(1)``.
@@ -49,7 +51,16 @@ sys.path.insert(0, str(HERE))
 import _baselines as B  # noqa: E402
 import _common as C  # noqa: E402
 
-IMPLEMENTATIONS = ("engine", "engine-compute", "numba", "numba-lite", "numba-1thread", "naive-jax", "reference")
+IMPLEMENTATIONS = (
+    "engine",
+    "engine-compute",
+    "engine-lite",
+    "numba",
+    "numba-lite",
+    "numba-1thread",
+    "naive-jax",
+    "reference",
+)
 
 
 def parse_args(argv=None):
@@ -109,6 +120,12 @@ class Timings:
         self.increase_mb.append(mem.increase_mb)
 
 
+def lite(spec):
+    """``spec`` without the Lyapunov metrics (``[metrics] lyapunov = false``)."""
+    d = spec.to_dict()
+    return jd.SweepSpec.from_dict({**d, "metrics": {**d["metrics"], "lyapunov": False}})
+
+
 def run_engine(spec, compile_timer):
     with compile_timer.measure() as compiled:
         results, seconds = C.timed(jd.run_sweep, spec, None, progress=False)
@@ -165,6 +182,7 @@ def main(argv=None) -> int:
     for p in args.p:
         for n_index, n_draws in enumerate(args.draws):
             spec = B.make_spec(p, n_draws, args.steps)
+            spec_lite = lite(spec)
             columns = B.sample_columns(spec)
             draw_steps = n_draws * args.steps
             t = {name: Timings() for name in IMPLEMENTATIONS if name not in ("engine-compute", "reference")}
@@ -175,8 +193,14 @@ def main(argv=None) -> int:
             t["engine"].add(seconds, mem, compiled["total_s"], cold=True)
             for name in ("phi", "gamma1", "gamma2", "d", "p", "x0"):  # same draws for everyone
                 assert np.array_equal(results.columns[name], columns[name]), name
+            with C.PeakRSS() as mem:
+                lite_results, seconds, compiled = run_engine(spec_lite, compile_timer)
+            t["engine-lite"].add(seconds, mem, compiled["total_s"], cold=True)
+            for name in set(results.columns) - {"n_lyapunov_increase", "max_lyapunov_increase"}:
+                assert np.array_equal(results.columns[name], lite_results.columns[name]), name
+            del lite_results
 
-            impls = {}
+            impls = {"engine-lite": lambda spec_lite=spec_lite: jd.run_sweep(spec_lite, None, progress=False)}
             if numba is not None:
                 for name, full in (("numba", True), ("numba-lite", False)):
                     with C.PeakRSS() as mem:
@@ -257,7 +281,7 @@ def main(argv=None) -> int:
                     # of the process, timed on a tiny batch). recompile_per_call_s: compile inside later calls.
                     "compile_s": (
                         getattr(tm, "cold_compile_s", None)
-                        if name in ("engine", "naive-jax")
+                        if name in ("engine", "engine-lite", "naive-jax")
                         else numba_compile.get(name)
                     ),
                     "recompile_per_call_s": statistics.median(tm.compile) if name == "engine" else None,
@@ -285,8 +309,11 @@ def main(argv=None) -> int:
             if n_index == 0:  # the reference's cost per draw-step does not depend on n_draws
                 found["reference"] = time_reference(columns, args, np)
                 checks.append(check_trajectories(p, columns, args.steps, numba is not None, np, jax))
-            base = found.get("numba")
+            base, base_lite = found.get("numba"), found.get("numba-lite")
             for row in found.values():
+                row["ratio_to_numba_lite"] = (
+                    None if base_lite is None else row["draw_steps_per_s"] / base_lite["draw_steps_per_s"]
+                )
                 row["ratio_to_numba"] = None if base is None else row["draw_steps_per_s"] / base["draw_steps_per_s"]
                 row["best_ratio_to_numba"] = (
                     None if base is None else row["best_draw_steps_per_s"] / base["best_draw_steps_per_s"]
@@ -428,6 +455,8 @@ def print_rows(p, n_draws, found):
         best = "" if r["best_ratio_to_numba"] is None else f"{r['best_ratio_to_numba']:.3f}"
         cold = "" if r["cold_s"] is None else f"{r['cold_s']:.3f}"
         extra = f"  ({r['n_draws']} draws)" if name == "reference" else ""
+        if name == "engine-lite" and r["ratio_to_numba_lite"] is not None:
+            extra = f"  ({r['ratio_to_numba_lite']:.3f}x numba-lite)"
         print(
             f"  {name:<15} {r['draw_steps_per_s']:>13.4g} {ratio:>8} {best:>7} {r['median_s']:>9.4f} "
             f"{min(r['times_s']):>8.4f} {cold:>8} "
@@ -482,6 +511,7 @@ def plot(rows, path, info):
     styles = {
         "engine": ("C0", "-", "o"),
         "engine-compute": ("C0", "--", "o"),
+        "engine-lite": ("C0", ":", "o"),
         "numba": ("C1", "-", "s"),
         "numba-lite": ("C1", ":", "s"),
         "numba-1thread": ("C1", "-.", "^"),
@@ -491,6 +521,7 @@ def plot(rows, path, info):
     labels = {
         "engine": "jaxdelay run_sweep, wall time per call",
         "engine-compute": "jaxdelay run_sweep minus compile inside the call",
+        "engine-lite": "jaxdelay run_sweep, lyapunov = false",
         "numba": "numba prange (all metrics)",
         "numba-lite": "numba prange (no Lyapunov metrics)",
         "numba-1thread": "numba, 1 thread (all metrics)",

@@ -363,3 +363,31 @@ def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
     _, stderr = disabled.communicate(timeout=300)
     assert disabled.returncode == 0, stderr
     assert not (tmp_path / "unused").exists()
+
+
+LYAPUNOV_COLUMNS = ("n_lyapunov_increase", "max_lyapunov_increase")
+
+
+def test_metrics_lyapunov_false_skips_only_the_lyapunov_columns(baseline):
+    """``[metrics] lyapunov = false`` leaves out P^-1 and V (24): the two Lyapunov columns read -1 / 0 on every
+    draw, every other column is bit for bit the default sweep's; true (the default) is the spec as it was."""
+    metrics_table = dict(small_spec().metrics)
+    assert small_spec(metrics={**metrics_table, "lyapunov": True}) == small_spec()  # same fingerprint
+    off = small_spec(metrics={**metrics_table, "lyapunov": False})
+    assert off != small_spec() and not off.scenario.lyapunov and small_spec().scenario.lyapunov
+    results = jd.run_sweep(off, chunk_size=7, devices=1, progress=False)
+    assert results.columns.keys() == baseline.columns.keys()
+    for name, column in baseline.columns.items():
+        if name not in LYAPUNOV_COLUMNS:
+            np.testing.assert_array_equal(results.columns[name], column, err_msg=name)
+    assert np.all(results.columns["n_lyapunov_increase"] == -1)
+    assert np.all(results.columns["max_lyapunov_increase"] == 0.0)
+    # The default computes them: defined (>= 0) wherever the plant is representable.
+    representable = baseline.columns["representable"]
+    assert representable.any() and np.all(baseline.columns["n_lyapunov_increase"][representable] >= 0)
+
+
+@pytest.mark.parametrize("value", [0, 1, "false", None])
+def test_metrics_lyapunov_must_be_a_bool(value):
+    with pytest.raises(ValueError, match="metrics.lyapunov must be true or false"):
+        small_spec(metrics={"lyapunov": value})

@@ -307,7 +307,12 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     return controller, d_hat
 
 
-def _metrics(metrics: Mapping) -> dict[str, float]:
+def _metrics(metrics: Mapping) -> dict:
+    """The ``[metrics]`` table, defaulted; ``lyapunov`` (default true) appears only when false, so that the specs
+    written before it existed keep their fingerprints."""
+    lyapunov = metrics.get("lyapunov", True)
+    if not isinstance(lyapunov, bool):
+        raise ValueError(f"metrics.lyapunov must be true or false, got {lyapunov!r}")
     metrics = {**METRIC_DEFAULTS, **metrics}
     settle_tol = number("metrics.settle_tol", metrics["settle_tol"], "in (0, 1)")
     if not 0.0 < settle_tol < 1.0:
@@ -315,7 +320,7 @@ def _metrics(metrics: Mapping) -> dict[str, float]:
     bound = number("metrics.divergence_bound", metrics["divergence_bound"], "> 0")
     if bound <= 0:
         raise ValueError(f"metrics.divergence_bound must be > 0, got {bound!r}")
-    return {"settle_tol": settle_tol, "divergence_bound": bound}
+    return {"settle_tol": settle_tol, "divergence_bound": bound, **({} if lyapunov else {"lyapunov": False})}
 
 
 def _choices(regulator: Mapping) -> dict:
@@ -516,6 +521,7 @@ def parse_spec(
     n_cells = math.prod(len(axis.params) for axis in draws.axes.values())
     n_draws_, replicates = _draw_count(n_draws, None if grid is None else grid_, n_cells)
     options = Options(**choices)
+    metrics_out = _metrics(metrics_)
     scenario = Scenario(
         controller=controller_,
         options=options,
@@ -523,6 +529,7 @@ def parse_spec(
         saturation="u_max" in draws,
         drift="drift" in draws,
         delay_change="d_after" in draws,
+        lyapunov=metrics_out.get("lyapunov", True),
     )
 
     # The canonical fields, quantities in QUANTITIES order.
@@ -545,7 +552,7 @@ def parse_spec(
         "x0": draws.dists["x0"].to_value() if "x0" in draws.dists else None,
         "plant": section("plant"),
         "regulator": regulator_out,
-        "metrics": _metrics(metrics_),
+        "metrics": metrics_out,
         "sensitivity": sensitivity_,
         "grid": None,
     }

@@ -133,7 +133,7 @@ SECTION_KEYS = {
     "variants": ("name", "controller", "d_hat", "p", "projection", "rls", "project_theta0"),
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
     "regulator": ("p", "tau_p", "phi_min", "gamma_min", "P0", "k0", "theta0", "projection", "rls", "project_theta0"),
-    "metrics": ("settle_tol", "divergence_bound"),
+    "metrics": ("settle_tol", "divergence_bound", "lyapunov"),
     "sensitivity": ("peak_ratio_above",),
     "grid": ("replicates", *QUANTITIES),
 }

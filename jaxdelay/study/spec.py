@@ -35,6 +35,12 @@ Initial estimate
     exp(A T)`` and the nominal ``gamma1 + gamma2`` (exact ZOH, no delay) spread evenly over each draw's own
     ``p + 2`` psi entries (``jaxdelay.model.config.NominalTheta0``).
 
+Metrics
+    ``[metrics]``: ``settle_tol`` (in (0, 1), default 1e-3), ``divergence_bound`` (> 0, default 1e12) and
+    ``lyapunov`` (default true): false leaves P^-1 and V (24) out of the kernel (``Scenario.lyapunov``), so
+    ``n_lyapunov_increase`` / ``max_lyapunov_increase`` read -1 / 0 and every other column is unchanged, bit
+    for bit. The canonical form holds ``lyapunov`` only when false.
+
 Rounding sensitivity
     ``[sensitivity]`` with ``peak_ratio_above = r`` (> 0): draws whose ``peak_ratio`` exceeds ``r`` are
     re-run twice, with ``x0 (1 + 1e-12)`` and with the other ``rls`` form, and marked ``sensitive`` where
