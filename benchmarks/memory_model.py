@@ -4,6 +4,11 @@ x[k+1] = 1.05 x[k] + u[k-d] + 1.1 u[k-d-1], x0 = 1), beside the model's estimate
 
     python benchmarks/memory_model.py            # the rows the constants were fitted to, p up to 400 (~10 min)
     python benchmarks/memory_model.py --large    # also p = 1000 (6.5 GB and about 3 minutes more)
+    python benchmarks/memory_model.py --throughput --p 5 10 20 50 100 --draws 10000
+
+``--throughput``: the throughput benchmark's study (``_baselines.spec_dict``) as ``throughput.py`` runs it
+(every core a device, the default chunk size), one fresh process per p: its peak, its RSS before the sweep
+(imports, the backend), and the memory per draw of a kernel call, ``(peak - before) / call_size``.
 """
 
 from __future__ import annotations
@@ -58,11 +63,63 @@ jd.run_sweep(spec, out, chunk_size=chunk, devices=devices, progress=False, keep_
 print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "model": model}))
 """
 
+THROUGHPUT_CHILD = """
+import json, os, resource, sys
+sys.path.insert(0, sys.argv[2])
+import jaxdelay as jd
+jd.use_cpu_devices(os.cpu_count())
+import jax
+import _baselines as B
+from jaxdelay.study import resources
+from jaxdelay.study.engine import Engine
+from jaxdelay.study.sweep import default_chunk_size
+p, n_draws, n_steps = json.loads(sys.argv[1])
+spec = B.make_spec(p, n_draws, n_steps)
+devices = jax.local_devices()
+engine = Engine(spec, default_chunk_size(n_draws, len(devices)), devices)
+model = resources.estimate_memory(spec, engine, n_draws, 0, 0, False)
+before = int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+jd.run_sweep(spec, progress=False)
+print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "before": before,
+    "model": model, "call_size": engine.call_size}))
+"""
+
+
+def throughput_rows(ps, n_draws: int, n_steps: int) -> None:
+    """The throughput study's peak memory per p (module docstring), against the model."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    print(f"throughput study, {n_draws} draws x {n_steps} steps, {os.cpu_count()} devices, default chunk")
+    print("   p  call draws  before MB  peak MB  model MB  model error  KB per draw of a call")
+    for p in ps:
+        with tempfile.TemporaryDirectory() as cache:
+            done = subprocess.run(
+                [sys.executable, "-c", THROUGHPUT_CHILD, json.dumps([p, n_draws, n_steps]), here],
+                capture_output=True,
+                text=True,
+                check=True,
+                env={**os.environ, "JAXDELAY_CACHE_DIR": cache},
+            )
+        got = json.loads(done.stdout.splitlines()[-1])
+        per_draw = (got["peak"] - got["before"]) / got["call_size"] / 1024
+        print(
+            f"{p:4d} {got['call_size']:10d} {got['before'] / 2**20:10.0f} {got['peak'] / 2**20:8.0f} "
+            f"{got['model'] / 2**20:9.0f} {100 * (got['model'] - got['peak']) / got['peak']:+11.0f} % "
+            f"{per_draw:12.1f}",
+            flush=True,
+        )
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--large", action="store_true", help="also p = 1000")
+    parser.add_argument("--throughput", action="store_true", help="the throughput study instead (docstring)")
+    parser.add_argument("--p", type=int, nargs="+", default=[5, 10, 20, 50, 100], help="with --throughput")
+    parser.add_argument("--draws", type=int, default=10000, help="with --throughput")
+    parser.add_argument("--steps", type=int, default=500, help="with --throughput")
     args = parser.parse_args()
+    if args.throughput:
+        throughput_rows(args.p, args.draws, args.steps)
+        return
     print("   p      d  chunk  draws  steps   kept dev  dir   measured MB   model MB   model error")
     errors = []
     for row in ROWS + (LARGE if args.large else []):

@@ -11,6 +11,11 @@ profiler sees as one event; this script therefore runs with XLA's defaults (``JA
 where every fusion of the step is its own thunk. The fusions are the same in both: the one function runs
 them as consecutive loops, without the per-thunk dispatch.
 
+Then it splits the time per phase of the step (RLS (17)-(18), projection L, beta (13), eta (8) / eta_hat (9),
+control (15), regressor (6), plant (5), metrics, V (24) with P^-1): each instruction of the optimized HLO
+belongs to the innermost function of its source stack that is a phase (``PHASES``), and a thunk's time is
+split over its instructions' phases in proportion to the elements each writes.
+
     python benchmarks/profile_step.py --p 5
 """
 
@@ -59,7 +64,8 @@ def main(argv=None) -> int:
     engine = Engine(spec, args.batch, jax.local_devices()[:1])
     _, inputs = engine.draws(np.arange(args.batch))
     jax.block_until_ready(engine.metrics(*inputs))  # compile outside the trace
-    shapes = _thunk_shapes(engine.metrics.lower(*inputs).compile().as_text())
+    hlo = engine.metrics.lower(*inputs).compile().as_text()
+    shapes = _thunk_shapes(hlo)
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp)
         jax.block_until_ready(engine.metrics(*inputs))
@@ -71,14 +77,101 @@ def main(argv=None) -> int:
             total[event["name"]] += event["dur"]
             count[event["name"]] += 1
     calls = args.steps * -(-args.batch // BLOCK)  # each block runs the scan
-    per_step = {name: t / args.steps for name, t in total.items() if count[name] == calls}
+    # "end: <thunk>" events mark an asynchronous thunk's completion, not work of their own.
+    per_step = {
+        name: t / args.steps for name, t in total.items() if count[name] == calls and not name.startswith("end: ")
+    }
     print(
         f"p = {args.p} (n = {args.p + 3}), {args.batch} draws, {args.steps} steps, one device: "
         f"{len(per_step)} thunks per step, {sum(per_step.values()):.1f} us per step in them (traced)"
     )
     for name, us in sorted(per_step.items(), key=lambda item: -item[1])[: args.top]:
         print(f"  {us:7.2f} us  {name:40s} {shapes.get(name, '')}")
+    phases = collections.Counter()
+    for name, share in _thunk_phases(hlo).items():
+        for phase, weight in share.items():
+            phases[phase] += per_step.get(name, 0.0) * weight
+    traced = sum(per_step.values())
+    print("per phase of the step (a thunk's time split over its instructions' phases, by elements written):")
+    for phase, us in phases.most_common():
+        print(f"  {us:7.2f} us  {100 * us / traced:5.1f} %  {phase}")
     return 0
+
+
+#: The phase of the step an instruction belongs to: the innermost function of its stack (its source) that is
+#: one of these. Helpers used everywhere (ordered_dot, outer, _where, gather, ...) are looked through.
+PHASES = {
+    "rls_update": "RLS (17)-(18)",
+    "_covariance_update": "RLS (17)-(18)",
+    "project": "projection L (19)-(22)",
+    "_project_paper": "projection L (19)-(22)",
+    "betas": "beta (13)",
+    "state_substitution": "eta (8), eta_hat (9)",
+    "control": "control (15)",
+    "regressor": "regressor zeta (6)",
+    "lyapunov": "V (24) and P^-1",
+    "_once": "V (24) and P^-1",
+    "plant_step": "plant (5)",
+    "update": "metrics",
+    "_update_rates": "metrics",
+    "finish": "metrics",
+}
+#: Lines of regulator_step (which calls the phases above) that are a phase's own: the hold of (17)-(18) for
+#: k <= k0 and the P^-1 update of (18) inverted.
+REGULATOR_STEP_LINES = {"P_inv": "V (24) and P^-1", "zeta_adapt": "V (24) and P^-1", "adapt": "RLS (17)-(18)"}
+
+
+def _thunk_phases(hlo: str) -> dict[str, dict[str, float]]:
+    """For each thunk of the optimized HLO, the share of each phase (``PHASES``) in the elements it writes."""
+    sections = {}
+    for title in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+        block = re.search(rf"^{title}\n(.*?)\n\n", hlo, re.M | re.S)
+        sections[title] = {int(m.group(1)): m.group(2) for m in re.finditer(r"^(\d+) (.*)$", block.group(1), re.M)}
+    files = {k: v.strip('"') for k, v in sections["FileNames"].items()}
+    functions = {k: v.strip('"') for k, v in sections["FunctionNames"].items()}
+    sources = {path: Path(path).read_text().splitlines() for path in files.values() if Path(path).exists()}
+
+    def frame_phase(frame_id: int) -> str:
+        seen = set()
+        while frame_id and frame_id not in seen:
+            seen.add(frame_id)
+            frame = dict(kv.split("=") for kv in sections["StackFrames"][frame_id].strip("{}").split())
+            loc = dict(
+                kv.split("=") for kv in sections["FileLocations"][int(frame["file_location_id"])].strip("{}").split()
+            )
+            function = functions[int(loc["function_name_id"])]
+            if function in PHASES:
+                return PHASES[function]
+            if function == "regulator_step":
+                text = sources.get(files[int(loc["file_name_id"])], [])[int(loc["line"]) - 1 : int(loc["end_line"])]
+                for key, phase in REGULATOR_STEP_LINES.items():
+                    if key in " ".join(text):
+                        return phase
+            frame_id = int(frame["parent_frame_id"]) if frame["parent_frame_id"] != str(frame_id) else 0
+        return "other (loop, stresses, selects)"
+
+    computations = {}  # fused computation -> [(phase, elements)]
+    current = None
+    for line in hlo.splitlines():
+        head = re.match(r"^%?([\w.-]+) \(", line)
+        if head and line.rstrip().endswith("{"):
+            current = computations.setdefault(head.group(1), [])
+            continue
+        m = re.match(r"^\s*(?:ROOT )?%?[\w.-]+ = \w+\[([\d,]*)\]\S* (\w[\w-]*)\(.*stack_frame_id=(\d+)", line)
+        if current is not None and m and m.group(2) not in ("parameter", "broadcast", "bitcast", "constant"):
+            elements = int(np.prod([int(d) for d in m.group(1).split(",") if d])) if m.group(1) else 1
+            current.append((frame_phase(int(m.group(3))), elements))
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%?([\w.-]+) = .*?(?:calls=%?([\w.-]+)|stack_frame_id=(\d+))", hlo, re.M):
+        name, called, frame = m.groups()
+        parts = computations.get(called, []) if called else [(frame_phase(int(frame)), 1)]
+        total = sum(e for _, e in parts)
+        if total:
+            share = collections.Counter()
+            for phase, e in parts:
+                share[phase] += e / total
+            out[name] = dict(share)
+    return out
 
 
 def _thunk_shapes(hlo: str) -> dict[str, str]:
