@@ -13,10 +13,26 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["BLOCK", "batched", "gather"]
+__all__ = ["BLOCK", "LONG_BLOCK", "LONG_N", "batched", "block_size", "gather"]
 
-#: Draws per block: a batch runs as consecutive blocks of this many draws (the last one padded).
+#: Draws per block: a batch runs as consecutive blocks of this many draws (the last one padded). Callers pad
+#: batches to whole multiples of it, which are whole multiples of ``LONG_BLOCK`` too.
 BLOCK = 64
+#: Draws per block from ``n = p_max + 3 >= LONG_N`` on (``block_size``).
+LONG_BLOCK = 32
+LONG_N = 33
+
+
+def block_size(n: int) -> int:
+    """Draws per block for vectors of length ``n``: ``BLOCK``, or ``LONG_BLOCK`` from ``n >= LONG_N`` on.
+
+    A block's P and P^-1, ``2 n^2`` doubles per draw, fit this machine's 1 MB L2 cache per core in blocks of 64
+    up to ``n = 32``; past it blocks of 32 are faster (measured, 2 devices, same run: 1.49x at p = 50, 1.55x
+    at p = 100; at p = 5 to 20 blocks of 64 are as fast or faster, ``benchmarks/README.md``). Smaller blocks
+    are slower (16 lanes: 0.54x at p = 50) or round differently (8 lanes: XLA:CPU then computes some draws
+    with other instructions). 32 lanes give every draw the bits it has in blocks of 64 (the default study,
+    and p = 50 and 100 of the throughput study, compared column by column)."""
+    return BLOCK if n < LONG_N else LONG_BLOCK
 
 
 def gather(history, index):
@@ -24,8 +40,9 @@ def gather(history, index):
     return jnp.take_along_axis(history, index[None], axis=0)[0]
 
 
-def batched(fn):
-    """Run ``fn``, written for one draw, on batch-first pytrees, in blocks of ``BLOCK`` draws laid out batch-last.
+def batched(fn, block: int | None = None):
+    """Run ``fn``, written for one draw, on batch-first pytrees, in blocks of ``block`` (default ``BLOCK``) draws
+    laid out batch-last.
 
     ``fn``'s outputs must each carry the draw axis last (any leaf computed from the draws does). The
     batch is padded to a whole number of blocks (copies of its last draw, dropped afterwards), and the
@@ -44,11 +61,12 @@ def batched(fn):
     """
 
     def run(*args):
+        lanes = BLOCK if block is None else block
         size = jax.tree.leaves(args)[0].shape[0]
-        padding = -size % BLOCK
+        padding = -size % lanes
         if padding:
             args = jax.tree.map(lambda leaf: jnp.concatenate([leaf, jnp.repeat(leaf[-1:], padding, axis=0)]), args)
-        n_blocks = (size + padding) // BLOCK
+        n_blocks = (size + padding) // lanes
 
         def one_block(block):
             # Batch-last code pairs a draw's scalars (B,) with its vectors (n, B) by broadcasting trailing
@@ -57,8 +75,8 @@ def batched(fn):
                 out = fn(*jax.tree.map(lambda leaf: jnp.moveaxis(leaf, 0, -1), block))
             return jax.tree.map(lambda leaf: jnp.moveaxis(leaf, -1, 0), out)
 
-        blocks = jax.tree.map(lambda leaf: leaf.reshape(n_blocks, BLOCK, *leaf.shape[1:]), args)
+        blocks = jax.tree.map(lambda leaf: leaf.reshape(n_blocks, lanes, *leaf.shape[1:]), args)
         out = jax.lax.map(one_block, blocks)
-        return jax.tree.map(lambda leaf: leaf.reshape(n_blocks * BLOCK, *leaf.shape[2:])[:size], out)
+        return jax.tree.map(lambda leaf: leaf.reshape(n_blocks * lanes, *leaf.shape[2:])[:size], out)
 
     return run

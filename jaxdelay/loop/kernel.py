@@ -19,12 +19,21 @@ import jax
 import jax.numpy as jnp
 
 from jaxdelay.loop import accumulate, stresses
-from jaxdelay.loop.batching import batched, gather
+from jaxdelay.loop.batching import batched, block_size, gather
 from jaxdelay.loop.controllers import CONTROLLERS
 from jaxdelay.loop.state import DrawParams, LoopState, PlantState, Start, StepInfo, StressParams
 from jaxdelay.options import Scenario
 
-__all__ = ["batch_metrics", "initial_state", "plant_step", "rollout", "rollout_batch", "rollout_metrics", "step"]
+__all__ = [
+    "batch_metrics",
+    "batch_rollout",
+    "initial_state",
+    "plant_step",
+    "rollout",
+    "rollout_batch",
+    "rollout_metrics",
+    "step",
+]
 
 
 def initial_state(
@@ -151,7 +160,8 @@ def batch_metrics(
     scenario: Scenario,
     checkpoint: bool = False,
 ):
-    """``rollout_metrics`` over a leading draw axis (not jitted: the sweep engine jits and shards it)."""
+    """``rollout_metrics`` over a leading draw axis (not jitted: the sweep engine jits and shards it), in blocks of
+    ``batching.block_size(n)`` draws."""
     return batched(
         partial(
             rollout_metrics,
@@ -160,12 +170,12 @@ def batch_metrics(
             settings=settings,
             scenario=scenario,
             checkpoint=checkpoint,
-        )
+        ),
+        block_size(params.mask.shape[-1]),
     )(params, start, stress)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "history_length", "scenario", "fields"))
-def rollout_batch(
+def batch_rollout(
     params,
     start,
     stress,
@@ -175,7 +185,13 @@ def rollout_batch(
     scenario: Scenario,
     fields: tuple[str, ...] = StepInfo._fields,
 ) -> StepInfo:
-    """``rollout`` over a leading draw axis, compiled once per shape and scenario; outputs ``(draws, steps, ...)``."""
-    return batched(partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields))(
-        params, start, stress
-    )
+    """``rollout`` over a leading draw axis, in blocks of ``batching.block_size(n)`` draws (not jitted:
+    ``rollout_batch`` jits it, ``jaxdelay.loop.simulate`` shards it); outputs ``(draws, steps, ...)``."""
+    return batched(
+        partial(rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields),
+        block_size(params.mask.shape[-1]),
+    )(params, start, stress)
+
+
+#: ``batch_rollout`` compiled once per shape and scenario.
+rollout_batch = jax.jit(batch_rollout, static_argnames=("n_steps", "history_length", "scenario", "fields"))

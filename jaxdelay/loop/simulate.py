@@ -17,7 +17,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from jaxdelay import _validate
 from jaxdelay.loop import kernel
-from jaxdelay.loop.batching import BLOCK, batched
+from jaxdelay.loop.batching import BLOCK
 from jaxdelay.loop.inputs import build_draws, check_plant
 from jaxdelay.loop.state import StepInfo
 from jaxdelay.loop.stresses import stress_params
@@ -100,12 +100,10 @@ def _stress_values(
 
 @functools.lru_cache(maxsize=32)
 def _sharded_rollout(n_steps: int, history_length: int, scenario: Scenario, fields: tuple, devices: tuple):
-    """``kernel.rollout`` in blocks (``batching.batched``) on each of ``devices``, the draws split evenly between
-    them (``jax.shard_map``, no communication); one compiled program per static configuration."""
-    per_device = batched(
-        functools.partial(
-            kernel.rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields
-        )
+    """``kernel.batch_rollout`` (blocks of ``batching.block_size(n)``) on each of ``devices``, the draws split
+    evenly between them (``jax.shard_map``, no communication); one compiled program per static configuration."""
+    per_device = functools.partial(
+        kernel.batch_rollout, n_steps=n_steps, history_length=history_length, scenario=scenario, fields=fields
     )
     mesh = Mesh(np.array(devices), ("draws",))
     draws = PartitionSpec("draws")
