@@ -6,7 +6,12 @@ bandwidth of the L1 and L2 caches, measured with numba loops on one core and on 
 * Bandwidth: ``y = a x + y`` over two arrays of a given size (24 bytes moved per element: two reads, one
   write), repeated; 32 KB fits L1, 1 MB fits L2 (this machine: 64 KB L1d... see lscpu).
 
-    python benchmarks/roofline.py
+* Work per draw-step, counted from the code: the jaxpr of one step of the sweep kernel for one draw
+  (``kernel.rollout_metrics``' scan body, the benchmark's study), its floating-point operations by kind
+  (each weighted by the elements it writes; an FMA of the compiled code is a multiply and an add here) and the
+  bytes of the scan carry (the state a step must read and write at least once).
+
+    python benchmarks/roofline.py --p 5 10 20 50 100
 """
 
 from __future__ import annotations
@@ -61,7 +66,58 @@ def _median_time(fn, rounds=7):
     return statistics.median(times)
 
 
-def main() -> int:
+#: Primitives counted as floating-point work (selects, comparisons, data movement are not).
+FLOPS = {"add", "sub", "mul", "div", "max", "min", "neg", "sqrt", "rsqrt", "log", "exp", "abs", "pow", "integer_pow"}
+
+
+def step_work(p: int) -> dict:
+    """Flops (by primitive) and carry bytes of one step of the sweep kernel for one draw at bound p."""
+    import collections
+    import sys
+    from functools import partial
+    from pathlib import Path
+
+    import jax
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from jaxdelay.loop import kernel
+    from jaxdelay.study.engine import Engine
+
+    import _baselines as B
+
+    spec = B.make_spec(p, 64, 10)
+    engine = Engine(spec, 64, jax.local_devices()[:1])
+    _, (params, start, _) = engine.draws(np.arange(1))
+    one = jax.tree.map(lambda leaf: leaf[0], (params, start))
+    run = partial(
+        kernel.rollout_metrics,
+        n_steps=10,
+        history_length=engine.history_length,
+        settings=engine.settings,
+        scenario=engine.scenario,
+    )
+    closed = jax.make_jaxpr(lambda params, start: run(params, start, None))(*one)
+    scan = next(e for e in closed.jaxpr.eqns if e.primitive.name == "scan")
+    counts = collections.Counter()
+
+    def visit(jaxpr):
+        for eqn in jaxpr.eqns:
+            for value in eqn.params.values():  # nested calls (jit, cond): their jaxprs
+                if hasattr(value, "jaxpr") or hasattr(value, "eqns"):
+                    visit(getattr(value, "jaxpr", value))
+            name = eqn.primitive.name
+            if name in FLOPS and eqn.outvars[0].aval.dtype == np.float64:
+                counts[name] += int(np.prod(eqn.outvars[0].aval.shape))
+
+    visit(scan.params["jaxpr"].jaxpr)
+    carry = scan.params["jaxpr"].jaxpr.invars[
+        scan.params["num_consts"] : scan.params["num_consts"] + scan.params["num_carry"]
+    ]
+    carry_bytes = sum(int(np.prod(v.aval.shape)) * v.aval.dtype.itemsize for v in carry)
+    return {"p": p, "n": p + 3, "flops": sum(counts.values()), "by_kind": dict(counts), "carry_bytes": carry_bytes}
+
+
+def peaks() -> int:
     threads = numba.get_num_threads()
     print(f"load average at start {os.getloadavg()}; numba threads {threads}; medians of 7 rounds")
     repeats = 200_000
@@ -81,6 +137,21 @@ def main() -> int:
             print(f"y = a x + y over 2 x {size_kb // 2} KB, {workers} thread(s): {moved / seconds / 1e9:.1f} GB/s")
     print(f"load average at end {os.getloadavg()}")
     return 0
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--p", type=int, nargs="+", default=[5, 10, 20], help="bounds whose step work to count")
+    parser.add_argument("--no-peaks", action="store_true", help="only count the work per draw-step")
+    args = parser.parse_args(argv)
+    print("work per draw-step (one draw, counted from the kernel's jaxpr):")
+    for p in args.p:
+        w = step_work(p)
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted(w["by_kind"].items(), key=lambda kv: -kv[1]))
+        print(f"  p = {p:3d} (n = {w['n']}): {w['flops']} flops ({kinds}); carry {w['carry_bytes']} bytes")
+    return 0 if args.no_peaks else peaks()
 
 
 if __name__ == "__main__":

@@ -4,13 +4,17 @@ The comparisons with the reference run for every combination of the regulator's 
 the reference implements the metric projection and the U-D form of (18) independently of the kernel.
 """
 
+from functools import partial
+
+import jax
 import numpy as np
 import pytest
 
 import jaxdelay as jd
 from jaxdelay import paper, reference
-from jaxdelay.loop import kernel
+from jaxdelay.loop import batching, kernel
 from jaxdelay.loop.batching import BLOCK
+from jaxdelay.study.engine import Engine
 
 from truth import true_theta
 
@@ -254,6 +258,37 @@ def test_a_draws_result_does_not_depend_on_its_lane(controller, options):
             runs = getattr(traj, name)[same]
             for lane, run in zip(same[1:], runs[1:], strict=True):
                 np.testing.assert_array_equal(run, runs[0], err_msg=f"draw {draw}, {name}: lane {lane} vs {same[0]}")
+
+
+def test_blocks_of_32_give_the_bits_of_blocks_of_64():
+    """Bitwise: a long regressor (n >= LONG_N) runs in blocks of LONG_BLOCK = 32 draws (``block_size``); every
+    draw's metrics are those it gets in blocks of 64, so the block rule changes the speed, never a result."""
+    spec = jd.SweepSpec.from_dict(
+        {
+            "seed": 3,
+            "n_draws": 64,
+            "n_steps": 60,
+            "T": 0.1,
+            "x0": {"uniform": [-5.0, 5.0]},
+            "plant": {"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [0.5, 20.0]}, "tau": {"uniform": [0.0, 3.0]}},
+            "regulator": {"p": batching.LONG_N - 3},
+        }
+    )
+    engine = Engine(spec, 64, jax.local_devices()[:1])
+    assert batching.block_size(engine.n) == batching.LONG_BLOCK == 32
+    _, inputs = engine.draws(np.arange(64))
+    per_draw = partial(
+        kernel.rollout_metrics,
+        n_steps=spec.n_steps,
+        history_length=engine.history_length,
+        settings=engine.settings,
+        scenario=engine.scenario,
+    )
+    in_32, in_64 = (jax.device_get(jax.jit(batching.batched(per_draw, lanes))(*inputs)) for lanes in (32, 64))
+    # 64 different draws whose estimates moved (not one trivial case 64 times)
+    assert np.unique(in_32["peak_abs_x"]).size == 64 and np.any(in_32["n_projection"] > 0)
+    for name, column in in_32.items():
+        np.testing.assert_array_equal(column, in_64[name], err_msg=name)
 
 
 def test_padded_run_equals_unpadded():
