@@ -87,6 +87,9 @@ def main(argv=None) -> int:
     )
     for name, us in sorted(per_step.items(), key=lambda item: -item[1])[: args.top]:
         print(f"  {us:7.2f} us  {name:40s} {shapes.get(name, '')}")
+    moved = _thunk_bytes(hlo, shapes)
+    per_draw = sum(moved.get(name, 0) for name in per_step) / args.batch
+    print(f"bytes the per-step thunks read and write, per draw-step (optimized HLO): {per_draw:.0f}")
     phases = collections.Counter()
     for name, share in _thunk_phases(hlo).items():
         for phase, weight in share.items():
@@ -147,7 +150,9 @@ def _thunk_phases(hlo: str) -> dict[str, dict[str, float]]:
                 for key, phase in REGULATOR_STEP_LINES.items():
                     if key in " ".join(text):
                         return phase
-            frame_id = int(frame["parent_frame_id"]) if frame["parent_frame_id"] != str(frame_id) else 0
+            # The text prints the caller's id plus one (0 + 1 for the outermost frame), as checked on this
+            # kernel: outer()'s frames name rls_update's frame that way.
+            frame_id = int(frame["parent_frame_id"]) - 1
         return "other (loop, stresses, selects)"
 
     computations = {}  # fused computation -> [(phase, elements)]
@@ -171,6 +176,25 @@ def _thunk_phases(hlo: str) -> dict[str, dict[str, float]]:
             for phase, e in parts:
                 share[phase] += e / total
             out[name] = dict(share)
+    return out
+
+
+def _bytes(shape: str) -> int:
+    """Bytes of an HLO array shape such as ``f64[8,8,64]`` (tuples and tokens: 0)."""
+    m = re.match(r"(pred|[a-z]+)(\d*)\[([\d,]*)\]", shape)
+    if not m:
+        return 0
+    item = 1 if m.group(1) == "pred" else int(m.group(2) or 8) // 8
+    return item * int(np.prod([int(d) for d in m.group(3).split(",") if d]))
+
+
+def _thunk_bytes(hlo: str, shapes: dict[str, str]) -> dict[str, int]:
+    """What each instruction reads (its array operands) and writes (its result), in bytes, by name: the memory
+    traffic of a thunk if nothing stays in registers between thunks."""
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%?([\w.-]+) = (\S+?\[[^\]]*\])\S* [\w-]+\(([^)]*)\)", hlo, re.M):
+        operands = re.findall(r"%([\w.-]+)", m.group(3))
+        out[m.group(1)] = _bytes(m.group(2)) + sum(_bytes(shapes.get(name, "")) for name in operands)
     return out
 
 

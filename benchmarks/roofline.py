@@ -1,10 +1,11 @@
 """The machine's peaks for the roofline view of benchmarks/README.md (issue 17): float64 FMA throughput and the
 bandwidth of the L1 and L2 caches, measured with numba loops on one core and on every core.
 
-* FMA peak: 16 independent accumulator vectors ``acc = acc * a + b`` over a 256-double array (2 KB, in
-  registers and L1), ``fastmath`` so that LLVM emits vector FMAs; 2 flops per FMA.
+* FMA rate: ``acc = acc * a + b`` over a 256-double array in L1, ``fastmath`` so that LLVM emits vector FMAs;
+  2 flops per FMA. Each FMA also loads and stores its element, so this is a lower bound on the FMA peak
+  (the register-only peak is the ISA's: see benchmarks/README.md, "Roofline").
 * Bandwidth: ``y = a x + y`` over two arrays of a given size (24 bytes moved per element: two reads, one
-  write), repeated; 32 KB fits L1, 1 MB fits L2 (this machine: 64 KB L1d... see lscpu).
+  write), repeated; 2 x 16 KB fits L1, 2 x 512 KB fits L2 (32 KB L1d and 1 MB L2 per core here).
 
 * Work per draw-step, counted from the code: the jaxpr of one step of the sweep kernel for one draw
   (``kernel.rollout_metrics``' scan body, the benchmark's study), its floating-point operations by kind
@@ -126,7 +127,7 @@ def peaks() -> int:
         accs = np.ones((workers, LANES))
         seconds = _median_time(lambda accs=accs: _fma_parallel(accs, a, b, repeats))
         flops = 2.0 * workers * LANES * repeats
-        print(f"FMA, {workers} thread(s): {flops / seconds / 1e9:.1f} Gflop/s")
+        print(f"FMA with load and store, {workers} thread(s): {flops / seconds / 1e9:.1f} Gflop/s")
     for size_kb in (32, 1024):
         n = size_kb * 1024 // 16  # two arrays of n doubles
         reps = max(1, 400_000_000 // (24 * n))
