@@ -158,7 +158,7 @@ SECTION_KEYS = {
         "forgetting",
         "hysteresis",
     ),
-    "metrics": ("settle_tol", "divergence_bound"),
+    "metrics": ("settle_tol", "divergence_bound", "lyapunov"),
     "sensitivity": ("peak_ratio_above",),
     "grid": ("replicates", *QUANTITIES),
 }
