@@ -72,6 +72,7 @@ from jax import lax
 from jaxdelay.model.regulator import ordered_sum
 
 __all__ = [
+    "GROUPS",
     "STEPS_PER_ENTRY",
     "VIOLATION_RTOL",
     "Constraints",
@@ -200,8 +201,19 @@ def polish(theta, cons, working, mask):
     ``Q_WW lambda_W = c_W - A_W t`` and ``th = t + P A' lambda``; the bounds in W are then set to
     their values so they hold exactly, and the padding to exactly zero.
     """
-    lam = solve_spd(working_set_matrix(cons.Q, working), _rhs(theta, cons, working))
-    return _snap(theta + matvec(cons.Q[: theta.shape[0]], lam), cons, working, mask), lam
+    x, lam = _on_working_set(theta, cons, working, _padded(solve_spd))
+    return _snap(x, cons, working, mask), lam
+
+
+def _on_working_set(theta, cons, working, solve):
+    """The minimiser with the constraints in ``working`` as equalities, and its multipliers."""
+    lam = solve(cons.Q, working, _rhs(theta, cons, working))
+    return theta + matvec(cons.Q[: theta.shape[0]], lam), lam
+
+
+def _padded(solve):
+    """A working-set solve ``(Q, working, b) -> Q_WW^-1 b`` (b zero outside W) through ``working_set_matrix``."""
+    return lambda Q, working, b: solve(working_set_matrix(Q, working), b)
 
 
 def _rhs(theta, cons, working):
@@ -291,6 +303,7 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
     cons = constraints(P, phi_min, gamma_min, mask)
+    solve = _padded(solve_spd_rolled if rolled else solve_spd)
     no_set = jnp.zeros(cons.c.shape, bool)
     working = no_set if working is None else working & cons.enabled
     # theta itself violates nothing (to rounding): it is its own projection, whatever the guess.
@@ -303,11 +316,8 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
         current = _pick(s.x, cons, s.working, s.current, stepping)
         # One elimination on the working set gives both the minimiser on it (the warm-start check, and the
         # result of a draw that has finished) and the step's rate r.
-        solve = solve_spd_rolled if rolled else solve_spd
-        M = working_set_matrix(cons.Q, s.working)
-        lam = solve(M, _rhs(theta, cons, s.working))
-        r = solve(M, s.working.astype(theta.dtype) * matvec(cons.Q, current))
-        x_w = theta + matvec(cons.Q[:n], lam)
+        x_w, lam = _on_working_set(theta, cons, s.working, solve)
+        r = solve(cons.Q, s.working, s.working.astype(theta.dtype) * matvec(cons.Q, current))
         # Nothing to add at the iterate: it is the minimiser on the working set, which is the projection; its
         # result is that minimiser recomputed in one exact solve (polished), not the iterate.
         finished = stepping & (ordered_sum(current) == 0.0)
@@ -347,25 +357,89 @@ def no_working_set(theta):
     return jnp.zeros((theta.shape[0] + 1, *theta.shape[1:]), bool)
 
 
+#: Lanes solved together in ``project_metric``: a batch's lanes that need a solve are gathered into groups of
+#: this many and only those groups are solved (see there); the first number for the warm-start check, the
+#: second for the Goldfarb-Idnani steps, which fewer lanes need. Multiples of the CPU's vector width (4 doubles
+#: with AVX2), so a lane's arithmetic is the same vector code whichever group and place it lands in.
+GROUPS = (16, 8)
+
+
 def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_steps=None, rolled=False):
     """L of (17) as the ``P^-1``-metric projection onto K: ``(L[theta], whether L changed theta, working set)``.
 
     A drop-in for ``regulator.project`` that needs ``P = P_k`` of (18) as well, and takes and returns
     a working set: pass the one it returned at the previous step (``no_working_set`` at the first) and a
     step whose active constraints did not change costs one factorization (``solve_metric_projection``).
-    ``theta`` in K is returned bitwise unchanged with the working set it was given; when the whole batch
-    is in K (always, for a single draw) the solve is skipped by ``lax.cond``. Under ``jax.vmap`` the cond
-    becomes a select and both sides run.
+    ``theta`` in K is returned bitwise unchanged with the working set it was given.
+
+    Batched, only the draws that need it are solved. In the closed loop few draws are outside K (measured on
+    the benchmark study, ``benchmarks/metric_projection.py --closed-loop``: 14 % of draw-steps at p = 10, 16 %
+    at p = 20; a median of 9 of a block's 64 draws, at most 25 and 31), and most of those keep the previous
+    step's working set. So the draws outside K are gathered, in lane order, into groups of ``GROUPS[0]`` lanes
+    for the warm-start check (one elimination: the minimiser on the previous working set, which is the
+    projection when its multipliers are non-negative and it violates nothing), and the draws that check does
+    not settle into groups of ``GROUPS[1]`` for ``solve_metric_projection``; each group's loop runs until that
+    group's slowest draw has finished, and a group's spare lanes hold draws the solve leaves at once. A single
+    draw is solved or not by ``lax.cond``. Either way a draw's result does not depend on the others.
     """
     working = no_working_set(theta) if working is None else working
     inside = feasible(theta, phi_min, gamma_min, mask)
 
-    def solve():
+    def solve(theta, P, phi_min, gamma_min, mask, working):
         th, _, found, _ = solve_metric_projection(
             theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps, rolled=rolled
         )
         return th, found
 
-    projected, found = lax.cond(jnp.all(inside), lambda: (theta, working), solve)
+    def warm_check(theta, P, phi_min, gamma_min, mask, working):
+        cons = constraints(P, phi_min, gamma_min, mask)
+        working = working & cons.enabled
+        x, lam = _on_working_set(theta, cons, working, _padded(solve_spd_rolled if rolled else solve_spd))
+        # As solve_metric_projection's first iteration decides it (the same arithmetic): theta violates a
+        # constraint past rounding, the guess's multipliers are non-negative and its minimiser violates nothing.
+        holds = (
+            jnp.any(_violated(theta, cons, jnp.zeros_like(working)), axis=0)
+            & ~jnp.any(working & (lam < 0.0), axis=0)
+            & ~jnp.any(_violated(x, cons, working), axis=0)
+        )
+        return _snap(x, cons, working, mask), working, holds
+
+    operands = (theta, P, phi_min, gamma_min, mask, working)
+    if theta.ndim == 1:
+        projected, found = lax.cond(inside, lambda: (theta, working), lambda: solve(*operands))
+    else:
+        checked, found, holds = _solve_lanes(
+            ~inside, warm_check, operands, (theta, working, jnp.zeros_like(inside)), GROUPS[0]
+        )
+        projected, found = _solve_lanes(~inside & ~holds, solve, operands, (checked, found), GROUPS[1])
     projected = jnp.where(inside[None], theta, projected)
     return projected, jnp.any(projected != theta, axis=0), jnp.where(inside[None], working, found)
+
+
+def _solve_lanes(chosen, solve, operands, results, group):
+    """``solve(*operands)`` on the lanes ``chosen`` (the last axis), ``group`` lanes at a time; ``results`` elsewhere.
+
+    ``solve`` acts lane by lane on batch-last operands. The chosen lanes are taken in lane order, so the groups
+    and each lane's place in its group are fixed by the batch alone; a group's spare lanes are unchosen lanes,
+    solved and not written back.
+    """
+    lanes = chosen.shape[-1]
+    group = min(group, lanes)
+    # Scalar settings (phi_min, gamma_min shared by the batch) become one value per lane, to be gathered.
+    operands = [jnp.broadcast_to(op, (lanes,)) if jnp.ndim(op) == 0 else op for op in operands]
+    # The chosen lanes first, then the others, each in lane order: a stable partition by running counts (a
+    # sort of 64 lanes costs five times as much here).
+    taken = jnp.cumsum(chosen.astype(jnp.int32))
+    count = taken[-1]
+    place = jnp.where(chosen, taken - 1, count + jnp.arange(lanes) - taken)
+    order = jnp.zeros(lanes, jnp.int32).at[place].set(jnp.arange(lanes, dtype=jnp.int32), unique_indices=True)
+
+    def one_group(g, results):
+        index = lax.dynamic_slice_in_dim(order, g * group, group)
+        solved = solve(*(jnp.take(op, index, axis=-1) for op in operands))
+        keep = chosen[index]
+        return tuple(
+            r.at[..., index].set(jnp.where(keep, s, r[..., index])) for r, s in zip(results, solved, strict=True)
+        )
+
+    return lax.fori_loop(0, (count + group - 1) // group, one_group, results)
