@@ -200,27 +200,33 @@ def closed_loop(p_values, n_draws, n_steps, repeats):
     import _common as C
 
     timer = C.CompileTimer()
-    print("| p | paper ns/draw-step | metric ns/draw-step | metric / paper (fastest) | compile paper, metric (s) |")
-    print("|---|---|---|---|---|")
+    print(
+        "| p | paper ns/draw-step | metric ns/draw-step | metric / paper (fastest) | metric / paper, CPU time "
+        "| compile paper, metric (s) |"
+    )
+    print("|---|---|---|---|---|---|")
     for p in p_values:
-        specs, compile_s, times = {}, {}, {}
+        specs, compile_s, times, cpu = {}, {}, {}, {}
         for projection in ("paper", "metric"):
             spec = B.spec_dict(p, n_draws, n_steps)
             spec["regulator"]["projection"] = projection
             specs[projection] = jaxdelay.SweepSpec.from_dict(spec)
             with timer.measure() as compiled:
                 jaxdelay.run_sweep(specs[projection], None, progress=False)
-            compile_s[projection], times[projection] = compiled["total_s"], []
+            compile_s[projection], times[projection], cpu[projection] = compiled["total_s"], [], []
         for _ in range(repeats):
             for projection, spec in specs.items():
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 jaxdelay.run_sweep(spec, None, progress=False)
                 times[projection].append(time.perf_counter() - start)
+                cpu[projection].append(time.process_time() - start_cpu)
         ns = {k: statistics.median(v) / (n_draws * n_steps) * 1e9 for k, v in times.items()}
         fastest = min(times["metric"]) / min(times["paper"])
+        # This process's CPU seconds (every thread): less moved than wall time by other jobs on a shared machine.
+        cpu_ratio = statistics.median(cpu["metric"]) / statistics.median(cpu["paper"])
         print(
             f"| {p} | {ns['paper']:.0f} | {ns['metric']:.0f} | {ns['metric'] / ns['paper']:.1f}x ({fastest:.1f}x) | "
-            f"{compile_s['paper']:.1f}, {compile_s['metric']:.1f} |",
+            f"{cpu_ratio:.1f}x | {compile_s['paper']:.1f}, {compile_s['metric']:.1f} |",
             flush=True,
         )
 

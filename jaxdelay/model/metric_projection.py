@@ -36,6 +36,17 @@ until they are), and when nothing is violated there it is the projection: one el
 Measured on 64 draws of the benchmark study at p = 10 (300 steps): 1.7 iterations per projection of the
 batch against 5.9 from an empty set.
 
+Only the draws that need it (issue 17). A batch's loop runs until its slowest draw has finished, and on a
+block of 64 draws that was every step's cost; but few draws are outside K at a step, and fewer still need
+more than the warm-start check (benchmark study, 256 draws x 500 steps: at p = 10 a median of 9 of a
+block's 64 draws outside K and 0.7 not settled by the check, at p = 20 11.2 and 2.6). ``project_metric``
+therefore gathers the draws outside K into groups of 16 lanes for the check and the draws it leaves into
+groups of 8 for the Goldfarb-Idnani steps (``GROUPS``). Measured (``benchmarks/metric_projection.py
+--closed-loop``, same run, CPU time): metric / paper per draw-step 13.1x -> 6.7x at p = 10, 36.6x -> 13.5x at
+p = 20 against solving all 64 lanes. A draw's arithmetic is the same whichever group it lands in, but not the
+same as in a 64-lane loop: results moved in the last bits against the 64-lane solve (outcomes and settling
+steps unchanged on 1024 draws at p = 3 and 10).
+
 Chosen over dual coordinate descent (Hildreth's method, whose sweeps cost only ``m^2`` each) because
 its accuracy does not depend on the conditioning of P. Measured by ``benchmarks/metric_projection.py``
 (table in ``benchmarks/metric_projection.md``) on 2000 random infeasible cases per p, half with
