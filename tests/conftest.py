@@ -29,3 +29,35 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 @pytest.fixture(autouse=True, scope="session")
 def _x64_is_on():
     assert jax.config.jax_enable_x64, "importing jaxdelay must switch on 64-bit floats"
+
+
+#: The xdist groups that take longest, slowest first (each group's summed `--durations=0` times in a full run); the
+#: others follow in the order collected. The order only decides which worker runs what when: it changes no check.
+SLOW_FIRST = (
+    "tests/test_kernel.py",
+    "tests/test_combinations.py",
+    "tests/test_sweep.py",
+    "tests/test_controllers.py",
+    "analysis-projection_fix",
+    "tests/test_properties.py",
+    "tests/test_faults.py",
+    "tests/test_theta0.py",
+    "tests/test_falsify.py",
+    "analysis-stresses",
+    "tests/test_spec.py",
+    "analysis-failure_regions",
+    "analysis-cost_of_the_bound",
+    "analysis-defaults",
+)
+
+
+def pytest_collection_modifyitems(items):
+    """Put each test file in one xdist group (a module's fixtures run once, in one worker) unless its tests name
+    their own group (the analyses' quick runs, one group each), and queue the groups known to be slow first:
+    `--dist loadgroup --no-loadscope-reorder` (pyproject.toml) hands groups to the workers in this order, so a
+    slow group never starts last while the other worker idles."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.get_closest_marker("xdist_group").args[0], len(rank)))

@@ -1,14 +1,17 @@
 """Smoke test of the analyses scripts: each runs with --quick into its default directory, analyses/quick/,
 writes the figures it lists and a JSON of numbers that are sane and consistent with each other, and leaves
-the published analyses/figures/ byte for byte as it was."""
+the published analyses/figures/ byte for byte as it was.
+
+Each script's tests share one xdist group (``analysis``), so its quick run happens once, in one worker, and
+the scripts' runs spread over the workers instead of queueing in one (tests/conftest.py)."""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -36,33 +39,50 @@ SCRIPTS = (
 )
 
 
+def analysis(name: str):
+    """The xdist group of ``name``'s tests: they run in the worker that ran its quick run."""
+    return pytest.mark.xdist_group(f"analysis-{name}")
+
+
+EACH_SCRIPT = [pytest.param(name, marks=analysis(name)) for name in SCRIPTS]
+
+
 def published() -> dict[str, str]:
     """sha256 of every file under analyses/figures/, by name."""
     return {str(p.relative_to(PUBLISHED)): hashlib.sha256(p.read_bytes()).hexdigest() for p in PUBLISHED.rglob("*")}
 
 
-@pytest.fixture(scope="module")
-def outputs():
-    """Run every script once with --quick and no --out (a fresh analyses/quick/); return {name: (out dir,
-    parsed JSON, stdout)} and the published files' hashes from before and after."""
+@functools.cache
+def run_once(name: str):
+    """Run ``name`` with --quick and no --out, into analyses/quick/, once per test process (a failed run
+    too); return the finished process and the published files' hashes from before and after the run."""
+    # Nothing stale: the previous run's JSON and figures go first (other scripts may be writing beside them).
+    old = QUICK / f"{name}.json"
+    if old.exists():
+        for fig in json.loads(old.read_text())["figures"]:
+            (QUICK / fig).unlink(missing_ok=True)
+        old.unlink()
     before = published()
-    shutil.rmtree(QUICK, ignore_errors=True)  # the quick runs' own git-ignored directory, so nothing is stale
-    out = {}
-    for name in SCRIPTS:
-        proc = subprocess.run(
-            [sys.executable, str(ANALYSES / f"{name}.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            cwd=ANALYSES.parent,
-        )
-        assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-        out[name] = (QUICK, json.loads((QUICK / f"{name}.json").read_text()), proc.stdout)
-    return out, before, published()
+    proc = subprocess.run(
+        [sys.executable, str(ANALYSES / f"{name}.py"), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ANALYSES.parent,
+    )
+    return proc, before, published()
 
 
-def test_quick_runs_leave_the_published_figures_unchanged(outputs):
-    _, before, after = outputs
+def quick_run(name: str):
+    """(out dir, parsed JSON, stdout) of ``name``'s quick run, and the published hashes from before and after."""
+    proc, before, after = run_once(name)
+    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return (QUICK, json.loads((QUICK / f"{name}.json").read_text()), proc.stdout), before, after
+
+
+@pytest.mark.parametrize("name", EACH_SCRIPT)
+def test_quick_run_leaves_the_published_figures_unchanged(name):
+    _, before, after = quick_run(name)
     assert before, "analyses/figures/ holds the published figures"
     assert after == before
 
@@ -95,9 +115,9 @@ def check_rate(r):
         assert r["rate"] is None
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
-def test_script_writes_its_figures_and_json(outputs, name):
-    d, data, stdout = outputs[0][name]
+@pytest.mark.parametrize("name", EACH_SCRIPT)
+def test_script_writes_its_figures_and_json(name):
+    d, data, stdout = quick_run(name)[0]
     assert data["script"] == name and data["quick"] is True
     assert data["figures"], "every script draws something"
     for fig in data["figures"]:
@@ -110,8 +130,9 @@ def test_script_writes_its_figures_and_json(outputs, name):
         assert f"{key}:" in stdout, f"{key} is in the JSON but was not printed"
 
 
-def test_paper_section4_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["paper_section4"]
+@analysis("paper_section4")
+def test_paper_section4_numbers_are_consistent():
+    _, data, _ = quick_run("paper_section4")[0]
     nums = data["numbers"]
     rows = nums["cases"]
     assert [(r["p"], r["d"]) for r in rows] == [(5, d) for d in range(6)] + [(10, d) for d in range(5, 11)]
@@ -131,8 +152,9 @@ def test_paper_section4_numbers_are_consistent(outputs):
         assert s["spearman"] is None or -1.0 <= s["spearman"] <= 1.0
 
 
-def test_mismatch_heatmap_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["mismatch_heatmap"]
+@analysis("mismatch_heatmap")
+def test_mismatch_heatmap_numbers_are_consistent():
+    _, data, _ = quick_run("mismatch_heatmap")[0]
     nums = data["numbers"]
     setup, cells = nums["setup"], nums["cells"]
     assert len(cells) == len(setup["p"]) * len(setup["d"])
@@ -153,8 +175,9 @@ def test_mismatch_heatmap_numbers_are_consistent(outputs):
     assert worst["failure_rate"] == max(c["failure_rate"] for c in inside)
 
 
-def test_failure_regions_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["failure_regions"]
+@analysis("failure_regions")
+def test_failure_regions_numbers_are_consistent():
+    _, data, _ = quick_run("failure_regions")[0]
     nums = data["numbers"]
     for key in ("A_regions", "B_regions", "D2_regions", "D3_regions"):
         for region in nums[key].values():
@@ -182,8 +205,9 @@ def test_failure_regions_numbers_are_consistent(outputs):
         assert sum(band["outcomes"]) == band["converged"]["n"]
 
 
-def test_lyapunov_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["lyapunov"]
+@analysis("lyapunov")
+def test_lyapunov_numbers_are_consistent():
+    _, data, _ = quick_run("lyapunov")[0]
     nums = data["numbers"]
     n = nums["census_setup"]["n_draws"]
     rise = nums["draws_with_a_rise"]
@@ -208,8 +232,9 @@ def test_lyapunov_numbers_are_consistent(outputs):
         assert case["metric_projection"]["n_V_rises"] == 0, "(27) holds for the metric projection"
 
 
-def test_projection_fix_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["projection_fix"]
+@analysis("projection_fix")
+def test_projection_fix_numbers_are_consistent():
+    _, data, _ = quick_run("projection_fix")[0]
     nums = data["numbers"]
     for projection in ("paper", "metric"):
         for row in nums["per_p"][projection]:
@@ -226,8 +251,9 @@ def test_projection_fix_numbers_are_consistent(outputs):
     assert all(v > 0 for v in nums["seconds_per_draw_step"].values())
 
 
-def test_defaults_numbers_are_consistent(outputs):
-    _, data, _ = outputs[0]["defaults"]
+@analysis("defaults")
+def test_defaults_numbers_are_consistent():
+    _, data, _ = quick_run("defaults")[0]
     nums = data["numbers"]
     table = nums["table"]
     assert table, "at least one setting"
