@@ -185,7 +185,9 @@ def main(argv=None) -> int:
         cases,
         text="; ".join(f"{proj}: settle(1e-8) {[r['settle_1e-8'] for r in rs]}" for proj, rs in cases.items()),
     )
-    per_step = cost(*((32, 50, 1, 2) if args.quick else (512, 600, 3, 10)))
+    # A quick run times the quick sweeps' own shape (32 draws, 200 steps, p = 3), so it runs kernels that are
+    # already compiled instead of compiling four more.
+    per_step = cost(*((32, n_steps, 1, max(p_values)) if args.quick else (512, 600, 3, 10)))
     run.report("seconds_per_draw_step", per_step, text=", ".join(f"{k} {v:.3g}" for k, v in per_step.items()))
     run.report(
         "cost_ratio",
