@@ -8,14 +8,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 # The CLI keeps compiled kernels on disk; tests (and their subprocesses) use a throwaway directory, never ~/.cache.
-# Set once by the pytest process that loads this first, so its xdist workers and every subprocess inherit the same
-# directory: it is new for each run (nothing is reused from an earlier one).
 os.environ.setdefault("JAXDELAY_CACHE_DIR", tempfile.mkdtemp(prefix="jaxdelay-test-xla-"))
-# The same directory is JAX's persistent compilation cache for the test processes and the analyses' quick runs,
-# so a kernel one worker has compiled (a program compiling for at least JAX's default 1 s) is read, not compiled
-# again, by the other and by later processes of the run. A cached executable is the compiled one, bit for bit.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["JAXDELAY_CACHE_DIR"])
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 import jaxdelay  # noqa: E402,F401  (switches on x64)
 

@@ -358,11 +358,7 @@ def test_a_second_cli_sweep_compiles_nothing_new(tmp_path):
         1,
         "--no-progress",
         "--no-compile-cache",
-        # Without the suite's own JAX cache (tests/conftest.py) too: this run must keep nothing on disk at all.
-        env={
-            **{k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"},
-            "JAXDELAY_CACHE_DIR": str(tmp_path / "unused"),
-        },
+        env={**env, "JAXDELAY_CACHE_DIR": str(tmp_path / "unused")},
     )
     _, stderr = disabled.communicate(timeout=300)
     assert disabled.returncode == 0, stderr
