@@ -92,19 +92,18 @@ class Controller(NamedTuple):
 # --- the projection L and the form of (18), by jaxdelay.options name ----------------------------------
 
 
-def _project_paper(theta, P, params, working, rolled=False):
-    del P, rolled  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
+def _project_paper(theta, P, params, working):
+    del P  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
     return (*reg.project(theta, params.phi_min, params.gamma_min, params.mask), working)
 
 
-def _project_metric(theta, P, params, working, rolled=False):
-    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask, working, rolled=rolled)
+def _project_metric(theta, P, params, working):
+    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask, working)
 
 
-#: ``Options.projection`` -> ``(theta, P_k, params, working, rolled=False) -> (L[theta], whether L changed theta,
-#: working)``; ``working`` is what the projection carries from step to step (the metric projection's warm start),
-#: None for the paper's L; ``rolled`` asks the metric projection for its rolled solve, which compiles in a
-#: fraction of the time (used once per draw, at k = 0).
+#: ``Options.projection`` -> ``(theta, P_k, params, working) -> (L[theta], whether L changed theta, working)``;
+#: ``working`` is what the projection carries from step to step (the metric projection's warm start), None for
+#: the paper's L.
 _PROJECTIONS = {"paper": _project_paper, "metric": _project_metric}
 
 
@@ -143,8 +142,8 @@ def regulator_init(params, start, scenario) -> RegulatorState:
     options = scenario.options
     theta_hat = start.theta0
     working = no_working_set(theta_hat) if options.projection == "metric" else None
-    if options.project_theta0:  # once per draw: the rolled solve
-        theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working, rolled=True)
+    if options.project_theta0:
+        theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
     return RegulatorState(
         theta_hat=theta_hat,
         beta=reg.betas(theta_hat),

@@ -95,7 +95,7 @@ __all__ = [
     "polish",
     "project_metric",
     "solve_metric_projection",
-    "solve_spd",
+    "solve_working_set",
     "working_set_matrix",
 ]
 
@@ -120,35 +120,19 @@ def _one_hot(index, m, batch_ndim):
     return (jnp.arange(m).reshape((m,) + (1,) * batch_ndim) == index[None]).astype(jnp.float64)
 
 
-def solve_spd(M, b):
-    """``M^-1 b`` by Gaussian elimination without pivoting, unrolled over the static size.
+def solve_working_set(Q, working, b):
+    """``Q_WW^-1 b`` for ``b`` zero outside W: Gauss-Jordan elimination on ``[Q_WW | b]`` (identity rows and
+    columns outside W, ``working_set_matrix``), pivoting only on the constraints in W.
 
-    ``M`` is SPD (or has identity rows and columns outside an SPD block, which elimination leaves
-    untouched exactly), so the pivots are positive and no row exchange is needed. ``b`` is ``(m, ...)``
-    or, for several right-hand sides eliminated together, ``(m, r, ...)``. The elimination runs on the
-    augmented matrix ``[M | b]`` and updates only the trailing block right of the pivot (what back
-    substitution reads): ``m^3 / 3`` multiply-adds, one fused update per pivot.
+    ``Q_WW`` is SPD on a linearly independent working set, so the pivots are positive and no row exchange is
+    needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. A rolled
+    loop over the ``m`` pivots (a small, fixed compile whatever ``m``), each a rank-one update of the whole
+    augmented matrix (``m (m + r)`` multiply-adds); a pivot outside every lane's W is skipped: its row and column
+    are those of the identity and its right-hand side is zero, so eliminating it would change nothing, to the
+    bit, and a lane's result does not depend on the other lanes. A step with a working set of ``w`` constraints
+    thus costs ``w m (m + r)`` multiply-adds, and most have one or two (see ``project_metric``).
     """
-    m = M.shape[0]
-    several = b.ndim == M.ndim
-    A = jnp.concatenate([M, b if several else b[:, None]], axis=1)
-    for k in range(m - 1):
-        factors = A[k + 1 :, k] / A[k, k][None]
-        A = A.at[k + 1 :, k + 1 :].add(-factors[:, None] * A[k, k + 1 :][None])
-    rhs = A[:, m:]
-    x = [None] * m
-    for i in range(m - 1, -1, -1):
-        acc = rhs[i]
-        for j in range(i + 1, m):
-            acc = acc - A[i, j][None] * x[j]
-        x[i] = acc / A[i, i][None]
-    x = jnp.stack(x)
-    return x if several else x[:, 0]
-
-
-def solve_spd_rolled(M, b):
-    """``solve_spd`` as a rolled loop (``lax.fori_loop`` over the pivots, Gauss-Jordan on ``[M | b]``): a fixed,
-    small compile whatever ``m``, for ``m^3`` multiply-adds (three times the unrolled elimination's)."""
+    M = working_set_matrix(Q, working)
     m = M.shape[0]
     several = b.ndim == M.ndim
     A = jnp.concatenate([M, b if several else b[:, None]], axis=1)
@@ -160,7 +144,11 @@ def solve_spd_rolled(M, b):
         column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
         return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
 
-    x = lax.fori_loop(0, m, pivot, A)[:, m:]
+    def maybe_pivot(k, A):
+        needed = jnp.any(lax.dynamic_index_in_dim(working, k, 0, keepdims=False))
+        return lax.cond(needed, pivot, lambda k, A: A, k, A)
+
+    x = lax.fori_loop(0, m, maybe_pivot, A)[:, m:]
     return x if several else x[:, 0]
 
 
@@ -201,7 +189,7 @@ def apply_A(x, cons):
 
 
 def working_set_matrix(Q, working):
-    """``Q_WW`` with identity rows and columns outside W, so the unrolled solve has a static size."""
+    """``Q_WW`` with identity rows and columns outside W, so the solve has a static size."""
     w = working.astype(Q.dtype)
     return Q * w[:, None] * w[None] + _eye(Q.shape[0], Q.ndim - 2) * (1.0 - w)[None]
 
@@ -212,19 +200,19 @@ def polish(theta, cons, working, mask):
     ``Q_WW lambda_W = c_W - A_W t`` and ``th = t + P A' lambda``; the bounds in W are then set to
     their values so they hold exactly, and the padding to exactly zero.
     """
-    x, lam = _on_working_set(theta, cons, working, _padded(solve_spd))
+    x, lam = _on_working_set(theta, cons, working)
     return _snap(x, cons, working, mask), lam
 
 
-def _on_working_set(theta, cons, working, solve):
+def _on_working_set(theta, cons, working):
     """The minimiser with the constraints in ``working`` as equalities, and its multipliers."""
-    lam = solve(cons.Q, working, _rhs(theta, cons, working))
-    return theta + matvec(cons.Q[: theta.shape[0]], lam), lam
+    lam = solve_working_set(cons.Q, working, _rhs(theta, cons, working))
+    return _minimiser(theta, cons, lam), lam
 
 
-def _padded(solve):
-    """A working-set solve ``(Q, working, b) -> Q_WW^-1 b`` (b zero outside W) through ``working_set_matrix``."""
-    return lambda Q, working, b: solve(working_set_matrix(Q, working), b)
+def _minimiser(theta, cons, lam):
+    """``th = t + P A' lambda`` (the first ``n`` rows of ``Q`` are ``P A'``)."""
+    return theta + matvec(cons.Q[: theta.shape[0]], lam)
 
 
 def _rhs(theta, cons, working):
@@ -284,6 +272,21 @@ def _move(x, u, working, current, r, cons, running):
     return x, u, working, current
 
 
+def _warm_start(theta, cons, working, outside):
+    """The warm-start check of the guess ``working`` for the draws ``outside`` K: ``(x, lambda, negative, holds)``.
+
+    ``x`` is the minimiser with the constraints in ``working`` as equalities and ``lambda`` its multipliers (one
+    elimination); ``negative`` the guessed constraints whose multiplier is negative (the guess is not dual
+    feasible until they are dropped); ``holds`` whether ``x`` is the projection: the guess is dual feasible and
+    ``x`` violates nothing. ``project_metric`` runs it on its own first and ``solve_metric_projection`` starts
+    from it, so a draw's result is the same arithmetic whichever settles it.
+    """
+    x, lam = _on_working_set(theta, cons, working)
+    negative = working & (lam < 0.0)
+    holds = outside & ~jnp.any(negative, axis=0) & ~jnp.any(_violated(x, cons, working), axis=0)
+    return x, lam, negative, holds
+
+
 class _Search(NamedTuple):
     """The loop state of ``solve_metric_projection``; every field per draw."""
 
@@ -297,7 +300,7 @@ class _Search(NamedTuple):
     lam: object  # (m, ...): its multipliers
 
 
-def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None, max_steps=None, rolled=False):
+def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None, max_steps=None):
     """The projection with its certificate: ``(th, lambda, working, converged)``.
 
     ``lambda`` (shape ``(n + 1, ...)``, the last entry the sum constraint's) satisfies
@@ -314,21 +317,36 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
     cons = constraints(P, phi_min, gamma_min, mask)
-    solve = _padded(solve_spd_rolled if rolled else solve_spd)
     no_set = jnp.zeros(cons.c.shape, bool)
     working = no_set if working is None else working & cons.enabled
     # theta itself violates nothing (to rounding): it is its own projection, whatever the guess.
-    done = ~jnp.any(_violated(theta, cons, no_set), axis=0)
+    outside = jnp.any(_violated(theta, cons, no_set), axis=0)
+    working = working & outside[None]
+    x_w, lam, negative, holds = _warm_start(theta, cons, working, outside)
+    drop = jnp.any(negative, axis=0)  # keep checking what is left of the guess
+    enter = outside & ~drop  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
     zeros = jnp.zeros_like(cons.c)
-    search = _Search(theta, zeros, working & ~done[None], zeros, ~done, done, theta, zeros)
+    search = _Search(
+        x=jnp.where(enter[None], x_w, theta),
+        u=jnp.where(enter[None], lam, zeros),
+        working=jnp.where(drop[None], working & ~negative, working),
+        current=zeros,
+        warm=drop,
+        done=~outside | holds,
+        th=jnp.where(holds[None], x_w, theta),
+        lam=jnp.where(holds[None], lam, zeros),
+    )
 
     def iteration(s):
         stepping = ~s.warm & ~s.done
         current = _pick(s.x, cons, s.working, s.current, stepping)
-        # One elimination on the working set gives both the minimiser on it (the warm-start check, and the
-        # result of a draw that has finished) and the step's rate r.
-        x_w, lam = _on_working_set(theta, cons, s.working, solve)
-        r = solve(cons.Q, s.working, s.working.astype(theta.dtype) * matvec(cons.Q, current))
+        # One elimination on the working set, with two right-hand sides, gives both the minimiser on it (the
+        # warm-start check of what is left of a guess, and the result of a draw that has finished) and the
+        # step's rate r.
+        rate_rhs = s.working.astype(theta.dtype) * matvec(cons.Q, current)
+        both = solve_working_set(cons.Q, s.working, jnp.stack([_rhs(theta, cons, s.working), rate_rhs], axis=1))
+        lam, r = both[:, 0], both[:, 1]
+        x_w = _minimiser(theta, cons, lam)
         # Nothing to add at the iterate: it is the minimiser on the working set, which is the projection; its
         # result is that minimiser recomputed in one exact solve (polished), not the iterate.
         finished = stepping & (ordered_sum(current) == 0.0)
@@ -375,7 +393,7 @@ def no_working_set(theta):
 GROUPS = (16, 8)
 
 
-def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_steps=None, rolled=False):
+def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_steps=None):
     """L of (17) as the ``P^-1``-metric projection onto K: ``(L[theta], whether L changed theta, working set)``.
 
     A drop-in for ``regulator.project`` that needs ``P = P_k`` of (18) as well, and takes and returns
@@ -398,21 +416,16 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
 
     def solve(theta, P, phi_min, gamma_min, mask, working):
         th, _, found, _ = solve_metric_projection(
-            theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps, rolled=rolled
+            theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps
         )
         return th, found
 
     def warm_check(theta, P, phi_min, gamma_min, mask, working):
         cons = constraints(P, phi_min, gamma_min, mask)
         working = working & cons.enabled
-        x, lam = _on_working_set(theta, cons, working, _padded(solve_spd_rolled if rolled else solve_spd))
-        # As solve_metric_projection's first iteration decides it (the same arithmetic): theta violates a
-        # constraint past rounding, the guess's multipliers are non-negative and its minimiser violates nothing.
-        holds = (
-            jnp.any(_violated(theta, cons, jnp.zeros_like(working)), axis=0)
-            & ~jnp.any(working & (lam < 0.0), axis=0)
-            & ~jnp.any(_violated(x, cons, working), axis=0)
-        )
+        # As solve_metric_projection starts (the same function): theta violates a constraint past rounding.
+        outside = jnp.any(_violated(theta, cons, jnp.zeros_like(working)), axis=0)
+        x, _, _, holds = _warm_start(theta, cons, working, outside)
         return _snap(x, cons, working, mask), working, holds
 
     operands = (theta, P, phi_min, gamma_min, mask, working)
