@@ -19,11 +19,12 @@ matrix ``Q = A P A'`` (P itself: no inverse). This module runs the dual active-s
 Goldfarb and Idnani (1983) on it: add the most violated constraint (slack divided by its metric norm
 ``sqrt(Q_ii)``), take the full or partial step that keeps the multipliers non-negative, drop a
 constraint when a partial step zeroes its multiplier. Every iteration solves the working-set system
-``Q_WW`` afresh by unrolled Gaussian elimination (``Q_WW`` is SPD on a linearly independent working
-set, so no pivoting is needed; elimination without pivoting on an SPD matrix is as stable as
-Cholesky). The only linearly dependent working set possible here is "the sum and every psi bound",
-and it is detected from the working-set pattern instead of a numerical rank test, which
-ill-conditioned P would make unreliable. A draw's result is the minimiser on its final working set
+``Q_WW`` afresh, for the minimiser on the working set and the step's rate together, by Gauss-Jordan
+elimination on the working set's pivots only (``solve_working_set``: ``Q_WW`` is SPD on a linearly
+independent working set, so no pivoting is needed; a rolled loop, so the compile is small whatever ``m``,
+and a pivot no draw has in its working set is skipped). The only linearly dependent working set
+possible here is "the sum and every psi bound", and it is detected from the working-set pattern
+instead of a numerical rank test, which ill-conditioned P would make unreliable. A draw's result is the minimiser on its final working set
 recomputed in one exact solve ("polish"), with the bounds in the working set set exactly to their
 values, so the primal equality constraints hold to the last bit.
 
@@ -108,8 +109,18 @@ VIOLATION_RTOL = 1e-13
 
 
 def matvec(M, v):
-    """``M v`` over the leading axes of ``M (r, k, ...)`` and ``v (k, ...)``, summed in fixed order."""
-    return ordered_sum(jnp.stack([M[:, j] * v[j][None] for j in range(v.shape[0])]))
+    """``M v`` over the leading axes of ``M (r, k, ...)`` and ``v (k, ...)``, summed left to right.
+
+    A rolled loop over the ``k`` columns, not ``ordered_sum``'s unrolled chain: the same additions in the same
+    order (the results are bitwise those of the chain, checked on the closed loop at p = 10 and 20), and the
+    kernel, which forms seven of these per Goldfarb-Idnani iteration, compiles in about 1.3 s less at p = 10.
+    """
+
+    def add_column(j, acc):
+        column = lax.dynamic_index_in_dim(M, j, 1, keepdims=False)
+        return acc + column * lax.dynamic_index_in_dim(v, j, 0, keepdims=False)[None]
+
+    return lax.fori_loop(1, v.shape[0], add_column, M[:, 0] * v[0][None])
 
 
 def _eye(m, batch_ndim):
