@@ -24,9 +24,9 @@ elimination on the working set's pivots only (``solve_working_set``: ``Q_WW`` is
 independent working set, so no pivoting is needed; a rolled loop, so the compile is small whatever ``m``,
 and a pivot no draw has in its working set is skipped). The only linearly dependent working set
 possible here is "the sum and every psi bound", and it is detected from the working-set pattern
-instead of a numerical rank test, which ill-conditioned P would make unreliable. A draw's result is the minimiser on its final working set
-recomputed in one exact solve ("polish"), with the bounds in the working set set exactly to their
-values, so the primal equality constraints hold to the last bit.
+instead of a numerical rank test, which ill-conditioned P would make unreliable. A draw's result is the
+minimiser on its final working set recomputed in one exact solve ("polish"), with the bounds in the
+working set set exactly to their values, so the primal equality constraints hold to the last bit.
 
 Warm start (issue 17). In the closed loop the active set rarely changes from one step to the next
 (measured on the benchmark study, numpy reference: the same set on 98 % of consecutive steps at p = 10,
