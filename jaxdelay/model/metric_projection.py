@@ -44,7 +44,8 @@ block's 64 draws outside K and 0.7 not settled by the check, at p = 20 11.2 and 
 therefore gathers the draws outside K into groups of 16 lanes for the check and the draws it leaves into
 groups of 8 for the Goldfarb-Idnani steps (``GROUPS``). Measured (``benchmarks/metric_projection.py
 --closed-loop``, same run, CPU time): metric / paper per draw-step 13.1x -> 6.7x at p = 10, 36.6x -> 13.5x at
-p = 20 against solving all 64 lanes. A draw's arithmetic is the same whichever group it lands in, but not the
+p = 20 against solving all 64 lanes (a later run: 6.9x -> 5.9x and 17.8x -> 14.4x with ``solve_working_set``,
+benchmarks/metric_projection.md). A draw's arithmetic is the same whichever group it lands in, but not the
 same as in a 64-lane loop: results moved in the last bits against the 64-lane solve (outcomes and settling
 steps unchanged on 1024 draws at p = 3 and 10).
 
@@ -59,7 +60,8 @@ norm relative to the projection distance; microseconds per projection batch-last
     5    max err 2e-10, 0 wrong, 15 us  243 wrong, 10 us          115 wrong, 99 us
     10   max err 4e-11, 0 wrong, 64 us  339 wrong, 37 us          153 wrong, 656 us
 
-(those timings are of the cold start and the elimination before issue 17.) Recomputing ``Q_WW^-1`` by
+(those timings are of the cold start and the unrolled elimination before issue 17; with the Gauss-Jordan solve
+of ``solve_working_set`` the max errors are 2e-10, 1e-10 and 7e-11, still 0 wrong.) Recomputing ``Q_WW^-1`` by
 rank-one updates instead of a fresh elimination per step was as accurate but slower batch-last (173 vs
 76 us at p = 10): it carries an ``(m, m, B)`` matrix through the loop.
 
