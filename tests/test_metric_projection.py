@@ -235,3 +235,27 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
         distance = metric_norm(t[:own] - cold[:own], P[:own, :own])
         assert metric_norm(th[:own] - cold[:own], P[:own, :own]) <= 1e-7 * max(distance, 1e-300)
         assert np.all(th[own:] == 0.0)
+
+
+def test_solve_working_set_is_the_working_set_system_and_lane_independent():
+    """``Q_WW^-1 b`` against numpy on random SPD ``Q`` and working sets (empty, one, several, all), and each lane's
+    result bitwise that of the lane solved alone: a pivot skipped because no lane has it is no pivot at all, and a
+    pivot another lane needs is an exact no-op on a lane that does not have it."""
+    rng = np.random.default_rng(3)
+    m, lanes = 8, 12
+    Q = np.stack([random_spd(rng, m, 6.0) for _ in range(lanes)], axis=-1)
+    sizes = [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]
+    working = np.zeros((m, lanes), bool)
+    for lane, size in enumerate(sizes):
+        working[rng.choice(m, size, replace=False), lane] = True
+    b = np.where(working, rng.normal(size=(m, lanes)), 0.0)
+    solve_ws = jax.jit(mp.solve_working_set)
+    x = np.asarray(solve_ws(Q, working, b))
+    for lane in range(lanes):
+        W = np.flatnonzero(working[:, lane])
+        expected = np.zeros(m)
+        if W.size:
+            expected[W] = np.linalg.solve(Q[np.ix_(W, W, [lane])][..., 0], b[W, lane])
+        np.testing.assert_allclose(x[:, lane], expected, rtol=1e-9, atol=1e-12)
+        alone = np.asarray(solve_ws(Q[..., lane : lane + 1], working[:, lane : lane + 1], b[:, lane : lane + 1]))
+        assert alone.tobytes() == x[:, lane : lane + 1].tobytes(), f"lane {lane} depends on the others"
