@@ -114,7 +114,7 @@ def matvec(M, v):
     """``M v`` over the leading axes of ``M (r, k, ...)`` and ``v (k, ...)``, summed left to right.
 
     A rolled loop over the ``k`` columns, not ``ordered_sum``'s unrolled chain: the same additions in the same
-    order (the results are bitwise those of the chain, checked on the closed loop at p = 10 and 20), and the
+    order (the final |x| of 1024 closed-loop draws at p = 10 and 20 came out bitwise that of the chain), and the
     kernel, which forms seven of these per Goldfarb-Idnani iteration, compiles in about 1.3 s less at p = 10.
     """
 
