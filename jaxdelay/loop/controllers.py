@@ -135,18 +135,37 @@ def _where(condition, new, old):
 # --- paper ---------------------------------------------------------------------------------------------
 
 
+def _theta0_in_step(options) -> bool:
+    """Whether step 0 projects theta0 (the metric projection) instead of ``regulator_init``.
+
+    The metric projection is a loop in several stages, and every place that calls it compiles its own copy of
+    it: a second call in the init made a first sweep call at p = 10 compile about 2 s longer
+    (``benchmarks/metric_projection.md``). Step 0 needs no call of its own: it does not adapt (``k0 >= 0``), and
+    with ``zeta_{-1} = 0`` its update (17)-(18) returns ``theta_hat_{-1}`` and ``P_{-1}`` exactly (every
+    correction is a product with ``zeta``). So the state holds theta0 itself and step 0's call of L projects it in
+    P0's metric (for rls="ud", that of P0's factors). The paper's L is a few selects: it stays in the init."""
+    return options.projection == "metric" and options.project_theta0
+
+
 def regulator_init(params, start, scenario) -> RegulatorState:
     """The paper's regulator before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too, in P0's
     metric for projection="metric"), or theta0 itself with ``options.project_theta0 = False`` ((17) read
-    literally: L for k > k0 only)."""
+    literally: L for k > k0 only).
+
+    With the metric projection, theta0 is projected by step 0 (``_theta0_in_step``); until then the state holds
+    theta0 and beta is zero (beta of an unprojected theta0 may not be finite, and step 0 reads beta only in
+    (8), whose eta_0 it replaces by eta_hat_0: with ``zeta_{-1} = 0`` both are ``x_0``)."""
     options = scenario.options
     theta_hat = start.theta0
     working = no_working_set(theta_hat) if options.projection == "metric" else None
-    if options.project_theta0:
+    beta = None
+    if _theta0_in_step(options):
+        beta = jnp.zeros_like(theta_hat[1:])
+    elif options.project_theta0:
         theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
     return RegulatorState(
         theta_hat=theta_hat,
-        beta=reg.betas(theta_hat),
+        beta=reg.betas(theta_hat) if beta is None else beta,
         P=start.factors0 if options.rls == "ud" else start.P0,
         P_inv=start.P0_inv if scenario.lyapunov else None,
         zeta=jnp.zeros_like(start.theta0),
@@ -178,9 +197,15 @@ def regulator_step(params, state: RegulatorState, x, k, scenario):
         theta_rls, covariance(P_rls, options.rls), params, state.working
     )
     adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
-    theta_hat = jnp.where(adapt, theta_projected, state.theta_hat)
+    held, held_working = state.theta_hat, state.working
+    if in_step := _theta0_in_step(options):
+        # theta_hat_0 = L[theta0]: at step 0 L has just projected theta0 (theta_rls is theta0, P_k is P0).
+        first = k == 0
+        held = jnp.where(first, theta_projected, held)
+        held_working = jnp.where(first, working, held_working)
+    theta_hat = jnp.where(adapt, theta_projected, held)
     P = _where(adapt, P_rls, state.P)
-    working = _where(adapt, working, state.working)
+    working = _where(adapt, working, held_working)
     if scenario.lyapunov:
         # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
         zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
@@ -195,6 +220,8 @@ def regulator_step(params, state: RegulatorState, x, k, scenario):
     eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k
     u = reg.control(theta_hat, beta, eta_hat)
     zeta = reg.regressor(x, u, state.zeta, params.mask)
+    if in_step:
+        eta = jnp.where(first, eta_hat, eta)  # eta_0 of (8) with beta_hat_0 of L[theta0], as eta_hat_0 is
     new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta, working=working)
     return new_state, u, eta, eta_hat, V, projected & adapt
 
