@@ -214,7 +214,7 @@ def polish(theta, cons, working, mask):
     their values so they hold exactly, and the padding to exactly zero.
     """
     x, lam = _on_working_set(theta, cons, working)
-    return _snap(x, cons, working, mask), lam
+    return _snap(x, cons.c, working, mask), lam
 
 
 def _on_working_set(theta, cons, working):
@@ -232,9 +232,10 @@ def _rhs(theta, cons, working):
     return working.astype(theta.dtype) * (cons.c - apply_A(theta, cons))
 
 
-def _snap(x, cons, working, mask):
+def _snap(x, c, working, mask):
+    """``x`` with the bounds in W set exactly to their values ``c`` and the padding to exactly zero."""
     n = x.shape[0]
-    return jnp.where(mask > 0, jnp.where(working[:n], cons.c[:n], x), 0.0)
+    return jnp.where(mask > 0, jnp.where(working[:n], c[:n], x), 0.0)
 
 
 def _violated(x, cons, working):
@@ -285,23 +286,35 @@ def _move(x, u, working, current, r, cons, running):
     return x, u, working, current
 
 
-def _warm_start(theta, cons, working, outside):
-    """The warm-start check of the guess ``working`` for the draws ``outside`` K: ``(x, lambda, negative, holds)``.
+class _WarmStart(NamedTuple):
+    """The warm-start check of a working-set guess for one draw (``_warm_start``)."""
 
-    ``x`` is the minimiser with the constraints in ``working`` as equalities and ``lambda`` its multipliers (one
-    elimination); ``negative`` the guessed constraints whose multiplier is negative (the guess is not dual
-    feasible until they are dropped); ``holds`` whether ``x`` is the projection: the guess is dual feasible and
-    ``x`` violates nothing. ``project_metric`` runs it on its own first and ``solve_metric_projection`` starts
-    from it, so a draw's result is the same arithmetic whichever settles it.
+    x: object  # (n, ...): the minimiser with the constraints in ``working`` as equalities
+    lam: object  # (m, ...): its multipliers
+    working: object  # (m, ...) bool: the guess, on the enabled constraints of a draw outside K
+    outside: object  # (...) bool: theta violates a constraint past rounding
+    holds: object  # (...) bool: x is the projection (the guess is dual feasible and x violates nothing)
+
+
+def _warm_start(theta, cons, working):
+    """The warm-start check of the guess ``working``: one elimination, the minimiser on the guess.
+
+    ``theta`` that violates nothing past rounding is its own projection, whatever the guess: its guess is
+    emptied (``outside`` False). The guessed constraints with a negative multiplier make the guess not dual
+    feasible until they are dropped (``_search``). ``project_metric`` runs this on its own first and hands what
+    it leaves to ``_search``; ``solve_metric_projection`` runs both, so a draw's result is the same arithmetic
+    whichever settles it.
     """
+    outside = jnp.any(_violated(theta, cons, jnp.zeros_like(working)), axis=0)
+    working = working & cons.enabled & outside[None]
     x, lam = _on_working_set(theta, cons, working)
     negative = working & (lam < 0.0)
     holds = outside & ~jnp.any(negative, axis=0) & ~jnp.any(_violated(x, cons, working), axis=0)
-    return x, lam, negative, holds
+    return _WarmStart(x, lam, working, outside, holds)
 
 
 class _Search(NamedTuple):
-    """The loop state of ``solve_metric_projection``; every field per draw."""
+    """The loop state of ``_search``; every field per draw."""
 
     x: object  # (n, ...): the Goldfarb-Idnani iterate
     u: object  # (m, ...): its multipliers
@@ -326,28 +339,29 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
     elimination and no step. The guess changes the result only by rounding. No skip for feasible
     ``theta`` here; see ``project_metric``.
     """
+    cons = constraints(P, phi_min, gamma_min, mask)
+    working = no_working_set(theta) if working is None else working
+    return _search(theta, cons, mask, _warm_start(theta, cons, working), max_steps)
+
+
+def _search(theta, cons, mask, warm, max_steps):
+    """The Goldfarb-Idnani steps from the warm-start check ``warm`` (``solve_metric_projection``'s result)."""
     n = theta.shape[0]
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
-    cons = constraints(P, phi_min, gamma_min, mask)
-    no_set = jnp.zeros(cons.c.shape, bool)
-    working = no_set if working is None else working & cons.enabled
-    # theta itself violates nothing (to rounding): it is its own projection, whatever the guess.
-    outside = jnp.any(_violated(theta, cons, no_set), axis=0)
-    working = working & outside[None]
-    x_w, lam, negative, holds = _warm_start(theta, cons, working, outside)
+    negative = warm.working & (warm.lam < 0.0)
     drop = jnp.any(negative, axis=0)  # keep checking what is left of the guess
-    enter = outside & ~drop  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
+    enter = warm.outside & ~drop  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
     zeros = jnp.zeros_like(cons.c)
     search = _Search(
-        x=jnp.where(enter[None], x_w, theta),
-        u=jnp.where(enter[None], lam, zeros),
-        working=jnp.where(drop[None], working & ~negative, working),
+        x=jnp.where(enter[None], warm.x, theta),
+        u=jnp.where(enter[None], warm.lam, zeros),
+        working=jnp.where(drop[None], warm.working & ~negative, warm.working),
         current=zeros,
         warm=drop,
-        done=~outside | holds,
-        th=jnp.where(holds[None], x_w, theta),
-        lam=jnp.where(holds[None], lam, zeros),
+        done=~warm.outside | warm.holds,
+        th=jnp.where(warm.holds[None], warm.x, theta),
+        lam=jnp.where(warm.holds[None], warm.lam, zeros),
     )
 
     def iteration(s):
@@ -385,7 +399,7 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
     )
     th = jnp.where(search.done[None], search.th, search.x)
     lam = jnp.where(search.done[None], search.lam, search.u)
-    return _snap(th, cons, search.working, mask), lam, search.working, search.done
+    return _snap(th, cons.c, search.working, mask), lam, search.working, search.done
 
 
 def feasible(theta, phi_min, gamma_min, mask):
@@ -427,28 +441,37 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
     working = no_working_set(theta) if working is None else working
     inside = feasible(theta, phi_min, gamma_min, mask)
 
-    def solve(theta, P, phi_min, gamma_min, mask, working):
-        th, _, found, _ = solve_metric_projection(
-            theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps
-        )
+    def warm_check(theta, P, phi_min, gamma_min, mask, working):
+        return _warm_start(theta, constraints(P, phi_min, gamma_min, mask), working)
+
+    def search(theta, P, phi_min, gamma_min, mask, x, lam, working, outside):
+        # The draws the check did not settle (holds is False on them): the steps start from what it computed.
+        warm = _WarmStart(x, lam, working, outside, jnp.zeros_like(outside))
+        th, _, found, _ = _search(theta, constraints(P, phi_min, gamma_min, mask), mask, warm, max_steps)
         return th, found
 
-    def warm_check(theta, P, phi_min, gamma_min, mask, working):
-        cons = constraints(P, phi_min, gamma_min, mask)
-        working = working & cons.enabled
-        # As solve_metric_projection starts (the same function): theta violates a constraint past rounding.
-        outside = jnp.any(_violated(theta, cons, jnp.zeros_like(working)), axis=0)
-        x, _, _, holds = _warm_start(theta, cons, working, outside)
-        return _snap(x, cons, working, mask), working, holds
-
-    operands = (theta, P, phi_min, gamma_min, mask, working)
     if theta.ndim == 1:
-        projected, found = lax.cond(inside, lambda: (theta, working), lambda: solve(*operands))
+
+        def solve():
+            th, _, found, _ = solve_metric_projection(
+                theta, P, phi_min, gamma_min, mask, working=working, max_steps=max_steps
+            )
+            return th, found
+
+        projected, found = lax.cond(inside, lambda: (theta, working), solve)
     else:
-        checked, found, holds = _solve_lanes(
-            ~inside, warm_check, operands, (theta, working, jnp.zeros_like(inside)), GROUPS[0]
+        settings = (theta, P, phi_min, gamma_min, mask)
+        unset = jnp.zeros_like(inside)
+        lam = jnp.zeros(working.shape[:1] + theta.shape[1:])
+        x, lam, found, outside, holds = _solve_lanes(
+            ~inside, warm_check, (*settings, working), (theta, lam, working, unset, unset), GROUPS[0]
         )
-        projected, found = _solve_lanes(~inside & ~holds, solve, operands, (checked, found), GROUPS[1])
+        # The check's result, for the draws it settled; the bounds' values are c of ``constraints``.
+        bounds = jnp.concatenate([jnp.broadcast_to(phi_min, inside.shape)[None], jnp.zeros_like(theta[1:])])
+        checked = _snap(x, bounds, found, mask)
+        projected, found = _solve_lanes(
+            ~inside & ~holds, search, (*settings, x, lam, found, outside), (checked, found), GROUPS[1]
+        )
     projected = jnp.where(inside[None], theta, projected)
     return projected, jnp.any(projected != theta, axis=0), jnp.where(inside[None], working, found)
 
@@ -473,10 +496,17 @@ def _solve_lanes(chosen, solve, operands, results, group):
 
     def one_group(g, results):
         index = lax.dynamic_slice_in_dim(order, g * group, group)
-        solved = solve(*(jnp.take(op, index, axis=-1) for op in operands))
+        # index is a slice of a permutation: in bounds and without repeats, which the gathers and scatters are
+        # told (XLA then checks and serialises nothing).
+        solved = solve(*(op.at[..., index].get(mode="promise_in_bounds") for op in operands))
         keep = chosen[index]
         return tuple(
-            r.at[..., index].set(jnp.where(keep, s, r[..., index])) for r, s in zip(results, solved, strict=True)
+            r.at[..., index].set(
+                jnp.where(keep, s, r.at[..., index].get(mode="promise_in_bounds")),
+                mode="promise_in_bounds",
+                unique_indices=True,
+            )
+            for r, s in zip(results, solved, strict=True)
         )
 
     return lax.fori_loop(0, (count + group - 1) // group, one_group, results)
