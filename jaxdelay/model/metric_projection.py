@@ -44,10 +44,11 @@ block's 64 draws outside K and 0.7 not settled by the check, at p = 20 11.2 and 
 therefore gathers the draws outside K into groups of 16 lanes for the check and the draws it leaves into
 groups of 8 for the Goldfarb-Idnani steps (``GROUPS``). Measured (``benchmarks/metric_projection.py
 --closed-loop``, same run, CPU time): metric / paper per draw-step 13.1x -> 6.7x at p = 10, 36.6x -> 13.5x at
-p = 20 against solving all 64 lanes (a later run: 6.9x -> 5.9x and 17.8x -> 14.4x with ``solve_working_set``,
-benchmarks/metric_projection.md). A draw's arithmetic is the same whichever group it lands in, but not the
-same as in a 64-lane loop: results moved in the last bits against the 64-lane solve (outcomes and settling
-steps unchanged on 1024 draws at p = 3 and 10).
+p = 20 against solving all 64 lanes (later runs: 6.9x -> 5.9x and 17.8x -> 14.4x with ``solve_working_set``;
+6.7-6.8x -> 3.7-5.0x and 16.0-16.5x -> 12.6-13.8x with the Goldfarb-Idnani steps starting from the check's
+result and the lane moves marked in bounds; benchmarks/metric_projection.md). A draw's arithmetic is the same
+whichever group it lands in, but not the same as in a 64-lane loop: results moved in the last bits against the
+64-lane solve (outcomes and settling steps unchanged on 1024 draws at p = 3 and 10).
 
 Chosen over dual coordinate descent (Hildreth's method, whose sweeps cost only ``m^2`` each) because
 its accuracy does not depend on the conditioning of P. Measured by ``benchmarks/metric_projection.py``
@@ -345,7 +346,7 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
 
 
 def _search(theta, cons, mask, warm, max_steps):
-    """The Goldfarb-Idnani steps from the warm-start check ``warm`` (``solve_metric_projection``'s result)."""
+    """The Goldfarb-Idnani steps from the warm-start check ``warm``; returns what ``solve_metric_projection`` does."""
     n = theta.shape[0]
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
@@ -434,9 +435,11 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
     step's working set. So the draws outside K are gathered, in lane order, into groups of ``GROUPS[0]`` lanes
     for the warm-start check (one elimination: the minimiser on the previous working set, which is the
     projection when its multipliers are non-negative and it violates nothing), and the draws that check does
-    not settle into groups of ``GROUPS[1]`` for ``solve_metric_projection``; each group's loop runs until that
-    group's slowest draw has finished, and a group's spare lanes hold draws the solve leaves at once. A single
-    draw is solved or not by ``lax.cond``. Either way a draw's result does not depend on the others.
+    not settle into groups of ``GROUPS[1]`` for the Goldfarb-Idnani steps, which start from the minimiser and
+    multipliers the check computed (``solve_metric_projection`` is the two stages on one group); each group's
+    loop runs until that group's slowest draw has finished, and a group's spare lanes hold draws the solve
+    leaves at once. A single draw is solved or not by ``lax.cond``. Either way a draw's result does not depend
+    on the others.
     """
     working = no_working_set(theta) if working is None else working
     inside = feasible(theta, phi_min, gamma_min, mask)
