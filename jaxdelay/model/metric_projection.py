@@ -186,15 +186,20 @@ def constraints(P, phi_min, gamma_min, mask):
     Q = jnp.concatenate(
         [jnp.concatenate([P_own, P_s[:, None]], axis=1), jnp.concatenate([P_s, s_P_s[None]])[None]], axis=0
     )
-    c = jnp.concatenate(
+    c = _bounds(phi_min, gamma_min, n, batch_shape)
+    enabled = jnp.concatenate([jnp.ones((1,) + batch_shape, bool), mask[1:] > 0, jnp.ones((1,) + batch_shape, bool)])
+    return Constraints(Q, c, enabled, sum_row)
+
+
+def _bounds(phi_min, gamma_min, n, batch_shape):
+    """``c`` of ``A th >= c``: ``phi_min``, a zero per psi bound, ``gamma_min``."""
+    return jnp.concatenate(
         [
             jnp.broadcast_to(phi_min, batch_shape)[None],
             jnp.zeros((n - 1,) + batch_shape),
             jnp.broadcast_to(gamma_min, batch_shape)[None],
         ]
     )
-    enabled = jnp.concatenate([jnp.ones((1,) + batch_shape, bool), mask[1:] > 0, jnp.ones((1,) + batch_shape, bool)])
-    return Constraints(Q, c, enabled, sum_row)
 
 
 def apply_A(x, cons):
@@ -469,9 +474,8 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
         x, lam, found, outside, holds = _solve_lanes(
             ~inside, warm_check, (*settings, working), (theta, lam, working, unset, unset), GROUPS[0]
         )
-        # The check's result, for the draws it settled; the bounds' values are c of ``constraints``.
-        bounds = jnp.concatenate([jnp.broadcast_to(phi_min, inside.shape)[None], jnp.zeros_like(theta[1:])])
-        checked = _snap(x, bounds, found, mask)
+        # The check's result, for the draws it settled.
+        checked = _snap(x, _bounds(phi_min, gamma_min, theta.shape[0], inside.shape), found, mask)
         projected, found = _solve_lanes(
             ~inside & ~holds, search, (*settings, x, lam, found, outside), (checked, found), GROUPS[1]
         )
@@ -499,8 +503,8 @@ def _solve_lanes(chosen, solve, operands, results, group):
 
     def one_group(g, results):
         index = lax.dynamic_slice_in_dim(order, g * group, group)
-        # index is a slice of a permutation: in bounds and without repeats, which the gathers and scatters are
-        # told (XLA then checks and serialises nothing).
+        # index is a slice of a permutation: in bounds and without repeats. Said so, the gathers and scatters get
+        # no out-of-bounds handling and need not allow for repeated indices (benchmarks/metric_projection.md).
         solved = solve(*(op.at[..., index].get(mode="promise_in_bounds") for op in operands))
         keep = chosen[index]
         return tuple(
