@@ -38,17 +38,18 @@ Measured on 64 draws of the benchmark study at p = 10 (300 steps): 1.7 iteration
 batch against 5.9 from an empty set.
 
 Only the draws that need it (issue 17). A batch's loop runs until its slowest draw has finished, and on a
-block of 64 draws that was every step's cost; but few draws are outside K at a step, and fewer still need
-more than the warm-start check (benchmark study, 256 draws x 500 steps: at p = 10 a median of 9 of a
-block's 64 draws outside K and 0.7 not settled by the check, at p = 20 11.2 and 2.6). ``project_metric``
-therefore gathers the draws outside K into groups of 16 lanes for the check and the draws it leaves into
-groups of 8 for the Goldfarb-Idnani steps (``GROUPS``). Measured (``benchmarks/metric_projection.py
+block of 64 draws that was every step's cost; but few draws are outside K at a step, and fewer still need more
+than the warm-start check (benchmark study, 256 draws x 500 steps: at p = 10 a median of 9 of a block's 64
+draws outside K and 0.7 not settled by the check, at p = 20 11.2 and 2.6). ``project_metric`` therefore
+gathers the draws outside K into groups of 16 lanes for the check and the draws it leaves into groups of 4 for
+the Goldfarb-Idnani steps (``GROUPS``; 8 when this was measured). Measured (``benchmarks/metric_projection.py
 --closed-loop``, same run, CPU time): metric / paper per draw-step 13.1x -> 6.7x at p = 10, 36.6x -> 13.5x at
 p = 20 against solving all 64 lanes (later runs: 6.9x -> 5.9x and 17.8x -> 14.4x with ``solve_working_set``;
 6.7-6.8x -> 3.7-5.0x and 16.0-16.5x -> 12.6-13.8x with the Goldfarb-Idnani steps starting from the check's
-result and the lane moves marked in bounds; benchmarks/metric_projection.md). A draw's arithmetic is the same
-whichever group it lands in, but not the same as in a 64-lane loop: results moved in the last bits against the
-64-lane solve (outcomes and settling steps unchanged on 1024 draws at p = 3 and 10).
+result and the lane moves marked in bounds; and 5.3-5.7x -> 4.0-4.8x, 11.1-14.9x -> 9.7x with groups of 4 for
+those steps; benchmarks/metric_projection.md). A draw's arithmetic is the same whichever group it lands in,
+but not the same as in a 64-lane loop: results moved in the last bits against the 64-lane solve (outcomes and
+settling steps unchanged on 1024 draws at p = 3 and 10).
 
 Chosen over dual coordinate descent (Hildreth's method, whose sweeps cost only ``m^2`` each) because
 its accuracy does not depend on the conditioning of P. Measured by ``benchmarks/metric_projection.py``
@@ -421,9 +422,11 @@ def no_working_set(theta):
 
 #: Lanes solved together in ``project_metric``: a batch's lanes that need a solve are gathered into groups of
 #: this many and only those groups are solved (see there); the first number for the warm-start check, the
-#: second for the Goldfarb-Idnani steps, which fewer lanes need. Multiples of the CPU's vector width (4 doubles
-#: with AVX2), so a lane's arithmetic is the same vector code whichever group and place it lands in.
-GROUPS = (16, 8)
+#: second for the Goldfarb-Idnani steps, which fewer lanes need (a median of 0.7 and 2.6 a block-step at p = 10
+#: and 20: groups of 4 ran the p = 20 metric sweep about 1.4x as fast as groups of 8, with the same bits).
+#: Multiples of the CPU's vector width (4 doubles with AVX2), so a lane's arithmetic is the same vector code
+#: whichever group and place it lands in.
+GROUPS = (16, 4)
 
 
 def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_steps=None):
