@@ -1,6 +1,7 @@
 """The P^-1-metric projection of issue 7 against brute force, KKT, (27), padding and batch layouts."""
 
 import itertools
+from functools import partial
 
 import jax
 import numpy as np
@@ -8,7 +9,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+import jaxdelay as jd
+from jaxdelay.loop import kernel
+from jaxdelay.loop.inputs import build_draws
 from jaxdelay.model import metric_projection as mp
+from jaxdelay.options import Scenario
 
 N_MAX = 13  # p = 10
 PHI_MIN = 0.05
@@ -259,3 +264,23 @@ def test_solve_working_set_is_the_working_set_system_and_lane_independent():
         np.testing.assert_allclose(x[:, lane], expected, rtol=1e-9, atol=1e-12)
         alone = np.asarray(solve_ws(Q[..., lane : lane + 1], working[:, lane : lane + 1], b[:, lane : lane + 1]))
         assert alone.tobytes() == x[:, lane : lane + 1].tobytes(), f"lane {lane} depends on the others"
+
+
+def _while_loops_in_kernel(project_theta0):
+    """The ``while`` loops in the jaxpr of a metric-projection kernel (the scans over time and blocks are not)."""
+    config = jd.RegulatorConfig(p=3, phi_min=0.5, gamma_min=0.01, projection="metric", project_theta0=project_theta0)
+    plant = jd.discretize(np.full(8, 0.5), np.full(8, 1.0), np.full(8, 0.1), 0.1)
+    params, start, history_length, _ = build_draws(plant, config, np.ones(8))
+    rollout = partial(
+        kernel.batch_rollout, n_steps=5, history_length=history_length, scenario=Scenario(options=config.options)
+    )
+    return str(jax.make_jaxpr(rollout)(params, start, None)).count("while[")
+
+
+def test_projecting_theta0_adds_no_copy_of_the_projection():
+    """theta_hat_0 = L[theta0] comes from step 0's own call of L (``controllers._theta0_in_step``), so a kernel
+    that projects theta0 holds the projection's data-dependent loops (its two lane stages and the Goldfarb-Idnani
+    loop) as often as one that does not: once. Each copy is compiled on its own (about 2 s at p = 10)."""
+    with_theta0 = _while_loops_in_kernel(project_theta0=True)
+    assert with_theta0 > 0, "the metric projection's loops should be in the kernel"
+    assert with_theta0 == _while_loops_in_kernel(project_theta0=False)
