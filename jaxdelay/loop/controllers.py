@@ -158,14 +158,15 @@ def regulator_init(params, start, scenario) -> RegulatorState:
     options = scenario.options
     theta_hat = start.theta0
     working = no_working_set(theta_hat) if options.projection == "metric" else None
-    beta = None
     if _theta0_in_step(options):
         beta = jnp.zeros_like(theta_hat[1:])
-    elif options.project_theta0:
-        theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
+    else:
+        if options.project_theta0:
+            theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
+        beta = reg.betas(theta_hat)
     return RegulatorState(
         theta_hat=theta_hat,
-        beta=reg.betas(theta_hat) if beta is None else beta,
+        beta=beta,
         P=start.factors0 if options.rls == "ud" else start.P0,
         P_inv=start.P0_inv if scenario.lyapunov else None,
         zeta=jnp.zeros_like(start.theta0),
