@@ -75,6 +75,13 @@ def chunk_files(out):
     return sorted((out / "chunks").glob("chunk_*.npz"))
 
 
+def _default_sigint():
+    # A process started with SIGINT ignored (a background job of a non-interactive shell: `pytest ... &`) passes
+    # that on, and Python then installs no KeyboardInterrupt handler, so Ctrl-C would be ignored as Unix intends.
+    # The CLI is tested as a user's terminal runs it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def cli_process(*args, env=None):
     return subprocess.Popen(
         [sys.executable, "-m", "jaxdelay", *map(str, args)],
@@ -82,6 +89,7 @@ def cli_process(*args, env=None):
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_default_sigint,
     )
 
 
