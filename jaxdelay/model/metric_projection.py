@@ -250,26 +250,32 @@ def _violated(x, cons, working):
     return cons.enabled & ~working & (slack < -VIOLATION_RTOL * (jnp.abs(cons.c) + apply_A(jnp.abs(x), cons)))
 
 
-def _pick(x, cons, working, current, active):
+def _metric_norms(cons):
+    """Each constraint normal's length in the metric, ``sqrt(Q_ii)`` (1 for a disabled one)."""
+    q_diag = jnp.stack([cons.Q[i, i] for i in range(cons.c.shape[0])])
+    return jnp.sqrt(jnp.where(cons.enabled, q_diag, 1.0))
+
+
+def _pick(x, cons, norms, working, current, active):
     """The constraint a Goldfarb-Idnani step adds: the one being added, else the most violated at ``x``
-    (slack over its metric norm ``sqrt(Q_ii)``), else none (zero) on the lanes ``active``."""
+    (slack over its metric norm, ``norms``), else none (zero) on the lanes ``active``."""
     m = cons.c.shape[0]
     violated = _violated(x, cons, working) & active[None]
-    q_diag = jnp.stack([cons.Q[i, i] for i in range(m)])
     slack = apply_A(x, cons) - cons.c
-    score = jnp.where(violated, slack / jnp.sqrt(jnp.where(cons.enabled, q_diag, 1.0)), jnp.inf)
+    score = jnp.where(violated, slack / norms, jnp.inf)
     picked = _one_hot(jnp.argmin(score, axis=0), m, x.ndim - 1) * jnp.any(violated, axis=0)[None]
     return jnp.where((ordered_sum(current) > 0.0)[None], current, picked)
 
 
-def _move(x, u, working, current, r, cons, running):
-    """One Goldfarb-Idnani step on the lanes ``running`` toward adding ``current``, given its multipliers'
-    rate ``r = Q_WW^-1 Q e_p``: a full step adds it, a partial one drops the constraint that blocks."""
+def _move(x, u, working, current, q_current, r, cons, running):
+    """One Goldfarb-Idnani step on the lanes ``running`` toward adding ``current``, given ``q_current = Q e_p``
+    and its multipliers' rate ``r = Q_WW^-1 Q e_p``: a full step adds it, a partial one drops the constraint that
+    blocks."""
     n = x.shape[0]
     m = n + 1
     inf = jnp.inf
     slack = apply_A(x, cons) - cons.c
-    z = matvec(cons.Q[:n], current) - matvec(cons.Q[:n], r)  # H n_p: the primal direction
+    z = q_current[:n] - matvec(cons.Q[:n], r)  # H n_p: the primal direction (the first n rows of Q are P A')
     curvature = ordered_sum(current * apply_A(z, cons))  # n_p' H n_p, the Schur complement of Q_WW
     slack_p = ordered_sum(current * slack)
     with_p = working | (current > 0.0)
@@ -371,20 +377,23 @@ def _search(theta, cons, mask, warm, max_steps):
         lam=jnp.where(warm.holds[None], warm.lam, zeros),
     )
 
+    norms = _metric_norms(cons)  # loop-invariant: formed once, not per iteration (m slices of Q each)
+
     def iteration(s):
         stepping = ~s.warm & ~s.done
-        current = _pick(s.x, cons, s.working, s.current, stepping)
+        current = _pick(s.x, cons, norms, s.working, s.current, stepping)
         # One elimination on the working set, with two right-hand sides, gives both the minimiser on it (the
         # warm-start check of what is left of a guess, and the result of a draw that has finished) and the
         # step's rate r.
-        rate_rhs = s.working.astype(theta.dtype) * matvec(cons.Q, current)
+        q_current = matvec(cons.Q, current)
+        rate_rhs = s.working.astype(theta.dtype) * q_current
         both = solve_working_set(cons.Q, s.working, jnp.stack([_rhs(theta, cons, s.working), rate_rhs], axis=1))
         lam, r = both[:, 0], both[:, 1]
         x_w = _minimiser(theta, cons, lam)
         # Nothing to add at the iterate: it is the minimiser on the working set, which is the projection; its
         # result is that minimiser recomputed in one exact solve (polished), not the iterate.
         finished = stepping & (ordered_sum(current) == 0.0)
-        x, u, working, current = _move(s.x, s.u, s.working, current, r, cons, stepping & ~finished)
+        x, u, working, current = _move(s.x, s.u, s.working, current, q_current, r, cons, stepping & ~finished)
         negative = s.working & (lam < 0.0)
         drop = s.warm & jnp.any(negative, axis=0)
         enter = s.warm & ~drop  # the guess (what is left of it) is dual feasible: start from it
