@@ -501,30 +501,37 @@ def _solve_lanes(chosen, solve, operands, results, group):
     ``solve`` acts lane by lane on batch-last operands. The chosen lanes are taken in lane order, so the groups
     and each lane's place in its group are fixed by the batch alone; a group's spare lanes are unchosen lanes,
     solved and not written back.
+
+    Gathers only, no scatter: XLA:CPU compiles a while loop that holds a scatter (or a sort) as a sequence of
+    separately dispatched kernels instead of one function (its small-loop setting, ``jaxdelay._xla``, skips such a
+    loop), and that was the whole scan over time of a metric kernel. Data movement either way: the same values land
+    in the same lanes.
     """
     lanes = chosen.shape[-1]
     group = min(group, lanes)
     # Scalar settings (phi_min, gamma_min shared by the batch) become one value per lane, to be gathered.
     operands = [jnp.broadcast_to(op, (lanes,)) if jnp.ndim(op) == 0 else op for op in operands]
     # The chosen lanes first, then the others, each in lane order: a stable partition by running counts (a
-    # sort of 64 lanes costs five times as much here).
+    # sort of 64 lanes costs five times as much here, and is a sort).
     taken = jnp.cumsum(chosen.astype(jnp.int32))
     count = taken[-1]
-    place = jnp.where(chosen, taken - 1, count + jnp.arange(lanes) - taken)
-    order = jnp.zeros(lanes, jnp.int32).at[place].set(jnp.arange(lanes, dtype=jnp.int32), unique_indices=True)
+    lane = jnp.arange(lanes, dtype=jnp.int32)
+    place = jnp.where(chosen, taken - 1, count + lane - taken)
+    # order[j] is the lane at place j: the inverse permutation, found by comparison.
+    order = jnp.argmax(place[None, :] == lane[:, None], axis=1).astype(jnp.int32)
 
     def one_group(g, results):
         index = lax.dynamic_slice_in_dim(order, g * group, group)
-        # index is a slice of a permutation: in bounds and without repeats. Said so, the gathers and scatters get
-        # no out-of-bounds handling and need not allow for repeated indices (benchmarks/metric_projection.md).
+        # index is a slice of a permutation, so in bounds; said so, the gathers get no out-of-bounds handling
+        # (benchmarks/metric_projection.md).
         solved = solve(*(op.at[..., index].get(mode="promise_in_bounds") for op in operands))
-        keep = chosen[index]
+        # Lane i of the batch sits at place[i] - g * group of this group, if that is in [0, group): its result is
+        # gathered from there.
+        slot = place - g * group
+        mine = chosen & (slot >= 0) & (slot < group)
+        slot = jnp.clip(slot, 0, group - 1)
         return tuple(
-            r.at[..., index].set(
-                jnp.where(keep, s, r.at[..., index].get(mode="promise_in_bounds")),
-                mode="promise_in_bounds",
-                unique_indices=True,
-            )
+            jnp.where(mine, s.at[..., slot].get(mode="promise_in_bounds"), r)
             for r, s in zip(results, solved, strict=True)
         )
 
