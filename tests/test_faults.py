@@ -75,13 +75,6 @@ def chunk_files(out):
     return sorted((out / "chunks").glob("chunk_*.npz"))
 
 
-def _default_sigint():
-    # A process started with SIGINT ignored (a background job of a non-interactive shell: `pytest ... &`) passes
-    # that on, and Python then installs no KeyboardInterrupt handler, so Ctrl-C would be ignored as Unix intends.
-    # The CLI is tested as a user's terminal runs it.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def cli_process(*args, env=None):
     return subprocess.Popen(
         [sys.executable, "-m", "jaxdelay", *map(str, args)],
@@ -89,7 +82,6 @@ def cli_process(*args, env=None):
         stderr=subprocess.PIPE,
         text=True,
         env=env,
-        preexec_fn=_default_sigint,
     )
 
 
@@ -515,7 +507,15 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_written(tmp_path, monkeypatc
 
 
 def test_sigint_is_one_line_exit_130_and_the_sweep_resumes(tmp_path, long_baseline):
-    process, out = start_long_sweep(tmp_path)
+    # A process that ignores SIGINT (pytest run as a background job of a non-interactive shell) passes that on to
+    # its children, and Python then installs no KeyboardInterrupt handler: the sweep would ignore Ctrl-C, as Unix
+    # intends, and run to the end. A signal this process handles is reset to the default in a child, which is how
+    # a terminal's shell starts the CLI.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process, out = start_long_sweep(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr
