@@ -1,17 +1,32 @@
 """Tests run strict: x64 (jaxdelay's own setting, asserted here), no implicit rank promotion, two CPU devices."""
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
 
-# The CLI keeps compiled kernels on disk; tests (and their subprocesses) use a throwaway directory, never ~/.cache.
-os.environ.setdefault("JAXDELAY_CACHE_DIR", tempfile.mkdtemp(prefix="jaxdelay-test-xla-"))
+# Compiled programs are kept on disk for the whole run, in one throwaway directory (never ~/.cache), removed at the
+# end by the process that made it (the xdist workers and every subprocess inherit it): JAX's persistent compilation
+# cache as jaxdelay sets it up for the CLI. The workers and the subprocesses (the CLI, the analyses' quick runs, which
+# compile many of the same kernels) then load a program another one compiled instead of compiling it again; a
+# loaded program is the same machine code. Measured on a full run: the analyses' quick runs 205 s -> 133 s of CPU.
+if "JAXDELAY_CACHE_DIR" not in os.environ:
+    os.environ["JAXDELAY_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxdelay-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["JAXDELAY_CACHE_DIR"], ignore_errors=True)
+for name, value in (  # for subprocesses: JAX reads these when it is imported
+    ("JAX_COMPILATION_CACHE_DIR", os.environ["JAXDELAY_CACHE_DIR"]),
+    ("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0"),
+    ("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1"),
+):
+    os.environ.setdefault(name, value)
 
 import jaxdelay  # noqa: E402,F401  (switches on x64)
 
+jaxdelay.enable_compilation_cache(os.environ["JAX_COMPILATION_CACHE_DIR"])  # this process: jax was imported above
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # Two XLA CPU devices, so sweep tests can compare one device with two in this process.
 TEST_DEVICES = 2
