@@ -4,9 +4,11 @@
 of separately dispatched kernels per iteration ("thunks": 84 per step of this scan at p = 5,
 ``benchmarks/profile_step.py``), unless the loop touches fewer than this many bytes, in which case the
 whole loop is compiled into one function. XLA's threshold is 1 kB; the scan over time touches a few
-hundred kB. Measured at p = 5, one device (benchmarks/README.md, "XLA:CPU setting and block size"):
-7.5e6 draw-steps/s at 256 draws with XLA's default, 1.2e7 with this setting, 1.5e7 with it in blocks of
-64 draws (``kernel.BLOCK``).
+hundred kB. A loop that holds a scatter or a sort (anywhere inside it, nested loops included) is never compiled
+into one function (XLA's ``SmallWhileLoopHoistingPass``), so the kernels use gathers only
+(``metric_projection._solve_lanes``). Measured at p = 5, one device (benchmarks/README.md, "XLA:CPU setting
+and block size"): 7.5e6 draw-steps/s at 256 draws with XLA's default, 1.2e7 with this setting, 1.5e7 with it in
+blocks of 64 draws (``kernel.BLOCK``).
 
 XLA reads ``XLA_FLAGS`` once, when JAX starts its backend (its first computation), so importing
 jaxdelay first is enough. The setting changes how the loop is compiled, not the equations: the
