@@ -141,8 +141,9 @@ def solve_working_set(Q, working, b):
 
     ``Q_WW`` is SPD on a linearly independent working set, so the pivots are positive and no row exchange is
     needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. A rolled
-    loop over the ``m`` pivots (a small, fixed compile whatever ``m``), each a rank-one update of the whole
-    augmented matrix (``m (m + r)`` multiply-adds); a pivot outside every lane's W is skipped: its row and column
+    loop over the pivots (a small, fixed compile whatever ``m``), each a rank-one update of the whole augmented
+    matrix (``m (m + r)`` multiply-adds); it runs over the pivots some lane has in W only, as a pivot outside every
+    lane's W would be a no-op: its row and column
     are those of the identity and its right-hand side is zero, so eliminating it would change nothing, to the
     bit, and a lane's result does not depend on the other lanes. A step with a working set of ``w`` constraints
     thus costs ``w m (m + r)`` multiply-adds, and most have one or two (see ``project_metric``).
@@ -159,11 +160,13 @@ def solve_working_set(Q, working, b):
         column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
         return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
 
-    def maybe_pivot(k, A):
-        needed = jnp.any(lax.dynamic_index_in_dim(working, k, 0, keepdims=False))
-        return lax.cond(needed, pivot, lambda k, A: A, k, A)
-
-    x = lax.fori_loop(0, m, maybe_pivot, A)[:, m:]
+    # The pivots some lane has in W, in increasing order: pivots[j] is the j-th (a compaction by comparison, no
+    # scatter), and the loop runs over those only. A lax.cond per pivot instead cost a copy of the whole augmented
+    # matrix for every pivot taken (the conditional's result buffer).
+    needed = jnp.any(working, axis=tuple(range(1, working.ndim)))
+    taken = jnp.cumsum(needed.astype(jnp.int32))
+    pivots = jnp.argmax(needed[None, :] & (taken[None, :] == jnp.arange(1, m + 1)[:, None]), axis=1)
+    x = lax.fori_loop(0, taken[-1], lambda j, A: pivot(pivots[j], A), A)[:, m:]
     return x if several else x[:, 0]
 
 
