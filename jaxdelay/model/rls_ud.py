@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 __all__ = ["covariance", "factors_from_covariance", "factors_from_diagonal", "rls_update", "ud_update"]
 
@@ -65,19 +66,21 @@ def factors_from_covariance(P0):
 
 
 def covariance(U, d):
-    """``P = U diag(d) U'``, entry by entry; ``P_ij`` sums ``U_ik d_k U_jk`` over ``k >= max(i, j)`` in order."""
+    """``P = U diag(d) U'``, entry by entry; ``P_ij`` sums ``U_ik d_k U_jk`` over ``k >= max(i, j)`` in order.
+
+    A rolled loop over ``k`` (each pass one outer product ``(U_:k d_k) U_:k'``, added where ``k`` is past the entry's
+    first term), not an unrolled chain of about ``n^3 / 3`` products: the same products and additions in the same
+    order, and a much smaller program to compile.
+    """
     n = d.shape[0]
-    rows = []
-    for i in range(n):
-        row = []
-        for j in range(n):
-            terms = [U[i, k] * d[k] * U[j, k] for k in range(max(i, j), n)]
-            acc = terms[0]
-            for term in terms[1:]:
-                acc = acc + term
-            row.append(acc)
-        rows.append(jnp.stack(row))
-    return jnp.stack(rows)
+    first = np.maximum.outer(np.arange(n), np.arange(n)).reshape((n, n) + (1,) * (d.ndim - 1))
+
+    def add(k, acc):
+        u = lax.dynamic_index_in_dim(U, k, 1, keepdims=False)
+        term = (u * lax.dynamic_index_in_dim(d, k, 0, keepdims=False)[None])[:, None] * u[None, :]
+        return jnp.where(first == k, term, jnp.where(first < k, acc + term, acc))
+
+    return lax.fori_loop(0, n, add, jnp.zeros(U.shape, U.dtype))
 
 
 def ud_update(U, d, z):
