@@ -24,10 +24,10 @@ the reassembled ``P`` is SPD up to the rounding of the reassembly itself. On wel
 the two agree to ~1e-13 relative after hundreds of updates (the test checks 1e-12).
 
 Array conventions (those of ``regulator``): one draw is ``U (n, n)``, ``d (n,)``, ``z (n,)``; the same
-code runs with extra trailing batch axes (``U (n, n, B)`` ...). Sums are unrolled left-to-right, so a
-draw's result does not depend on the batch it is in. Entries with ``z = 0`` and no coupling in ``U``
-(the padding of ``regulator``) keep ``U`` zero off the diagonal and ``d`` unchanged, so ``P`` keeps its
-identity block exactly.
+code runs with extra trailing batch axes (``U (n, n, B)`` ...). Sums run left to right in a fixed order
+(unrolled, or a rolled loop in ``covariance``), so a draw's result does not depend on the batch it is in.
+Entries with ``z = 0`` and no coupling in ``U`` (the padding of ``regulator``) keep ``U`` zero off the diagonal
+and ``d`` unchanged, so ``P`` keeps its identity block exactly.
 """
 
 from __future__ import annotations
