@@ -61,3 +61,49 @@ def test_importing_after_jax_computed_warns_and_changes_nothing():
         "print(os.environ.get('XLA_FLAGS')); print(any('imported after JAX' in str(w.message) for w in caught))"
     )
     assert _import_in_subprocess(code).stdout.split() == ["None", "True"]
+
+
+# Every controller, and the paper's regulator with each projection and RLS form (project_theta0 on, as by default).
+KERNELS = [("paper", projection, rls) for projection in ("paper", "metric") for rls in ("covariance", "ud")] + [
+    (controller, "paper", "covariance") for controller in ("oracle", "fixed_delay_rls", "multi_model")
+]
+
+
+@pytest.mark.parametrize("controller, projection, rls", KERNELS)
+def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls):
+    """XLA:CPU compiles the scan over time into one function (the setting above) only if nothing inside it is a
+    scatter or a sort; otherwise it silently runs as separately dispatched kernels, about half as fast and rounded
+    differently (the metric kernel did until 2026-12-21). Checked on the lowered program, before XLA's passes."""
+    from functools import partial
+
+    import jax
+    import numpy as np
+
+    import jaxdelay as jd
+    from jaxdelay.loop import kernel
+    from jaxdelay.study.engine import Engine
+
+    spec = jd.SweepSpec.from_dict(
+        {
+            "n_draws": 8,
+            "n_steps": 5,
+            "T": 0.1,
+            "x0": 1.0,
+            "controller": controller,
+            "plant": {"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [0.5, 2.0]}, "tau": {"uniform": [0.0, 0.4]}},
+            "regulator": {"p": 4, "projection": projection, "rls": rls},
+        }
+    )
+    engine = Engine(spec, 8, jax.local_devices()[:1])
+    indices = np.arange(8)
+    inputs = engine.inputs(engine.sample(indices), indices, engine.scenario)
+    step = partial(
+        kernel.batch_metrics,
+        n_steps=spec.n_steps,
+        history_length=engine.history_length,
+        settings=engine.settings,
+        scenario=engine.scenario,
+    )
+    text = jax.jit(step).lower(*inputs).as_text()
+    assert "stablehlo.while" in text  # the scan is there to be compiled into one function
+    assert "stablehlo.scatter" not in text and "stablehlo.sort" not in text

@@ -298,7 +298,7 @@ def _fixed_init(params, start, stress, scenario, memory):
     guess = jnp.stack([theta0[0], gather(theta0, stress.d_hat + 1), gather(theta0, stress.d_hat + 2)])
     theta = guess
     if scenario.options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
-        theta = guess.at[0].set(jnp.maximum(guess[0], params.phi_min))
+        theta = jnp.concatenate([jnp.maximum(guess[0], params.phi_min)[None], guess[1:]])  # no scatter: jaxdelay._xla
     # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
     batch_axes = (1,) * x0.ndim
     if scenario.options.rls == "ud":
