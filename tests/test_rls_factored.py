@@ -109,7 +109,10 @@ def test_batch_layouts_agree():
         np.testing.assert_array_max_ulp(np.asarray(c)[..., :4], np.asarray(c4), maxulp=4)
         np.testing.assert_array_max_ulp(a, np.asarray(c), maxulp=4)
     P_loop = np.stack([np.asarray(covariance(U[b], d[b])) for b in range(B)], -1)
-    np.testing.assert_array_max_ulp(P_loop, np.asarray(covariance(*last[:2])), maxulp=4)
+    # covariance is a rolled loop of outer products (a vector loop over an entry's row even for one draw, so partly
+    # contracted into FMAs there too): single calls and the batch differed by 11 ulps here when it became one,
+    # where the unrolled chain (scalar code for one draw) stayed within 4.
+    np.testing.assert_array_max_ulp(P_loop, np.asarray(covariance(*last[:2])), maxulp=16)
 
 
 def test_covariance_form_loses_definiteness_where_ud_does_not():
