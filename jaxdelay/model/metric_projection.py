@@ -160,13 +160,11 @@ def solve_working_set(Q, working, b):
         column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
         return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
 
-    # The pivots some lane has in W, in increasing order: pivots[j] is the j-th (a compaction by comparison, no
-    # scatter), and the loop runs over those only. A lax.cond per pivot instead cost a copy of the whole augmented
-    # matrix for every pivot taken (the conditional's result buffer).
-    needed = jnp.any(working, axis=tuple(range(1, working.ndim)))
-    taken = jnp.cumsum(needed.astype(jnp.int32))
-    pivots = jnp.argmax(needed[None, :] & (taken[None, :] == jnp.arange(1, m + 1)[:, None]), axis=1)
-    x = lax.fori_loop(0, taken[-1], lambda j, A: pivot(pivots[j], A), A)[:, m:]
+    # The loop runs over the pivots some lane has in W only, in increasing order (the first ``count`` of
+    # ``pivots``). A lax.cond per pivot instead cost a copy of the whole augmented matrix for every pivot taken (the
+    # conditional's result buffer).
+    _, pivots, count = _stable_partition(jnp.any(working, axis=tuple(range(1, working.ndim))))
+    x = lax.fori_loop(0, count, lambda j, A: pivot(pivots[j], A), A)[:, m:]
     return x if several else x[:, 0]
 
 
@@ -498,6 +496,18 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
     return projected, jnp.any(projected != theta, axis=0), jnp.where(inside[None], working, found)
 
 
+def _stable_partition(chosen):
+    """The entries of the 1-D mask ``chosen`` that are set first, then the others, each in order: ``(place, order,
+    count)``, with ``place[i]`` entry i's position, ``order[j]`` the entry at position j and ``count`` how many are
+    set. By running counts and a comparison, not a sort (five times as costly here) or a scatter: a loop holding
+    either is not compiled into one function (``_solve_lanes``)."""
+    taken = jnp.cumsum(chosen.astype(jnp.int32))
+    count = taken[-1]
+    index = jnp.arange(chosen.shape[0], dtype=jnp.int32)
+    place = jnp.where(chosen, taken - 1, count + index - taken)
+    return place, jnp.argmax(place[None, :] == index[:, None], axis=1).astype(jnp.int32), count
+
+
 def _solve_lanes(chosen, solve, operands, results, group):
     """``solve(*operands)`` on the lanes ``chosen`` (the last axis), ``group`` lanes at a time; ``results`` elsewhere.
 
@@ -514,14 +524,8 @@ def _solve_lanes(chosen, solve, operands, results, group):
     group = min(group, lanes)
     # Scalar settings (phi_min, gamma_min shared by the batch) become one value per lane, to be gathered.
     operands = [jnp.broadcast_to(op, (lanes,)) if jnp.ndim(op) == 0 else op for op in operands]
-    # The chosen lanes first, then the others, each in lane order: a stable partition by running counts (a
-    # sort of 64 lanes costs five times as much here, and is a sort).
-    taken = jnp.cumsum(chosen.astype(jnp.int32))
-    count = taken[-1]
-    lane = jnp.arange(lanes, dtype=jnp.int32)
-    place = jnp.where(chosen, taken - 1, count + lane - taken)
-    # order[j] is the lane at place j: the inverse permutation, found by comparison.
-    order = jnp.argmax(place[None, :] == lane[:, None], axis=1).astype(jnp.int32)
+    # The chosen lanes first, then the others, each in lane order.
+    place, order, count = _stable_partition(chosen)
 
     def one_group(g, results):
         index = lax.dynamic_slice_in_dim(order, g * group, group)
