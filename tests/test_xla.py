@@ -74,13 +74,10 @@ def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls):
     """XLA:CPU compiles the scan over time into one function (the setting above) only if nothing inside it is a
     scatter or a sort; otherwise it silently runs as separately dispatched kernels, about half as fast and rounded
     differently (the metric kernel did until 2026-12-21). Checked on the lowered program, before XLA's passes."""
-    from functools import partial
-
     import jax
     import numpy as np
 
     import jaxdelay as jd
-    from jaxdelay.loop import kernel
     from jaxdelay.study.engine import Engine
 
     spec = jd.SweepSpec.from_dict(
@@ -96,14 +93,7 @@ def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls):
     )
     engine = Engine(spec, 8, jax.local_devices()[:1])
     indices = np.arange(8)
-    inputs = engine.inputs(engine.sample(indices), indices, engine.scenario)
-    step = partial(
-        kernel.batch_metrics,
-        n_steps=spec.n_steps,
-        history_length=engine.history_length,
-        settings=engine.settings,
-        scenario=engine.scenario,
-    )
-    text = jax.jit(step).lower(*inputs).as_text()
+    # The sweep's own kernel (what run_sweep compiles), lowered only.
+    text = engine.metrics.lower(*engine.inputs(engine.sample(indices), indices, engine.scenario)).as_text()
     assert "stablehlo.while" in text  # the scan is there to be compiled into one function
     assert "stablehlo.scatter" not in text and "stablehlo.sort" not in text
