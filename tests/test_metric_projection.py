@@ -244,12 +244,14 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
 
 def test_solve_working_set_is_the_working_set_system_and_lane_independent():
     """``Q_WW^-1 b`` against numpy on random SPD ``Q`` and working sets (empty, one, several, all), and each lane's
-    result bitwise that of the lane solved alone: a pivot skipped because no lane has it is no pivot at all, and a
-    pivot another lane needs is an exact no-op on a lane that does not have it."""
+    result bitwise that of the lane solved alone: a pivot row past a lane's own working set is an exact no-op on it,
+    and alone a lane is solved on the smallest block that holds its working set (4, 8, 16 or all 20 rows,
+    ``_block_sizes``), in the batch on the 20 x 20 one."""
     rng = np.random.default_rng(3)
-    m, lanes = 8, 12
+    m = 20
+    sizes = [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 20, 2]
+    lanes = len(sizes)
     Q = np.stack([random_spd(rng, m, 6.0) for _ in range(lanes)], axis=-1)
-    sizes = [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]
     working = np.zeros((m, lanes), bool)
     for lane, size in enumerate(sizes):
         working[rng.choice(m, size, replace=False), lane] = True

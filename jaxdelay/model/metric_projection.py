@@ -21,12 +21,13 @@ Goldfarb and Idnani (1983) on it: add the most violated constraint (slack divide
 constraint when a partial step zeroes its multiplier. Every iteration solves the working-set system
 ``Q_WW`` afresh, for the minimiser on the working set and the step's rate together, by Gauss-Jordan
 elimination on the working set's pivots only (``solve_working_set``: ``Q_WW`` is SPD on a linearly
-independent working set, so no pivoting is needed; a rolled loop, so the compile is small whatever ``m``,
-and a pivot no draw has in its working set is skipped). The only linearly dependent working set
-possible here is "the sum and every psi bound", and it is detected from the working-set pattern
-instead of a numerical rank test, which ill-conditioned P would make unreliable. A draw's result is the
-minimiser on its final working set recomputed in one exact solve ("polish"), with the bounds in the
-working set set exactly to their values, so the primal equality constraints hold to the last bit.
+independent working set, so no pivoting is needed; each draw's working set is gathered into the leading rows
+and columns, and the batch eliminates on the smallest of a few block sizes that holds its largest working
+set). The only linearly dependent working set possible here is "the sum and every psi bound", and it is
+detected from the working-set pattern instead of a numerical rank test, which ill-conditioned P would make
+unreliable. A draw's result is the minimiser on its final working set recomputed in one exact solve
+("polish"), with the bounds in the working set set exactly to their values, so the primal equality
+constraints hold to the last bit.
 
 Warm start (issue 17). In the closed loop the active set rarely changes from one step to the next
 (measured on the benchmark study, numpy reference: the same set on 98 % of consecutive steps at p = 10,
@@ -101,7 +102,6 @@ __all__ = [
     "project_metric",
     "solve_metric_projection",
     "solve_working_set",
-    "working_set_matrix",
 ]
 
 # Steps needed on the benchmark's cases (benchmarks/metric_projection.py): at most 8 of 10 at n = 5,
@@ -136,23 +136,66 @@ def _one_hot(index, m, batch_ndim):
 
 
 def solve_working_set(Q, working, b):
-    """``Q_WW^-1 b`` for ``b`` zero outside W: Gauss-Jordan elimination on ``[Q_WW | b]`` (identity rows and
-    columns outside W, ``working_set_matrix``), pivoting only on the constraints in W.
+    """``Q_WW^-1 b`` for ``b`` zero outside W: Gauss-Jordan elimination on ``[Q_WW | b]``, pivoting only on the
+    constraints in W, each draw's working set gathered into the leading rows and columns first.
 
     ``Q_WW`` is SPD on a linearly independent working set, so the pivots are positive and no row exchange is
-    needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. A rolled
-    loop over the pivots (a small, fixed compile whatever ``m``), each a rank-one update of the whole augmented
-    matrix (``m (m + r)`` multiply-adds); it runs over the pivots some lane has in W only, as a pivot outside every
-    lane's W would be a no-op: its row and column
-    are those of the identity and its right-hand side is zero, so eliminating it would change nothing, to the
-    bit, and a lane's result does not depend on the other lanes. A step with a working set of ``w`` constraints
-    thus costs ``w m (m + r)`` multiply-adds, and most have one or two (see ``project_metric``).
+    needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. A draw's
+    constraints in W are moved, in order, to the first ``w`` rows and columns (``_stable_partition`` per draw, a
+    gather), so a batch eliminates ``max w`` pivots, not as many as the union of its working sets, and only on
+    the leading ``s x s`` block, ``s`` the smallest of ``_block_sizes(m)`` that holds ``max w`` (``lax.switch``):
+    each pivot a rank-one update of ``[Q_WW | b]`` restricted to that block (``s (s + r)`` multiply-adds, where
+    the identity-padded ``m x m`` matrix cost ``m (m + r)``). A draw's rows past its own ``w`` are identity rows
+    with a zero right-hand side, and eliminating one of them changes nothing, to the bit, so a draw's result does
+    not depend on the other draws, and it is the same arithmetic, in the same order, as eliminating the padded
+    matrix: on its own entries, every update is the one the padded elimination makes.
     """
-    M = working_set_matrix(Q, working)
-    m = M.shape[0]
-    several = b.ndim == M.ndim
-    A = jnp.concatenate([M, b if several else b[:, None]], axis=1)
-    rows = jnp.arange(m).reshape((m,) + (1,) * (M.ndim - 2))
+    m = Q.shape[0]
+    batch_ndim = Q.ndim - 2
+    several = b.ndim == Q.ndim
+    b = b if several else b[:, None]
+    place, order, w = _stable_partition(working)
+    w_max = jnp.max(w)
+
+    def on_block(s):
+        def solve():
+            rows = order[:s]
+            block = _gather(_gather(Q, rows, 0), rows, 1)
+            own = (jnp.arange(s).reshape((s,) + (1,) * batch_ndim) < w[None]).astype(Q.dtype)
+            M = block * own[:, None] * own[None] + _eye(s, batch_ndim) * (1.0 - own)[None]
+            x = _gauss_jordan(jnp.concatenate([M, _gather(b, rows, 0)], axis=1), w_max)[:, s:]
+            # Constraint i's value sits at row place[i] of the block if i is in W; every other one is zero.
+            return jnp.where(working[:, None], _gather(x, jnp.minimum(place, s - 1), 0), 0.0)
+
+        return solve
+
+    sizes = _block_sizes(m)
+    x = lax.switch(jnp.searchsorted(jnp.asarray(sizes), w_max), [on_block(s) for s in sizes])
+    return x if several else x[:, 0]
+
+
+def _block_sizes(m):
+    """The block sizes ``solve_working_set`` chooses from: powers of two from 4, and ``m``.
+
+    Each size is a copy of the elimination in the compiled program, so there are few. Measured on the benchmark
+    study (1024 draws x 500 steps, CPU time, two rounds): at p = 20 (m = 24) the metric sweep took 1.33-1.38 s with
+    these sizes, 1.67-1.93 s with 12 and 24 only; the largest working set of a 16-lane check group is 10 or 11 on 87 %
+    of its eliminations there, of a 4-lane Goldfarb-Idnani group at most 8 on 71 %.
+    """
+    return tuple(s for s in (4, 8, 16) if s < m) + (m,)
+
+
+def _gather(x, rows, axis):
+    """``x`` at ``rows`` along ``axis`` (0 or 1), per draw: ``rows (k, *batch)``, ``x (a, b, ..., *batch)``."""
+    middle = x.ndim - rows.ndim
+    shape = (1,) * axis + rows.shape[:1] + (1,) * (middle - axis) + rows.shape[1:]
+    index = jnp.broadcast_to(rows.reshape(shape), x.shape[:axis] + rows.shape[:1] + x.shape[axis + 1 :])
+    return jnp.take_along_axis(x, index, axis=axis, mode="promise_in_bounds")
+
+
+def _gauss_jordan(A, pivots):
+    """Gauss-Jordan elimination of ``A = [M | b]`` on its first ``pivots`` rows, in order, without row exchange."""
+    rows = jnp.arange(A.shape[0]).reshape((A.shape[0],) + (1,) * (A.ndim - 2))
 
     def pivot(k, A):
         row = lax.dynamic_index_in_dim(A, k, 0, keepdims=False)
@@ -160,12 +203,7 @@ def solve_working_set(Q, working, b):
         column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
         return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
 
-    # The loop runs over the pivots some lane has in W only, in increasing order (the first ``count`` of
-    # ``pivots``). A lax.cond per pivot instead cost a copy of the whole augmented matrix for every pivot taken (the
-    # conditional's result buffer).
-    _, pivots, count = _stable_partition(jnp.any(working, axis=tuple(range(1, working.ndim))))
-    x = lax.fori_loop(0, count, lambda j, A: pivot(pivots[j], A), A)[:, m:]
-    return x if several else x[:, 0]
+    return lax.fori_loop(0, pivots, pivot, A)
 
 
 class Constraints(NamedTuple):
@@ -207,12 +245,6 @@ def _bounds(phi_min, gamma_min, n, batch_shape):
 def apply_A(x, cons):
     """``A x``: the components themselves, then ``s' x``."""
     return jnp.concatenate([x, ordered_sum(cons.sum_row * x)[None]])
-
-
-def working_set_matrix(Q, working):
-    """``Q_WW`` with identity rows and columns outside W, so the solve has a static size."""
-    w = working.astype(Q.dtype)
-    return Q * w[:, None] * w[None] + _eye(Q.shape[0], Q.ndim - 2) * (1.0 - w)[None]
 
 
 def polish(theta, cons, working, mask):
@@ -497,15 +529,15 @@ def project_metric(theta, P, phi_min, gamma_min, mask, working=None, *, max_step
 
 
 def _stable_partition(chosen):
-    """The entries of the 1-D mask ``chosen`` that are set first, then the others, each in order: ``(place, order,
-    count)``, with ``place[i]`` entry i's position, ``order[j]`` the entry at position j and ``count`` how many are
-    set. By running counts and a comparison, not a sort (five times as costly here) or a scatter: a loop holding
-    either is not compiled into one function (``_solve_lanes``)."""
-    taken = jnp.cumsum(chosen.astype(jnp.int32))
+    """The entries of the mask ``chosen`` that are set first, then the others, each in order, along its first axis
+    (for each index of the others): ``(place, order, count)``, with ``place[i]`` entry i's position, ``order[j]``
+    the entry at position j and ``count`` how many are set. By running counts and a comparison, not a sort (five
+    times as costly here) or a scatter: a loop holding either is not compiled into one function (``_solve_lanes``)."""
+    taken = jnp.cumsum(chosen.astype(jnp.int32), axis=0)
     count = taken[-1]
-    index = jnp.arange(chosen.shape[0], dtype=jnp.int32)
-    place = jnp.where(chosen, taken - 1, count + index - taken)
-    return place, jnp.argmax(place[None, :] == index[:, None], axis=1).astype(jnp.int32), count
+    index = jnp.arange(chosen.shape[0], dtype=jnp.int32).reshape((chosen.shape[0],) + (1,) * (chosen.ndim - 1))
+    place = jnp.where(chosen, taken - 1, count[None] + index - taken)
+    return place, jnp.argmax(place[None] == index[:, None], axis=1).astype(jnp.int32), count
 
 
 def _solve_lanes(chosen, solve, operands, results, group):
