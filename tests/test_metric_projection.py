@@ -242,14 +242,17 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
         assert np.all(th[own:] == 0.0)
 
 
-def test_solve_working_set_is_the_working_set_system_and_lane_independent():
+@pytest.mark.parametrize(
+    ("m", "sizes"),
+    [(8, [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]), (20, [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 20, 2])],
+)
+def test_solve_working_set_is_the_working_set_system_and_lane_independent(m, sizes):
     """``Q_WW^-1 b`` against numpy on random SPD ``Q`` and working sets (empty, one, several, all), and each lane's
-    result bitwise that of the lane solved alone: a pivot row past a lane's own working set is an exact no-op on it,
-    and alone a lane is solved on the smallest block that holds its working set (4, 8, 16 or all 20 rows,
-    ``_block_sizes``), in the batch on the 20 x 20 one."""
+    result bitwise that of the lane solved alone: below ``BLOCKS_FROM`` a pivot another lane needs is an exact no-op
+    on a lane that does not have it; from it on, a lane alone is solved on the smallest block that holds its working
+    set (4, 8, 16 or all 20 rows), in the batch on the 20 x 20 one."""
+    assert (m < mp.BLOCKS_FROM) == (m == 8)
     rng = np.random.default_rng(3)
-    m = 20
-    sizes = [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 20, 2]
     lanes = len(sizes)
     Q = np.stack([random_spd(rng, m, 6.0) for _ in range(lanes)], axis=-1)
     working = np.zeros((m, lanes), bool)
@@ -266,6 +269,26 @@ def test_solve_working_set_is_the_working_set_system_and_lane_independent():
         np.testing.assert_allclose(x[:, lane], expected, rtol=1e-9, atol=1e-12)
         alone = np.asarray(solve_ws(Q[..., lane : lane + 1], working[:, lane : lane + 1], b[:, lane : lane + 1]))
         assert alone.tobytes() == x[:, lane : lane + 1].tobytes(), f"lane {lane} depends on the others"
+
+
+def test_solve_working_set_blocks_are_the_padded_elimination_to_the_bit(monkeypatch):
+    """From ``BLOCKS_FROM`` on, the gathered blocks make the same updates in the same order as the identity-padded
+    elimination below it: the two layouts agree bitwise, on lanes of every block size, two right-hand sides, and a
+    ``Q`` that is not exactly symmetric (``P`` reassembled from U-D factors is not: its gather must not transpose)."""
+    rng = np.random.default_rng(11)
+    m, sizes = 24, [0, 1, 2, 3, 5, 8, 11, 16, 17, 23, 24, 4]
+    lanes = len(sizes)
+    Q = np.stack([random_spd(rng, m, 5.0) for _ in range(lanes)], axis=-1)
+    Q = Q * (1.0 + 1e-14 * rng.normal(size=Q.shape))  # Q_ij and Q_ji differ in the last bits
+    working = np.zeros((m, lanes), bool)
+    for lane, size in enumerate(sizes):
+        working[rng.choice(m, size, replace=False), lane] = True
+    b = np.where(working[:, None], rng.normal(size=(m, 2, lanes)), 0.0)
+    assert m >= mp.BLOCKS_FROM
+    blocks = np.asarray(jax.jit(mp.solve_working_set)(Q, working, b))
+    monkeypatch.setattr(mp, "BLOCKS_FROM", m + 1)
+    padded = np.asarray(jax.jit(lambda *a: mp.solve_working_set(*a))(Q, working, b))
+    assert blocks.tobytes() == padded.tobytes()
 
 
 def _while_loops_in_kernel(project_theta0):

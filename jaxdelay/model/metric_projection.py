@@ -89,6 +89,7 @@ from jax import lax
 from jaxdelay.model.regulator import ordered_sum
 
 __all__ = [
+    "BLOCKS_FROM",
     "GROUPS",
     "STEPS_PER_ENTRY",
     "VIOLATION_RTOL",
@@ -135,35 +136,50 @@ def _one_hot(index, m, batch_ndim):
     return (jnp.arange(m).reshape((m,) + (1,) * batch_ndim) == index[None]).astype(jnp.float64)
 
 
+#: From this many constraints (``m = n + 1``, ``p >= 13``) on, ``solve_working_set`` gathers each draw's working set
+#: into a small block; below, it eliminates the identity-padded matrix. Measured on the benchmark study (1024 draws x
+#: 500 steps, one device on one core, CPU time, three rounds alternately): the blocks ran the metric sweep at p = 20
+#: (m = 24) in 1.31-1.57 s against 2.00-2.23 s, and at p = 5 and 10 no faster beyond noise (0.17-0.19 against
+#: 0.16-0.23 s, 0.32-0.46 against 0.38-0.44 s), while the metric kernel compiled 1.6-1.8 s longer at both p = 10 and
+#: 20 (the block sizes are copies of the elimination; medians of four rounds, ``benchmarks/metric_projection.md``).
+BLOCKS_FROM = 17
+
+
 def solve_working_set(Q, working, b):
     """``Q_WW^-1 b`` for ``b`` zero outside W: Gauss-Jordan elimination on ``[Q_WW | b]``, pivoting only on the
-    constraints in W, each draw's working set gathered into the leading rows and columns first.
+    constraints in W.
 
     ``Q_WW`` is SPD on a linearly independent working set, so the pivots are positive and no row exchange is
-    needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. A draw's
-    constraints in W are moved, in order, to the first ``w`` rows and columns (``_stable_partition`` per draw, a
-    gather), so a batch eliminates ``max w`` pivots, not as many as the union of its working sets, and only on
-    the leading ``s x s`` block, ``s`` the smallest of ``_block_sizes(m)`` that holds ``max w`` (``lax.switch``):
-    each pivot a rank-one update of ``[Q_WW | b]`` restricted to that block (``s (s + r)`` multiply-adds, where
-    the identity-padded ``m x m`` matrix cost ``m (m + r)``). A draw's rows past its own ``w`` are identity rows
-    with a zero right-hand side, and eliminating one of them changes nothing, to the bit, so a draw's result does
-    not depend on the other draws, and it is the same arithmetic, in the same order, as eliminating the padded
-    matrix: on its own entries, every update is the one the padded elimination makes.
+    needed. ``b`` is ``(m, ...)`` or, for several right-hand sides eliminated together, ``(m, r, ...)``. Each pivot
+    is a rank-one update of the augmented matrix, and a row with no part in a draw's W is one of the identity with a
+    zero right-hand side, so eliminating it changes nothing there, to the bit: a draw's result does not depend on
+    the other draws, and it is the same arithmetic, in the same order, whichever of the two layouts solves it.
+
+    * ``m < BLOCKS_FROM``: ``Q_WW`` padded with identity rows and columns to ``m x m``, eliminated on the pivots
+      some draw of the batch has in W, in increasing order (``m (m + r)`` multiply-adds per pivot).
+    * ``m >= BLOCKS_FROM``: each draw's constraints in W are gathered, in order, into the first ``w`` rows and
+      columns (``_stable_partition`` per draw), so the batch eliminates ``max w`` pivots, not as many as the union
+      of its working sets, on the leading ``s x s`` block only, ``s`` the smallest of ``_block_sizes(m)`` that
+      holds ``max w`` (``lax.switch``; ``s (s + r)`` multiply-adds per pivot).
     """
     m = Q.shape[0]
     batch_ndim = Q.ndim - 2
     several = b.ndim == Q.ndim
     b = b if several else b[:, None]
+    if m < BLOCKS_FROM:
+        A = jnp.concatenate([_padded(Q, working), b], axis=1)
+        _, pivots, count = _stable_partition(jnp.any(working, axis=tuple(range(1, working.ndim))))
+        x = _gauss_jordan(A, pivots, count)[:, m:]
+        return x if several else x[:, 0]
     place, order, w = _stable_partition(working)
     w_max = jnp.max(w)
 
     def on_block(s):
         def solve():
             rows = order[:s]
-            block = _gather(_gather(Q, rows, 0), rows, 1)
-            own = (jnp.arange(s).reshape((s,) + (1,) * batch_ndim) < w[None]).astype(Q.dtype)
-            M = block * own[:, None] * own[None] + _eye(s, batch_ndim) * (1.0 - own)[None]
-            x = _gauss_jordan(jnp.concatenate([M, _gather(b, rows, 0)], axis=1), w_max)[:, s:]
+            own = jnp.arange(s).reshape((s,) + (1,) * batch_ndim) < w[None]
+            A = jnp.concatenate([_padded(_gather(_gather(Q, rows, 0), rows, 1), own), _gather(b, rows, 0)], axis=1)
+            x = _gauss_jordan(A, jnp.arange(s), w_max)[:, s:]
             # Constraint i's value sits at row place[i] of the block if i is in W; every other one is zero.
             return jnp.where(working[:, None], _gather(x, jnp.minimum(place, s - 1), 0), 0.0)
 
@@ -179,10 +195,17 @@ def _block_sizes(m):
 
     Each size is a copy of the elimination in the compiled program, so there are few. Measured on the benchmark
     study (1024 draws x 500 steps, CPU time, two rounds): at p = 20 (m = 24) the metric sweep took 1.33-1.38 s with
-    these sizes, 1.67-1.93 s with 12 and 24 only; the largest working set of a 16-lane check group is 10 or 11 on 87 %
-    of its eliminations there, of a 4-lane Goldfarb-Idnani group at most 8 on 71 %.
+    these sizes, 1.67-1.93 s with 12 and 24 only and 2.12-2.17 s with 16 and 24; the largest working set of a
+    16-lane check group is 10 or 11 on 87 % of its eliminations there, of a 4-lane Goldfarb-Idnani group at most 8
+    on 71 %.
     """
     return tuple(s for s in (4, 8, 16) if s < m) + (m,)
+
+
+def _padded(Q, working):
+    """``Q_WW`` with identity rows and columns outside W (``working``, per draw), so the solve has a static size."""
+    w = working.astype(Q.dtype)
+    return Q * w[:, None] * w[None] + _eye(Q.shape[0], Q.ndim - 2) * (1.0 - w)[None]
 
 
 def _gather(x, rows, axis):
@@ -193,17 +216,21 @@ def _gather(x, rows, axis):
     return jnp.take_along_axis(x, index, axis=axis, mode="promise_in_bounds")
 
 
-def _gauss_jordan(A, pivots):
-    """Gauss-Jordan elimination of ``A = [M | b]`` on its first ``pivots`` rows, in order, without row exchange."""
+def _gauss_jordan(A, pivots, count):
+    """Gauss-Jordan elimination of ``A = [M | b]`` on the rows ``pivots[:count]``, in order, without row exchange.
+
+    A rolled loop (a small compile whatever the size). A ``lax.cond`` per possible pivot instead cost a copy of the
+    whole augmented matrix for every pivot taken (the conditional's result buffer)."""
     rows = jnp.arange(A.shape[0]).reshape((A.shape[0],) + (1,) * (A.ndim - 2))
 
-    def pivot(k, A):
+    def pivot(j, A):
+        k = pivots[j]
         row = lax.dynamic_index_in_dim(A, k, 0, keepdims=False)
         row = row / lax.dynamic_index_in_dim(row, k, 0, keepdims=False)[None]
         column = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
         return lax.dynamic_update_index_in_dim(A - column[:, None] * row[None], row, k, 0)
 
-    return lax.fori_loop(0, pivots, pivot, A)
+    return lax.fori_loop(0, count, pivot, A)
 
 
 class Constraints(NamedTuple):
