@@ -244,13 +244,13 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
 
 @pytest.mark.parametrize(
     ("m", "sizes"),
-    [(8, [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]), (20, [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 20, 2])],
+    [(8, [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]), (24, [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 23, 24, 2])],
 )
 def test_solve_working_set_is_the_working_set_system_and_lane_independent(m, sizes):
     """``Q_WW^-1 b`` against numpy on random SPD ``Q`` and working sets (empty, one, several, all), and each lane's
     result bitwise that of the lane solved alone: below ``BLOCKS_FROM`` a pivot another lane needs is an exact no-op
     on a lane that does not have it; from it on, a lane alone is solved on the smallest block that holds its working
-    set (4, 8, 16 or all 20 rows), in the batch on the 20 x 20 one."""
+    set (8, 16 or all 24 rows), in the batch on the 24 x 24 one."""
     assert (m < mp.BLOCKS_FROM) == (m == 8)
     rng = np.random.default_rng(3)
     lanes = len(sizes)

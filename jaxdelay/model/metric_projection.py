@@ -191,15 +191,16 @@ def solve_working_set(Q, working, b):
 
 
 def _block_sizes(m):
-    """The block sizes ``solve_working_set`` chooses from: powers of two from 4, and ``m``.
+    """The block sizes ``solve_working_set`` chooses from: the powers of two from 8 up to three quarters of ``m``
+    (a pivot on a block costs about ``s^2``), and ``m``.
 
     Each size is a copy of the elimination in the compiled program, so there are few. Measured on the benchmark
-    study (1024 draws x 500 steps, CPU time, two rounds): at p = 20 (m = 24) the metric sweep took 1.33-1.38 s with
-    these sizes, 1.67-1.93 s with 12 and 24 only and 2.12-2.17 s with 16 and 24; the largest working set of a
-    16-lane check group is 10 or 11 on 87 % of its eliminations there, of a 4-lane Goldfarb-Idnani group at most 8
-    on 71 %.
+    study at p = 20 (m = 24; 1024 draws x 500 steps, CPU time, two rounds each): the metric sweep took 1.36-1.51 s
+    with these sizes, 1.28-1.57 s with 4 as well, 1.67-1.93 s with 12 and 24 only and 2.12-2.17 s with 16 and 24.
+    There the largest working set of a 16-lane check group is 10 or 11 on 87 % of its eliminations, that of a
+    4-lane Goldfarb-Idnani group at most 8 on 71 % (at most 4 on 20 %).
     """
-    return tuple(s for s in (4, 8, 16) if s < m) + (m,)
+    return tuple(2**k for k in range(3, m.bit_length()) if 4 * 2**k <= 3 * m) + (m,)
 
 
 def _padded(Q, working):
