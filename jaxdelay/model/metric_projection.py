@@ -137,11 +137,11 @@ def _one_hot(index, m, batch_ndim):
 
 
 #: From this many constraints (``m = n + 1``, ``p >= 13``) on, ``solve_working_set`` gathers each draw's working set
-#: into a small block; below, it eliminates the identity-padded matrix. Measured on the benchmark study (1024 draws x
-#: 500 steps, one device on one core, CPU time, three rounds alternately): the blocks ran the metric sweep at p = 20
-#: (m = 24) in 1.31-1.57 s against 2.00-2.23 s, and at p = 5 and 10 no faster beyond noise (0.17-0.19 against
-#: 0.16-0.23 s, 0.32-0.46 against 0.38-0.44 s), while the metric kernel compiled 1.6-1.8 s longer at both p = 10 and
-#: 20 (the block sizes are copies of the elimination; medians of four rounds, ``benchmarks/metric_projection.md``).
+#: into a small block; below, it eliminates the identity-padded matrix. Measured on the benchmark study (CPU time,
+#: rounds alternating with the padded elimination; ``benchmarks/metric_projection.md``): at p = 5 and 10 the blocks
+#: ran the metric sweep no faster beyond noise, while its kernel compiled about 1.6 s longer; at p = 20 the sweep was
+#: 1.3-1.5x as fast, at p = 50 2.1x, compiling about 2-3 s and 9 s longer (at p = 20 that is the ``lax.switch`` over
+#: block sizes: with two sizes it compiled as long as with three, with one as long as the padded elimination).
 BLOCKS_FROM = 17
 
 
