@@ -12,6 +12,9 @@ is of per-draw differences, not of two separate rates:
 * failure (outcome other than ``converged``): ``fail``, ``fail_baseline`` (rates) and McNemar's exact
   test on the discordant pairs (``b``: only the variant fails, ``c``: only the baseline does).
 
+A cell is the baseline's: a draw's pair is counted in the grid cell of the baseline's row, so with ``p`` a grid
+axis, a variant whose ``p`` is its own (``p = "d"``, the draw's delay) is listed under the baseline's ``p``.
+
 For ``decay_rate`` only pairs where both rates are defined (``decay_defined``) count towards the median;
 for ``settle_step`` a draw that does not settle counts as settling at ``n_steps`` (censored, as
 ``excess_settle`` is). Plain numpy; drawing is ``jaxdelay.plots.compare``.
