@@ -63,14 +63,16 @@ def test_importing_after_jax_computed_warns_and_changes_nothing():
     assert _import_in_subprocess(code).stdout.split() == ["None", "True"]
 
 
-# Every controller, and the paper's regulator with each projection and RLS form (project_theta0 on, as by default).
-KERNELS = [("paper", projection, rls) for projection in ("paper", "metric") for rls in ("covariance", "ud")] + [
-    (controller, "paper", "covariance") for controller in ("oracle", "fixed_delay_rls", "multi_model")
-]
+# Every controller, and the paper's regulator with each projection and RLS form (project_theta0 on, as by default),
+# at p = 4; and the metric projection at p = 13, where its elimination gathers each draw's working set into a block
+# (``metric_projection.BLOCKS_FROM``).
+KERNELS = [("paper", projection, rls, 4) for projection in ("paper", "metric") for rls in ("covariance", "ud")]
+KERNELS += [(controller, "paper", "covariance", 4) for controller in ("oracle", "fixed_delay_rls", "multi_model")]
+KERNELS += [("paper", "metric", rls, 13) for rls in ("covariance", "ud")]
 
 
-@pytest.mark.parametrize("controller, projection, rls", KERNELS)
-def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls):
+@pytest.mark.parametrize("controller, projection, rls, p", KERNELS)
+def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls, p):
     """XLA:CPU compiles the scan over time into one function (the setting above) only if nothing inside it is a
     scatter or a sort; otherwise it silently runs as separately dispatched kernels, about half as fast and rounded
     differently (the metric kernel did until 2026-12-21). Checked on the lowered program, before XLA's passes."""
@@ -88,7 +90,7 @@ def test_no_sweep_kernel_holds_a_scatter_or_a_sort(controller, projection, rls):
             "x0": 1.0,
             "controller": controller,
             "plant": {"a": {"uniform": [-1.0, 1.0]}, "b": {"uniform": [0.5, 2.0]}, "tau": {"uniform": [0.0, 0.4]}},
-            "regulator": {"p": 4, "projection": projection, "rls": rls},
+            "regulator": {"p": p, "projection": projection, "rls": rls},
         }
     )
     engine = Engine(spec, 8, jax.local_devices()[:1])
