@@ -21,13 +21,13 @@ Goldfarb and Idnani (1983) on it: add the most violated constraint (slack divide
 constraint when a partial step zeroes its multiplier. Every iteration solves the working-set system
 ``Q_WW`` afresh, for the minimiser on the working set and the step's rate together, by Gauss-Jordan
 elimination on the working set's pivots only (``solve_working_set``: ``Q_WW`` is SPD on a linearly
-independent working set, so no pivoting is needed; each draw's working set is gathered into the leading rows
-and columns, and the batch eliminates on the smallest of a few block sizes that holds its largest working
-set). The only linearly dependent working set possible here is "the sum and every psi bound", and it is
-detected from the working-set pattern instead of a numerical rank test, which ill-conditioned P would make
-unreliable. A draw's result is the minimiser on its final working set recomputed in one exact solve
-("polish"), with the bounds in the working set set exactly to their values, so the primal equality
-constraints hold to the last bit.
+independent working set, so no pivoting is needed; from ``BLOCKS_FROM`` constraints on, each draw's working
+set is gathered into the leading rows and columns, and the batch eliminates on the smallest of a few block
+sizes that holds its largest working set). The only linearly dependent working set possible here is "the
+sum and every psi bound", and it is detected from the working-set pattern instead of a numerical rank test,
+which ill-conditioned P would make unreliable. A draw's result is the minimiser on its final working set
+recomputed in one exact solve ("polish"), with the bounds in the working set set exactly to their values, so
+the primal equality constraints hold to the last bit.
 
 Warm start (issue 17). In the closed loop the active set rarely changes from one step to the next
 (measured on the benchmark study, numpy reference: the same set on 98 % of consecutive steps at p = 10,
