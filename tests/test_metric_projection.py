@@ -287,6 +287,7 @@ def test_solve_working_set_blocks_are_the_padded_elimination_to_the_bit(monkeypa
     assert m >= mp.BLOCKS_FROM
     blocks = np.asarray(jax.jit(mp.solve_working_set)(Q, working, b))
     monkeypatch.setattr(mp, "BLOCKS_FROM", m + 1)
+    # A new function to jit, so that it is traced again (jit caches the trace of mp.solve_working_set itself).
     padded = np.asarray(jax.jit(lambda *a: mp.solve_working_set(*a))(Q, working, b))
     assert blocks.tobytes() == padded.tobytes()
 

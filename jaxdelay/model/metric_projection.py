@@ -81,6 +81,7 @@ exact no-ops, so its result does not depend on the batch).
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -162,32 +163,34 @@ def solve_working_set(Q, working, b):
       of its working sets, on the leading ``s x s`` block only, ``s`` the smallest of ``_block_sizes(m)`` that
       holds ``max w`` (``lax.switch``; ``s (s + r)`` multiply-adds per pivot).
     """
-    m = Q.shape[0]
-    batch_ndim = Q.ndim - 2
     several = b.ndim == Q.ndim
     b = b if several else b[:, None]
-    if m < BLOCKS_FROM:
+    if Q.shape[0] < BLOCKS_FROM:
         A = jnp.concatenate([_padded(Q, working), b], axis=1)
         _, pivots, count = _stable_partition(jnp.any(working, axis=tuple(range(1, working.ndim))))
-        x = _gauss_jordan(A, pivots, count)[:, m:]
-        return x if several else x[:, 0]
+        x = _gauss_jordan(A, pivots, count)[:, Q.shape[0] :]
+    else:
+        x = _solve_on_blocks(Q, working, b)
+    return x if several else x[:, 0]
+
+
+def _solve_on_blocks(Q, working, b):
+    """``solve_working_set`` from ``BLOCKS_FROM`` on, for ``b (m, r, ...)``: each draw's W gathered into the leading
+    rows and columns, eliminated on the smallest block of ``_block_sizes`` that holds the batch's largest W."""
+    batch_ndim = Q.ndim - 2
     place, order, w = _stable_partition(working)
     w_max = jnp.max(w)
 
     def on_block(s):
-        def solve():
-            rows = order[:s]
-            own = jnp.arange(s).reshape((s,) + (1,) * batch_ndim) < w[None]
-            A = jnp.concatenate([_padded(_gather(_gather(Q, rows, 0), rows, 1), own), _gather(b, rows, 0)], axis=1)
-            x = _gauss_jordan(A, jnp.arange(s), w_max)[:, s:]
-            # Constraint i's value sits at row place[i] of the block if i is in W; every other one is zero.
-            return jnp.where(working[:, None], _gather(x, jnp.minimum(place, s - 1), 0), 0.0)
+        rows = order[:s]
+        own = jnp.arange(s).reshape((s,) + (1,) * batch_ndim) < w[None]
+        A = jnp.concatenate([_padded(_gather(_gather(Q, rows, 0), rows, 1), own), _gather(b, rows, 0)], axis=1)
+        x = _gauss_jordan(A, jnp.arange(s), w_max)[:, s:]
+        # Constraint i's value sits at row place[i] of the block if i is in W; every other one is zero.
+        return jnp.where(working[:, None], _gather(x, jnp.minimum(place, s - 1), 0), 0.0)
 
-        return solve
-
-    sizes = _block_sizes(m)
-    x = lax.switch(jnp.searchsorted(jnp.asarray(sizes), w_max), [on_block(s) for s in sizes])
-    return x if several else x[:, 0]
+    sizes = _block_sizes(Q.shape[0])
+    return lax.switch(jnp.searchsorted(jnp.asarray(sizes), w_max), [partial(on_block, s) for s in sizes])
 
 
 def _block_sizes(m):
