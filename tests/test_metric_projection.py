@@ -242,6 +242,41 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
         assert np.all(th[own:] == 0.0)
 
 
+def test_widened_guesses_end_on_the_goldfarb_idnani_working_set_to_the_bit(monkeypatch):
+    """Growing a guess by every violated constraint (``WIDEN_ROUNDS``) changes how the working set is found, not
+    which: on random cases (p 0 to 10, cond(P) up to 1e8, cold starts and random guesses, some with every psi bound
+    violated, where widening would reach the dependent set) it ends on the working set the Goldfarb-Idnani steps
+    alone find, so the projection and its multipliers, recomputed on that set, are the same to the bit."""
+    cases, guesses = [], []
+    rng = np.random.default_rng(5)
+    for seed in range(60):
+        p = seed % 11
+        t, P, gamma_min, mask = random_case(seed, p, log10_cond=seed % 9)
+        if seed % 4 == 0:
+            t[1 : p + 3] = -np.abs(t[1 : p + 3])  # every psi bound and the sum violated
+        enabled = constraint_matrix(N_MAX, mask)[1]
+        guess = (rng.uniform(size=N_MAX + 1) < 0.3 * (seed % 3)) & enabled
+        if guess[1 : p + 3].all():
+            guess[N_MAX] = False
+        cases.append((t, P, gamma_min, mask))
+        guesses.append(guess)
+    t, P, gamma_min, mask = (np.stack(column, axis=-1) for column in zip(*cases, strict=True))
+    args = (t, P, PHI_MIN, gamma_min, mask)
+    guesses = np.stack(guesses, axis=-1)
+    assert mp.WIDEN_ROUNDS > 0
+
+    def run():  # a new function to jit each time, so that it is traced again with the module's constant
+        solved = jax.jit(lambda *a, w: mp.solve_metric_projection(*a, working=w))(*args, w=guesses)
+        return [np.asarray(a) for a in solved]
+
+    widened = run()
+    monkeypatch.setattr(mp, "WIDEN_ROUNDS", 0)
+    plain = run()
+    assert widened[3].all() and plain[3].all()
+    for a, b in zip(widened, plain, strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
 @pytest.mark.parametrize(
     ("m", "sizes"),
     [(8, [0, 1, 1, 2, 2, 3, 4, 5, 6, 7, 8, 2]), (24, [0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 15, 16, 17, 19, 23, 24, 2])],

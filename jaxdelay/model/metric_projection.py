@@ -36,7 +36,15 @@ its state. The minimiser on the previous set is computed first; if its multiplie
 is a dual-feasible start for the Goldfarb-Idnani steps (constraints with negative multipliers are dropped
 until they are), and when nothing is violated there it is the projection: one elimination, no step.
 Measured on 64 draws of the benchmark study at p = 10 (300 steps): 1.7 iterations per projection of the
-batch against 5.9 from an empty set.
+batch against 5.9 from an empty set. A guess that fails is first widened, up to ``WIDEN_ROUNDS`` times, by
+every constraint its minimiser violates, as its negative multipliers are dropped (a primal-dual active-set
+step, Hintermueller, Ito and Kunisch 2002), before the Goldfarb-Idnani steps add one constraint at a time: on
+the benchmark study at p = 20 (256 draws x 500 steps) a search group's loop ran 1.9 iterations instead of 4.0.
+Widening changes how the final working set is found, not which one where the projection is well posed, and a
+draw's result is the minimiser recomputed on that set, so it does not move by a bit (metric sweeps of the
+benchmark study at p = 3, 10 and 20, covariance and U-D forms: every column bitwise the same;
+``tests/test_metric_projection.py`` checks it on random cases). Where P has lost definiteness in a diverging
+draw, the two searches can end on different sets.
 
 Only the draws that need it (issue 17). A batch's loop runs until its slowest draw has finished, and on a
 block of 64 draws that was every step's cost; but few draws are outside K at a step, and fewer still need more
@@ -112,6 +120,10 @@ STEPS_PER_ENTRY = 2
 # A constraint counts as violated only past this relative slack: below it the violation is rounding
 # in ``x`` itself, and adding such a constraint would only make the working set degenerate.
 VIOLATION_RTOL = 1e-13
+#: At most this many times a draw's working-set guess grows by every constraint its minimiser violates before the
+#: Goldfarb-Idnani steps take over (``_search``). Counted on the benchmark study at p = 20 (256 draws x 500 steps):
+#: a search group's loop ran 4.0 iterations on average with none, 3.0 with one, 2.3 with two, 1.9 with four or eight.
+WIDEN_ROUNDS = 4
 
 
 def matvec(M, v):
@@ -343,8 +355,7 @@ def _move(x, u, working, current, q_current, r, cons, running):
     curvature = ordered_sum(current * apply_A(z, cons))  # n_p' H n_p, the Schur complement of Q_WW
     slack_p = ordered_sum(current * slack)
     with_p = working | (current > 0.0)
-    dependent = with_p[n] & jnp.all(with_p[1:n] | ~cons.enabled[1:n], axis=0)
-    full_possible = ~dependent & (curvature > 0.0)
+    full_possible = ~_dependent(with_p, cons) & (curvature > 0.0)
     t_full = jnp.where(full_possible, -slack_p / jnp.where(full_possible, curvature, 1.0), inf)
     blocking = working & (r > 0.0)
     ratios = jnp.where(blocking, u / jnp.where(blocking, r, 1.0), inf)
@@ -361,6 +372,23 @@ def _move(x, u, working, current, q_current, r, cons, running):
     working = jnp.where(full[None], with_p, working & ~(partial[None] & (dropped > 0.0)))
     current = jnp.where(full[None], 0.0, current)
     return x, u, working, current
+
+
+def _dependent(working, cons):
+    """Whether ``working`` is the one linearly dependent set possible: the sum and every enabled psi bound."""
+    n = cons.sum_row.shape[0]
+    return working[n] & jnp.all(working[1:n] | ~cons.enabled[1:n], axis=0)
+
+
+def _next_guess(working, lam, violated, cons, widen):
+    """The next working-set guess when the minimiser on ``working`` (multipliers ``lam``, violating ``violated``)
+    is not the projection: the constraints with a negative multiplier dropped and, on the lanes ``widen``, every
+    violated one added (a primal-dual active-set step), unless that makes the set dependent; and on which lanes
+    it added some."""
+    kept = working & ~(lam < 0.0)
+    widened = kept | violated
+    widen = widen & jnp.any(violated, axis=0) & ~_dependent(widened, cons)
+    return jnp.where(widen[None], widened, kept), widen
 
 
 class _WarmStart(NamedTuple):
@@ -398,6 +426,7 @@ class _Search(NamedTuple):
     working: object  # (m, ...) bool
     current: object  # (m, ...): one-hot, the constraint being added (0: none)
     warm: object  # (...) bool: still checking the warm-start working set
+    rounds: object  # (...) int: the guesses widened so far (at most ``WIDEN_ROUNDS``)
     done: object  # (...) bool
     th: object  # (n, ...): the result of a finished draw
     lam: object  # (m, ...): its multipliers
@@ -422,20 +451,24 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
 
 
 def _search(theta, cons, mask, warm, max_steps):
-    """The Goldfarb-Idnani steps from the warm-start check ``warm``; returns what ``solve_metric_projection`` does."""
+    """The Goldfarb-Idnani steps from the warm-start check ``warm``, its guess widened first (``_next_guess``);
+    returns what ``solve_metric_projection`` does."""
     n = theta.shape[0]
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
-    negative = warm.working & (warm.lam < 0.0)
-    drop = jnp.any(negative, axis=0)  # keep checking what is left of the guess
-    enter = warm.outside & ~drop  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
+    guess, widened = _next_guess(
+        warm.working, warm.lam, _violated(warm.x, cons, warm.working), cons, warm.outside & (WIDEN_ROUNDS > 0)
+    )
+    again = jnp.any(warm.working & (warm.lam < 0.0), axis=0) | widened  # keep checking the new guess
+    enter = warm.outside & ~again  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
     zeros = jnp.zeros_like(cons.c)
     search = _Search(
         x=jnp.where(enter[None], warm.x, theta),
         u=jnp.where(enter[None], warm.lam, zeros),
-        working=jnp.where(drop[None], warm.working & ~negative, warm.working),
+        working=jnp.where(again[None], guess, warm.working),
         current=zeros,
-        warm=drop,
+        warm=again,
+        rounds=widened.astype(jnp.int32),
         done=~warm.outside | warm.holds,
         th=jnp.where(warm.holds[None], warm.x, theta),
         lam=jnp.where(warm.holds[None], warm.lam, zeros),
@@ -458,22 +491,23 @@ def _search(theta, cons, mask, warm, max_steps):
         # result is that minimiser recomputed in one exact solve (polished), not the iterate.
         finished = stepping & (ordered_sum(current) == 0.0)
         x, u, working, current = _move(s.x, s.u, s.working, current, q_current, r, cons, stepping & ~finished)
-        negative = s.working & (lam < 0.0)
-        drop = s.warm & jnp.any(negative, axis=0)
-        enter = s.warm & ~drop  # the guess (what is left of it) is dual feasible: start from it
-        finished |= enter & ~jnp.any(_violated(x_w, cons, s.working), axis=0)
+        violated = _violated(x_w, cons, s.working)
+        guess, widened = _next_guess(s.working, lam, violated, cons, s.warm & (s.rounds < WIDEN_ROUNDS))
+        again = s.warm & (jnp.any(s.working & (lam < 0.0), axis=0) | widened)
+        enter = s.warm & ~again  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
+        finished |= enter & ~jnp.any(violated, axis=0)
         x = jnp.where(enter[None], x_w, x)
         u = jnp.where(enter[None], lam, u)
-        working = jnp.where(drop[None], s.working & ~negative, working)
+        working = jnp.where(again[None], guess, working)
         th = jnp.where(finished[None], x_w, s.th)
         lam_out = jnp.where(finished[None], lam, s.lam)
-        return _Search(x, u, working, current, drop, s.done | finished, th, lam_out)
+        return _Search(x, u, working, current, again, s.rounds + widened, s.done | finished, th, lam_out)
 
-    # Warm-start drops shrink the guess (at most m of them) and each step adds or drops one constraint; the
-    # loop stops once every draw of the batch has finished, and a finished draw's iterations change nothing it
-    # returns, so its result does not depend on the batch.
+    # Warm-start drops shrink the guess (at most m of them), at most WIDEN_ROUNDS widen it and each step adds or
+    # drops one constraint; the loop stops once every draw of the batch has finished, and a finished draw's
+    # iterations change nothing it returns, so its result does not depend on the batch.
     _, search = lax.while_loop(
-        lambda state: (state[0] < max_steps + m + 1) & ~jnp.all(state[1].done),
+        lambda state: (state[0] < max_steps + m + 1 + WIDEN_ROUNDS) & ~jnp.all(state[1].done),
         lambda state: (state[0] + 1, iteration(state[1])),
         (0, search),
     )
