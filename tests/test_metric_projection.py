@@ -242,6 +242,24 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
         assert np.all(th[own:] == 0.0)
 
 
+def test_a_widened_guess_drops_negative_multipliers_adds_violated_constraints_and_never_gets_dependent():
+    """``_next_guess`` on three lanes of p = 2 (rows phi, psi_0 .. psi_3, sum): a negative multiplier is dropped and
+    the violated constraints are added; a widening that would hold the sum with every psi bound (linearly
+    dependent) is not taken, only the drop; on a lane not allowed to widen, only the drop."""
+    n = 5
+    P = np.stack([np.eye(n)] * 3, axis=-1)
+    cons = mp.constraints(P, np.full(3, PHI_MIN), np.full(3, 0.01), np.ones((n, 3)))
+    rows = np.eye(n + 1, dtype=bool)
+    working = np.stack([rows[3] | rows[4], rows[2], rows[2]], axis=-1)
+    lam = np.stack([np.r_[0, 0, 0, -1.0, 2.0, 0], np.r_[0, 0, 0.5, 0, 0, 0], np.r_[0, 0, -1.0, 0, 0, 0]], axis=-1)
+    violated = np.stack([rows[0] | rows[1], rows[1] | rows[3] | rows[4] | rows[5], rows[0]], axis=-1)
+    guess, widened = map(np.asarray, mp._next_guess(working, lam, violated, cons, np.array([True, True, False])))
+    np.testing.assert_array_equal(widened, [True, False, False])
+    np.testing.assert_array_equal(guess[:, 0], rows[0] | rows[1] | rows[4])  # psi_2 (lambda < 0) out, phi, psi_0 in
+    np.testing.assert_array_equal(guess[:, 1], rows[2])  # psi_0..psi_3 and the sum: dependent, so not widened
+    np.testing.assert_array_equal(guess[:, 2], np.zeros(n + 1, bool))  # not allowed to widen: the drop only
+
+
 def test_widened_guesses_end_on_the_goldfarb_idnani_working_set_to_the_bit(monkeypatch):
     """Growing a guess by every violated constraint (``WIDEN_ROUNDS``) changes how the working set is found, not
     which: on random cases (p 0 to 10, cond(P) up to 1e8, cold starts and random guesses, some with every psi bound

@@ -425,7 +425,7 @@ class _Search(NamedTuple):
     u: object  # (m, ...): its multipliers
     working: object  # (m, ...) bool
     current: object  # (m, ...): one-hot, the constraint being added (0: none)
-    warm: object  # (...) bool: still checking the warm-start working set
+    warm: object  # (...) bool: still checking a guess (the warm start's, what is left of it, or it widened)
     rounds: object  # (...) int: the guesses widened so far (at most ``WIDEN_ROUNDS``)
     done: object  # (...) bool
     th: object  # (n, ...): the result of a finished draw
