@@ -243,7 +243,7 @@ def test_warm_start_gives_the_same_projection(seed, p, log10_cond):
 
 
 def test_a_widened_guess_drops_negative_multipliers_adds_violated_constraints_and_never_gets_dependent():
-    """``_next_guess`` on three lanes of p = 2 (rows phi, psi_0 .. psi_3, sum): a negative multiplier is dropped and
+    """``next_guess`` on three lanes of p = 2 (rows phi, psi_0 .. psi_3, sum): a negative multiplier is dropped and
     the violated constraints are added; a widening that would hold the sum with every psi bound (linearly
     dependent) is not taken, only the drop; on a lane not allowed to widen, only the drop."""
     n = 5
@@ -253,7 +253,7 @@ def test_a_widened_guess_drops_negative_multipliers_adds_violated_constraints_an
     working = np.stack([rows[3] | rows[4], rows[2], rows[2]], axis=-1)
     lam = np.stack([np.r_[0, 0, 0, -1.0, 2.0, 0], np.r_[0, 0, 0.5, 0, 0, 0], np.r_[0, 0, -1.0, 0, 0, 0]], axis=-1)
     violated = np.stack([rows[0] | rows[1], rows[1] | rows[3] | rows[4] | rows[5], rows[0]], axis=-1)
-    guess, widened = map(np.asarray, mp._next_guess(working, lam, violated, cons, np.array([True, True, False])))
+    guess, widened = map(np.asarray, mp.next_guess(working, lam, violated, cons, np.array([True, True, False])))
     np.testing.assert_array_equal(widened, [True, False, False])
     np.testing.assert_array_equal(guess[:, 0], rows[0] | rows[1] | rows[4])  # psi_2 (lambda < 0) out, phi, psi_0 in
     np.testing.assert_array_equal(guess[:, 1], rows[2])  # psi_0..psi_3 and the sum: dependent, so not widened

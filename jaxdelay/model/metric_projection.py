@@ -107,6 +107,7 @@ __all__ = [
     "constraints",
     "feasible",
     "matvec",
+    "next_guess",
     "no_working_set",
     "polish",
     "project_metric",
@@ -380,11 +381,14 @@ def _dependent(working, cons):
     return working[n] & jnp.all(working[1:n] | ~cons.enabled[1:n], axis=0)
 
 
-def _next_guess(working, lam, violated, cons, widen):
+def next_guess(working, lam, violated, cons, widen):
     """The next working-set guess when the minimiser on ``working`` (multipliers ``lam``, violating ``violated``)
     is not the projection: the constraints with a negative multiplier dropped and, on the lanes ``widen``, every
-    violated one added (a primal-dual active-set step), unless that makes the set dependent; and on which lanes
-    it added some."""
+    violated one added (a primal-dual active-set step), unless that makes the set dependent.
+
+    ``working``, ``violated`` ``(m, ...)`` bool, ``lam`` ``(m, ...)``, ``cons`` the draw's ``Constraints``,
+    ``widen`` ``(...)`` bool; returns the guess ``(m, ...)`` and on which lanes it added constraints ``(...)``.
+    """
     kept = working & ~(lam < 0.0)
     widened = kept | violated
     widen = widen & jnp.any(violated, axis=0) & ~_dependent(widened, cons)
@@ -451,12 +455,12 @@ def solve_metric_projection(theta, P, phi_min, gamma_min, mask, *, working=None,
 
 
 def _search(theta, cons, mask, warm, max_steps):
-    """The Goldfarb-Idnani steps from the warm-start check ``warm``, its guess widened first (``_next_guess``);
+    """The Goldfarb-Idnani steps from the warm-start check ``warm``, its guess widened first (``next_guess``);
     returns what ``solve_metric_projection`` does."""
     n = theta.shape[0]
     m = n + 1
     max_steps = STEPS_PER_ENTRY * n if max_steps is None else max_steps
-    guess, widened = _next_guess(
+    guess, widened = next_guess(
         warm.working, warm.lam, _violated(warm.x, cons, warm.working), cons, warm.outside & (WIDEN_ROUNDS > 0)
     )
     again = jnp.any(warm.working & (warm.lam < 0.0), axis=0) | widened  # keep checking the new guess
@@ -492,7 +496,7 @@ def _search(theta, cons, mask, warm, max_steps):
         finished = stepping & (ordered_sum(current) == 0.0)
         x, u, working, current = _move(s.x, s.u, s.working, current, q_current, r, cons, stepping & ~finished)
         violated = _violated(x_w, cons, s.working)
-        guess, widened = _next_guess(s.working, lam, violated, cons, s.warm & (s.rounds < WIDEN_ROUNDS))
+        guess, widened = next_guess(s.working, lam, violated, cons, s.warm & (s.rounds < WIDEN_ROUNDS))
         again = s.warm & (jnp.any(s.working & (lam < 0.0), axis=0) | widened)
         enter = s.warm & ~again  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
         finished |= enter & ~jnp.any(violated, axis=0)
