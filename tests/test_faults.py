@@ -173,6 +173,34 @@ def test_two_sweeps_of_different_specs_started_at_once_leave_one_consistent_dire
     assert {load_results(path).metadata["fingerprint"] for path in chunk_files(out)} == {fingerprint}
 
 
+def test_the_manifest_never_exists_half_written(tmp_path, monkeypatch):
+    """Processes 1.. of a multi-process run read ``sweep.json`` as soon as it exists, so process 0 must not create
+    the name before its content is whole (it did, and a reader found the file empty: a flaky two-process test). A
+    killed writer's temporary manifest is removed by the next run of process 0; a manifest in place is never
+    replaced."""
+    out, spec = tmp_path / "run", small_spec()
+    path, real_dump = out / store.MANIFEST, json.dump
+    exists_while_written = []
+
+    def dump(obj, f, **kwargs):
+        exists_while_written.append(os.path.lexists(path))
+        real_dump(obj, f, **kwargs)
+
+    monkeypatch.setattr(store.json, "dump", dump)
+    out.mkdir()
+    stale = out / f".{store.MANIFEST}.0123456789ab.tmp"  # what a process 0 killed mid-write leaves
+    stale.write_text("{")
+    with store.SweepDirectory(out, spec, CHUNK, np.array([], int), False, range(6)):
+        pass
+    assert exists_while_written == [False]
+    assert json.loads(path.read_text())["fingerprint"] == spec.fingerprint()
+    assert not list(out.glob(".*.tmp"))
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="already holds a sweep"):
+        store.SweepDirectory(out, spec, CHUNK, np.array([], int), False, range(6)).__enter__()
+    assert path.read_bytes() == before
+
+
 # --- 2. never overwrite what this sweep did not write --------------------------------------------------------
 
 

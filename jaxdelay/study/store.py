@@ -19,7 +19,8 @@ What is promised, and how (tests/test_faults.py tries each):
   the directory blocked. ``flock`` locks are local to a machine, except on file systems that map them to
   their own locks (NFS since Linux 2.6.12).
 * **Nothing it did not write is overwritten.** A directory without a manifest that holds results, shards or
-  chunks is refused; the manifest is created with ``O_CREAT | O_EXCL``.
+  chunks is refused; the manifest is written whole under a temporary name and linked into place (a link fails
+  if the name exists), so it never exists half written, which processes 1.. of a multi-process run would read.
 * **Verified chunks.** A chunk file is written to a temporary file, fsynced and renamed, so after a SIGKILL
   each chunk is complete or absent. It records the sha256 of every array it holds (the list of arrays
   with them); a chunk that cannot be read, or whose arrays differ from the record, or that belongs to another
@@ -36,6 +37,7 @@ import hashlib
 import json
 import os
 import re
+import secrets
 import socket
 import sys
 import time
@@ -225,9 +227,10 @@ class SweepDirectory:
     """The directory of one sweep, open for writing by this process: a context manager.
 
     Entering creates ``out``, takes the lock (``lock_directory``), refuses results, shards or chunks it did
-    not write, creates the manifest (``O_CREAT | O_EXCL``) or checks it against this run (a resume, or
-    processes 1.. of a multi-process run) and removes the temporary files that a killed run of this process's
-    chunks left. Leaving releases the lock. Every refusal is a ``ValueError``, raised before anything is written.
+    not write, creates the manifest (written whole under a temporary name, then linked into place) or checks it
+    against this run (a resume, or processes 1.. of a multi-process run) and removes the temporary files that a
+    killed run of this process's files left. Leaving releases the lock. Every refusal is a ``ValueError``, raised
+    before anything is written.
 
     Args:
         out: the directory.
@@ -311,15 +314,19 @@ class SweepDirectory:
                 f"{self.out} holds {', '.join(foreign)} but no {MANIFEST}: data this sweep did not write, which it "
                 "will not overwrite; choose another out, or move them away"
             )
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the lock makes a clash impossible
+        # Written whole under a temporary name, then linked into place: processes 1.. read the manifest as soon as
+        # its name exists, so it must never exist half written (created first, a reader found it empty); and a
+        # link, unlike a rename, fails if the name exists (the lock makes a clash impossible).
+        tmp = self.out / f".{MANIFEST}.{secrets.token_hex(6)}.tmp"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         try:
             with os.fdopen(fd, "w") as f:
                 json.dump(self.manifest(), f, indent=1, sort_keys=True)
                 f.flush()
                 os.fsync(f.fileno())
-        except BaseException:  # no half-written manifest: it would make the directory unusable
-            path.unlink()
-            raise
+            os.link(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def _check_manifest(self, path: Path) -> None:
         try:
@@ -343,6 +350,8 @@ class SweepDirectory:
         """Remove what a killed run of this process's files left: their temporary files (``Results.save``'s
         ``.<name>.<random>.tmp``). Other processes' are theirs: they may be writing them now."""
         mine = {"results.npz" if self.process_count == 1 else shard_path(self.out, self.process_index).name}
+        if self.process_index == 0:
+            mine.add(MANIFEST)
         mine.update(chunk_path(self.out, chunk).name for chunk in self.chunks)
         for folder in (self.out, self.out / _CHUNK_DIR):
             for tmp in folder.glob(".*.tmp"):
