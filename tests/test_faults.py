@@ -177,7 +177,7 @@ def test_the_manifest_never_exists_half_written(tmp_path, monkeypatch):
     """Processes 1.. of a multi-process run read ``sweep.json`` as soon as it exists, so process 0 must not create
     the name before its content is whole (it did, and a reader found the file empty: a flaky two-process test). A
     killed writer's temporary manifest is removed by the next run of process 0; a manifest in place is never
-    replaced."""
+    replaced; where the file system has no hard links the manifest is renamed into place."""
     out, spec = tmp_path / "run", small_spec()
     path, real_dump = out / store.MANIFEST, json.dump
     exists_while_written = []
@@ -199,6 +199,17 @@ def test_the_manifest_never_exists_half_written(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="already holds a sweep"):
         store.SweepDirectory(out, spec, CHUNK, np.array([], int), False, range(6)).__enter__()
     assert path.read_bytes() == before
+    # A file system without hard links (FAT, exFAT): renamed into place instead, as whole.
+    fat = tmp_path / "fat"
+
+    def no_links(src, dst):
+        raise OSError(errno.EPERM, "Operation not permitted", src)
+
+    monkeypatch.setattr(store.os, "link", no_links)
+    with store.SweepDirectory(fat, spec, CHUNK, np.array([], int), False, range(6)):
+        pass
+    assert json.loads((fat / store.MANIFEST).read_text()) == json.loads(before)
+    assert not list(fat.glob(".*.tmp"))
 
 
 # --- 2. never overwrite what this sweep did not write --------------------------------------------------------

@@ -20,7 +20,8 @@ What is promised, and how (tests/test_faults.py tries each):
   their own locks (NFS since Linux 2.6.12).
 * **Nothing it did not write is overwritten.** A directory without a manifest that holds results, shards or
   chunks is refused; the manifest is written whole under a temporary name and linked into place (a link fails
-  if the name exists), so it never exists half written, which processes 1.. of a multi-process run would read.
+  if the name exists; renamed where the file system has no hard links), so it never exists half written,
+  which processes 1.. of a multi-process run would read.
 * **Verified chunks.** A chunk file is written to a temporary file, fsynced and renamed, so after a SIGKILL
   each chunk is complete or absent. It records the sha256 of every array it holds (the list of arrays
   with them); a chunk that cannot be read, or whose arrays differ from the record, or that belongs to another
@@ -316,7 +317,8 @@ class SweepDirectory:
             )
         # Written whole under a temporary name, then linked into place: processes 1.. read the manifest as soon as
         # its name exists, so it must never exist half written (created first, a reader found it empty); and a
-        # link, unlike a rename, fails if the name exists (the lock makes a clash impossible).
+        # link, unlike a rename, fails if the name exists. The lock already makes a clash impossible, so where
+        # the file system has no hard links (FAT, exFAT) the rename does.
         tmp = self.out / f".{MANIFEST}.{secrets.token_hex(6)}.tmp"
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         try:
@@ -324,7 +326,12 @@ class SweepDirectory:
                 json.dump(self.manifest(), f, indent=1, sort_keys=True)
                 f.flush()
                 os.fsync(f.fileno())
-            os.link(tmp, path)
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise
+            except OSError:
+                os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
 
