@@ -386,8 +386,10 @@ def next_guess(working, lam, violated, cons, widen):
     is not the projection: the constraints with a negative multiplier dropped and, on the lanes ``widen``, every
     violated one added (a primal-dual active-set step), unless that makes the set dependent.
 
-    ``working``, ``violated`` ``(m, ...)`` bool, ``lam`` ``(m, ...)``, ``cons`` the draw's ``Constraints``,
-    ``widen`` ``(...)`` bool; returns the guess ``(m, ...)`` and on which lanes it added constraints ``(...)``.
+    ``working``, ``violated`` ``(m, ...)`` bool (``violated`` outside ``working``, as ``_violated`` gives it),
+    ``lam`` ``(m, ...)``, ``cons`` the draw's ``Constraints``, ``widen`` ``(...)`` bool; returns the guess
+    ``(m, ...)`` and on which lanes it added constraints ``(...)``. The guess differs from ``working`` exactly where
+    it dropped or added one.
     """
     kept = working & ~(lam < 0.0)
     widened = kept | violated
@@ -463,7 +465,7 @@ def _search(theta, cons, mask, warm, max_steps):
     guess, widened = next_guess(
         warm.working, warm.lam, _violated(warm.x, cons, warm.working), cons, warm.outside & (WIDEN_ROUNDS > 0)
     )
-    again = jnp.any(warm.working & (warm.lam < 0.0), axis=0) | widened  # keep checking the new guess
+    again = jnp.any(guess != warm.working, axis=0)  # keep checking the new guess
     enter = warm.outside & ~again  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
     zeros = jnp.zeros_like(cons.c)
     search = _Search(
@@ -497,7 +499,7 @@ def _search(theta, cons, mask, warm, max_steps):
         x, u, working, current = _move(s.x, s.u, s.working, current, q_current, r, cons, stepping & ~finished)
         violated = _violated(x_w, cons, s.working)
         guess, widened = next_guess(s.working, lam, violated, cons, s.warm & (s.rounds < WIDEN_ROUNDS))
-        again = s.warm & (jnp.any(s.working & (lam < 0.0), axis=0) | widened)
+        again = s.warm & jnp.any(guess != s.working, axis=0)
         enter = s.warm & ~again  # the guess is dual feasible: the Goldfarb-Idnani steps start from it
         finished |= enter & ~jnp.any(violated, axis=0)
         x = jnp.where(enter[None], x_w, x)
