@@ -26,7 +26,7 @@ from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.study.compare import DEFAULT_METRIC, compare
 from jaxdelay.study.summary import SUMMARY_KEYS, Summary, summarize
 
-__all__ = ["Results", "load_results"]
+__all__ = ["Results", "load_results", "temporary_path"]
 
 _FORMAT = {"format": "jaxdelay.results", "version": 1}
 _RESERVED = ("__format__", "__spec__", "__metadata__", "__grid__")
@@ -529,10 +529,17 @@ class _Joined(NamedTuple):
     files: tuple
 
 
+def temporary_path(path) -> str:
+    """Where a file is written before it is moved to ``path``: ``.<name>.<12 hex digits>.tmp`` beside it, the
+    pattern by which a sweep directory finds and removes what a killed run left (``store.SweepDirectory``)."""
+    directory, name = os.path.split(os.path.abspath(path))
+    return os.path.join(directory, f".{name}.{secrets.token_hex(6)}.tmp")
+
+
 def _write_npz(path: str, arrays: dict) -> None:
     """Write ``arrays`` (name -> array or ``_Joined``) as an uncompressed ``.npz`` at ``path``, atomically."""
     directory = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
+    tmp = temporary_path(path)
     # os.open with O_EXCL, not mkstemp: the file gets the umask's usual mode rather than 0600.
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:

@@ -38,7 +38,6 @@ import hashlib
 import json
 import os
 import re
-import secrets
 import socket
 import sys
 import time
@@ -49,7 +48,7 @@ import jaxlib
 import numpy as np
 
 from jaxdelay import _xla
-from jaxdelay.study.results import Results, load_results
+from jaxdelay.study.results import Results, load_results, temporary_path
 from jaxdelay.study.spec import SweepSpec
 
 __all__ = [
@@ -319,7 +318,7 @@ class SweepDirectory:
         # its name exists, so it must never exist half written (created first, a reader found it empty); and a
         # link, unlike a rename, fails if the name exists. The lock already makes a clash impossible, so where
         # the file system has no hard links (FAT, exFAT) the rename does.
-        tmp = self.out / f".{MANIFEST}.{secrets.token_hex(6)}.tmp"
+        tmp = Path(temporary_path(path))
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         try:
             with os.fdopen(fd, "w") as f:
@@ -354,8 +353,8 @@ class SweepDirectory:
                 raise ValueError(_mismatch(self.out, key, existing[key], manifest[key]))
 
     def _remove_stale_temporaries(self) -> None:
-        """Remove what a killed run of this process's files left: their temporary files (``Results.save``'s
-        ``.<name>.<random>.tmp``). Other processes' are theirs: they may be writing them now."""
+        """Remove what a killed run of this process's files left: their temporary files
+        (``results.temporary_path``). Other processes' are theirs: they may be writing them now."""
         mine = {"results.npz" if self.process_count == 1 else shard_path(self.out, self.process_index).name}
         if self.process_index == 0:
             mine.add(MANIFEST)
