@@ -56,7 +56,7 @@ from jaxdelay.study.engine import Engine
 spec = jd.SweepSpec.from_dict({"seed": 0, "n_draws": n_draws, "n_steps": n_steps, "T": 0.1, "x0": 1.0,
     "plant": {"phi": 1.05, "gamma1": 1.0, "gamma2": 1.1, "d": d}, "regulator": {"p": p}})
 engine = Engine(spec, chunk, jax.local_devices()[:devices])
-model = resources.estimate_memory(spec, engine, n_draws, min(kept, chunk), kept, into)
+model = resources.estimate_memory(spec, engine, n_draws, [min(chunk, kept - c) for c in range(0, kept, chunk)], into)
 out = tempfile.mkdtemp() + "/run" if into else None
 jd.run_sweep(spec, out, chunk_size=chunk, devices=devices, progress=False, keep_trajectories=range(kept),
     max_memory=2**62)
@@ -77,7 +77,7 @@ p, n_draws, n_steps = json.loads(sys.argv[1])
 spec = B.make_spec(p, n_draws, n_steps)
 devices = jax.local_devices()
 engine = Engine(spec, default_chunk_size(n_draws, len(devices)), devices)
-model = resources.estimate_memory(spec, engine, n_draws, 0, 0, False)
+model = resources.estimate_memory(spec, engine, n_draws, [], False)
 before = int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 jd.run_sweep(spec, progress=False)
 print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "before": before,

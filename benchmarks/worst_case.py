@@ -52,7 +52,7 @@ HERE = Path(__file__).resolve().parent
 
 
 #: The studies: (p, x0 range). The loop is odd in x0 (x0 -> -x0 flips x, u and eta and leaves theta_hat as it
-#: is), so [1, 5) covers |x0| in [1, 5); [-5, 5) also draws states near 0, which act as a huge P0
+#: is), so [1, 5) covers |x0| in [1, 5); [-5, 5) also draws states near 0, which act as a tiny P0
 #: (``jaxdelay.falsify.shrink.x0_scale``).
 STUDIES = {
     "p5_x0_pm5": (5, [-5.0, 5.0]),

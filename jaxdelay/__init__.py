@@ -33,6 +33,7 @@ from jaxdelay.model import paper  # noqa: E402
 from jaxdelay.model.config import NominalTheta0, RegulatorConfig  # noqa: E402
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
 from jaxdelay.options import Options, Scenario  # noqa: E402
+from jaxdelay.study.columns import COLUMNS, Column, censored_values  # noqa: E402
 from jaxdelay.study.compare import Comparison  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
 from jaxdelay.study.results import Results, load_results  # noqa: E402
@@ -41,9 +42,12 @@ from jaxdelay.study.spec import SweepSpec, default_spec  # noqa: E402
 from jaxdelay.study.store import merge  # noqa: E402
 from jaxdelay.study.summary import Summary  # noqa: E402
 from jaxdelay.study.sweep import run_sweep  # noqa: E402
+from jaxdelay.study.warnings import StudyWarning, results_warnings, study_warnings  # noqa: E402
 
 __all__ = [
+    "COLUMNS",
     "OUTCOMES",
+    "Column",
     "Comparison",
     "DiscretePlant",
     "NominalTheta0",
@@ -52,10 +56,12 @@ __all__ = [
     "Results",
     "Scenario",
     "SobolResult",
+    "StudyWarning",
     "Summary",
     "SweepSpec",
     "Trajectory",
     "WorstCaseResult",
+    "censored_values",
     "default_spec",
     "delay_bound_steps",
     "discretize",
@@ -64,9 +70,11 @@ __all__ = [
     "merge",
     "paper",
     "reference",
+    "results_warnings",
     "run_sweep",
     "simulate",
     "sobol",
+    "study_warnings",
     "use_cpu_devices",
     "worst_case",
 ]

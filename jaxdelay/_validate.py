@@ -7,14 +7,29 @@ draw is not.
 
 from __future__ import annotations
 
+import reprlib
+
 import numpy as np
+
+#: How error messages echo a value: a 50 MB string or a list of a million numbers is shown by its first
+#: ~200 characters or first 10 items, with ``...``, not repeated whole on one line.
+_SHORT = reprlib.Repr()
+_SHORT.maxstring = _SHORT.maxother = _SHORT.maxlong = 200
+_SHORT.maxlist = _SHORT.maxtuple = _SHORT.maxdict = _SHORT.maxset = _SHORT.maxfrozenset = 10
+_SHORT.maxlevel = 4
+
+
+def shown(value) -> str:
+    """``repr(value)`` cut to about 200 characters (and 10 items per list or table) with ``...``: what an
+    error message says it got."""
+    return _SHORT.repr(value)
 
 
 def choice(name: str, value, allowed) -> str:
     """``value``, which must be one of the strings ``allowed``."""
     allowed = tuple(allowed)
     if not isinstance(value, str) or value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {shown(value)}")
     return value
 
 
@@ -23,9 +38,9 @@ def as_float_array(name: str, value) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be a real number or array of real numbers, got {value!r}") from err
+        raise ValueError(f"{name} must be a real number or array of real numbers, got {shown(value)}") from err
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        raise ValueError(f"{name} must be finite, got {shown(value)}")
     return arr
 
 
@@ -33,7 +48,7 @@ def positive(name: str, value) -> np.ndarray:
     """A finite array with every entry > 0."""
     arr = as_float_array(name, value)
     if not np.all(arr > 0):
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+        raise ValueError(f"{name} must be > 0, got {shown(value)}")
     return arr
 
 
@@ -41,7 +56,7 @@ def non_negative(name: str, value) -> np.ndarray:
     """A finite array with every entry >= 0."""
     arr = as_float_array(name, value)
     if not np.all(arr >= 0):
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
+        raise ValueError(f"{name} must be >= 0, got {shown(value)}")
     return arr
 
 
@@ -49,12 +64,12 @@ def non_negative_int(name: str, value) -> np.ndarray:
     """An int64 array of whole numbers >= 0 (floats such as 3.0 are accepted, 3.5 is not)."""
     arr = np.asarray(value)
     if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+        raise ValueError(f"{name} must be a whole number >= 0, got {shown(value)}")
     if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr) & (arr == np.round(arr))):
-        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+        raise ValueError(f"{name} must be a whole number >= 0, got {shown(value)}")
     arr = arr.astype(np.int64)
     if not np.all(arr >= 0):
-        raise ValueError(f"{name} must be a whole number >= 0, got {value!r}")
+        raise ValueError(f"{name} must be a whole number >= 0, got {shown(value)}")
     return arr
 
 

@@ -1,22 +1,48 @@
 """Every controller x projection x form of (18) x stress x [sensitivity] runs, in run_sweep and in simulate,
-through the one kernel; a combination without a meaning is a ValueError naming both keys."""
+through the one kernel; a combination without a meaning is a ValueError naming both keys.
+
+Which (controller, option) pairs have a meaning is written out below by hand from the documented rules, not read
+from ``jaxdelay.options.CONTROLLER_OPTIONS``, the table under test: a wrong entry there fails here."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 import jaxdelay as jd
-from jaxdelay.options import CONTROLLER_OPTIONS, CONTROLLERS, PROJECTIONS, RLS_FORMS
+from jaxdelay.options import CONTROLLERS, PROJECTIONS, RLS_FORMS
 
-VALID, INVALID = [], []
-for controller in CONTROLLERS:
-    for projection in PROJECTIONS:
-        for rls in RLS_FORMS:
-            changed = jd.Options(projection, rls).changed()
-            (VALID if set(changed) <= set(CONTROLLER_OPTIONS[controller]) else INVALID).append(
-                (controller, projection, rls)
-            )
+NAMES = ("paper", "oracle", "fixed_delay_rls", "multi_model")
+
+#: The controllers each option has a meaning with (README, "Every combination runs" and "Controllers";
+#: jaxdelay.options' docstring):
+HAS = {
+    # the metric projection replaces the paper's L (19)-(22), which only the paper's regulator has
+    "projection": ("paper",),
+    # U-D replaces (18), which the paper's regulator and fixed_delay_rls run; the oracle runs no (18), and
+    # multi_model's bank runs it in the covariance form
+    "rls": ("paper", "fixed_delay_rls"),
+    # whether the initial estimate passes through L (or the phi_min guard): the controllers with an estimate to
+    # start from; the oracle has none
+    "project_theta0": ("paper", "fixed_delay_rls", "multi_model"),
+    # the forgetting factor and the hysteresis of the switching: multi_model's alone
+    "forgetting": ("multi_model",),
+    "hysteresis": ("multi_model",),
+}
+#: A value other than the default, for each option.
+OTHER = {"projection": "metric", "rls": "ud", "project_theta0": False, "forgetting": 0.95, "hysteresis": 0.2}
+MEANINGFUL = [(c, option) for option, cs in HAS.items() for c in cs]
+MEANINGLESS = [(c, option) for option in HAS for c in NAMES if c not in HAS[option]]
+
+VALID = [
+    (controller, projection, rls)
+    for controller in NAMES
+    for projection in PROJECTIONS
+    for rls in RLS_FORMS
+    if (projection == "paper" or controller in HAS["projection"]) and (rls == "covariance" or controller in HAS["rls"])
+]
 IDS = [f"{c}-{p}-{r}" for c, p, r in VALID]
 
 STRESS = {
@@ -28,7 +54,7 @@ STRESS = {
 }
 
 
-def spec(controller, projection, rls, **extra):
+def spec(controller, projection="paper", rls="covariance", options=None, **extra):
     return jd.SweepSpec.from_dict(
         dict(
             seed=1,
@@ -42,7 +68,7 @@ def spec(controller, projection, rls, **extra):
                 "d": {"integers": [0, 2]},
                 "delay_fraction": {"uniform": [0.0, 1.0]},
             },
-            regulator={"p": 2, "projection": projection, "rls": rls},
+            regulator={"p": 2, "projection": projection, "rls": rls, **(options or {})},
             controller=controller,
             **extra,
         )
@@ -92,17 +118,34 @@ def test_a_stress_that_is_off_for_a_draw_leaves_it_bitwise_as_without_it(control
     assert np.max(np.abs(stressed.u[0])) <= 0.5
 
 
-@pytest.mark.parametrize("controller, projection, rls", INVALID, ids=[f"{c}-{p}-{r}" for c, p, r in INVALID])
-def test_a_combination_without_a_meaning_is_refused_naming_both_keys(controller, projection, rls):
-    option = (
-        "projection" if projection != PROJECTIONS[0] and "projection" not in CONTROLLER_OPTIONS[controller] else "rls"
+def test_the_table_names_every_controller_and_option():
+    assert CONTROLLERS == NAMES
+    assert set(HAS) == set(OTHER) == {field.name for field in dataclasses.fields(jd.Options)}
+    assert len(VALID) == 8 and len(MEANINGFUL) + len(MEANINGLESS) == 4 * len(HAS)
+
+
+@pytest.mark.parametrize("controller, option", MEANINGFUL, ids=[f"{c}-{o}" for c, o in MEANINGFUL])
+def test_an_option_a_controller_has_is_accepted(controller, option):
+    options = jd.Options(**{option: OTHER[option]})
+    assert jd.Scenario(controller, options).options == options
+    assert spec(controller, options={option: OTHER[option]}).options == options
+
+
+@pytest.mark.parametrize("controller, option", MEANINGLESS, ids=[f"{c}-{o}" for c, o in MEANINGLESS])
+def test_a_combination_without_a_meaning_is_refused_naming_both_keys(controller, option):
+    has = HAS[option]
+    pattern = (
+        rf"regulator\.{option} = {OTHER[option]!r} has no meaning with controller = '{controller}' "
+        rf"\(only {' and '.join(map(repr, has))} {'has' if len(has) == 1 else 'have'} {option}\)"
     )
-    pattern = rf"regulator\.{option} = .* has no meaning with controller = '{controller}'"
     with pytest.raises(ValueError, match=pattern):
-        spec(controller, projection, rls)
-    config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, projection=projection, rls=rls)
+        jd.Scenario(controller, jd.Options(**{option: OTHER[option]}))
     with pytest.raises(ValueError, match=pattern):
-        jd.simulate(jd.paper.plant(1), config, 1.0, 10, controller=controller)
+        spec(controller, options={option: OTHER[option]})
+    if option in ("projection", "rls", "project_theta0"):  # RegulatorConfig's; simulate refuses before it runs
+        config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, **{option: OTHER[option]})
+        with pytest.raises(ValueError, match=pattern):
+            jd.simulate(jd.paper.plant(1), config, 1.0, 10, controller=controller)
 
 
 def test_the_oracles_sensitivity_check_reruns_only_x0():

@@ -1,5 +1,6 @@
 """Fault injection on a sweep directory: one writer, nothing foreign overwritten, verified chunks, refused mixes,
-resources checked first, one-line errors, finite metrics, kept trajectories chunk by chunk (issue 16).
+resources checked first, one-line errors, finite metrics, kept trajectories chunk by chunk; and what an independent
+reliability probe found (section 9).
 
 The subprocess tests send real signals (SIGKILL, SIGINT) to ``jaxdelay sweep``; a full disk is an ``OSError``
 raised from a monkeypatched write.
@@ -65,8 +66,9 @@ def assert_same(a: Results, b: Results) -> None:
 
 
 def one_error_line(capsys) -> str:
+    """The one line stderr holds besides the study's warnings (``warning: ...``, printed before compute)."""
     captured = capsys.readouterr()
-    lines = captured.err.splitlines()
+    lines = [line for line in captured.err.splitlines() if not line.startswith("warning: ")]
     assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
     return lines[0]
 
@@ -404,16 +406,17 @@ def test_a_sweep_larger_than_memory_or_disk_is_refused_before_anything_is_writte
 def test_the_estimate_grows_with_what_the_sweep_holds():
     spec = small_spec()
     engine = jd.study.engine.Engine(spec, 64, jd.study.devices.local_devices(1))
-    base = resources.estimate_memory(spec, engine, 24, 0, 0, True)
-    one = resources.estimate_memory(spec, engine, 24, 1, 1, True)
-    assert base < one < resources.estimate_memory(spec, engine, 24, 1, 1, False), "kept in memory: more"
+    base = resources.estimate_memory(spec, engine, 24, [], True)
+    one = resources.estimate_memory(spec, engine, 24, [1], True)
+    assert base < one < resources.estimate_memory(spec, engine, 24, [1], False), "kept in memory: more"
     # In a directory the kept trajectories of a few chunks count, not all of them.
-    assert resources.estimate_memory(spec, engine, 24, 64, 10**4, True) < resources.estimate_memory(
-        spec, engine, 24, 64, 10**4, False
+    many = [64] * 157  # 10^4 kept draws
+    assert resources.estimate_memory(spec, engine, 24, many, True) < resources.estimate_memory(
+        spec, engine, 24, many, False
     )
-    assert resources.estimate_memory(spec, engine, 10**6, 0, 0, True) > base + 10**6 * 100  # result rows
+    assert resources.estimate_memory(spec, engine, 10**6, [], True) > base + 10**6 * 100  # result rows
     wide = small_spec(regulator={"p": 900})
-    assert resources.estimate_memory(wide, jd.study.engine.Engine(wide, 64, engine.devices), 24, 0, 0, True) > 2**32
+    assert resources.estimate_memory(wide, jd.study.engine.Engine(wide, 64, engine.devices), 24, [], True) > 2**32
 
 
 def test_limits_and_a_chunk_larger_than_the_draws(tmp_path):
@@ -647,3 +650,352 @@ def test_joining_trajectories_holds_one_file_at_a_time(tmp_path):
     assert_same(load_results(tmp_path / "joined.npz"), everything)
     with pytest.raises(ValueError, match="must name increasing draws"):
         whole.save(tmp_path / "bad.npz", trajectories_from=files[::-1])
+
+
+# --- 9. what an independent probe found: refused by name before anything runs, nothing lost ----------------------
+
+# A tiny spec: the probe's cases need a spec, not a study.
+TINY = """
+seed = 3
+n_draws = 4
+n_steps = 20
+T = 0.1
+x0 = { uniform = [-5.0, 5.0] }
+
+[plant]
+a = { uniform = [-1.0, 1.0] }
+b = { uniform = [0.5, 20.0] }
+tau = { uniform = [0.0, 0.45] }
+
+[regulator]
+p = 5
+"""
+
+
+def tiny_spec(**changes) -> SweepSpec:
+    spec = SweepSpec.from_toml_text(TINY, "tiny")
+    return spec.replace(**changes) if changes else spec
+
+
+def tiny_config(tmp_path, text=TINY):
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "name, content",
+    [
+        ("outcome_rates.png", b"\x89PNG a figure of the user's"),
+        ("settle_heatmap.png", b"\x89PNG another"),
+        ("notes.txt", b"x"),
+        ("sweep.lock", b"my notes\n"),
+        ("sweep.001.lock", b"pid 1 on host\nand more"),
+    ],
+)
+def test_a_directory_holding_files_the_sweep_did_not_write_is_refused_naming_them(tmp_path, capsys, name, content):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / name).write_bytes(content)
+    assert cli.main(["sweep", tiny_config(tmp_path), "--out", out, "--devices", 2, "--no-progress"]) == 2
+    line = one_error_line(capsys)
+    assert f"holds {name} but no sweep.json" in line
+    assert os.listdir(out) == [name] and (out / name).read_bytes() == content, "not even a lock file is created"
+
+
+def test_what_a_start_stopped_before_its_manifest_leaves_is_not_foreign(tmp_path):
+    out = tmp_path / "run"
+    (out / "chunks").mkdir(parents=True)
+    (out / "sweep.lock").write_text("pid 123 on somehost\n")  # a killed holder's record
+    (out / "sweep.001.lock").write_text("")
+    (out / ".sweep.json.0123456789ab.tmp").write_text("{")  # a killed writer's manifest
+    assert store.foreign_files(out) == []
+    assert len(run(out, spec=tiny_spec())) == 4
+    assert store.foreign_files(tmp_path / "missing") == []
+
+
+def test_a_lock_file_holding_something_else_is_refused_and_kept(tmp_path):
+    out = tmp_path / "run"
+    run(out, spec=tiny_spec())
+    (out / "sweep.lock").write_bytes(b"my notes\n")
+    for call in (lambda: run(out, spec=tiny_spec(), resume=True), lambda: jd.merge(out)):
+        with pytest.raises(ValueError, match="sweep.lock holds something jaxdelay did not write"):
+            call()
+    assert (out / "sweep.lock").read_bytes() == b"my notes\n"
+
+
+def test_every_whole_seed_up_to_2_63_minus_1_is_exact(tmp_path):
+    seeds = (2**53, 2**53 + 1, 2**63 - 1)
+    specs = [SweepSpec.from_toml_text(TINY.replace("seed = 3", f"seed = {seed}")) for seed in seeds]
+    assert [spec.seed for spec in specs] == list(seeds) and all(type(spec.seed) is int for spec in specs)
+    assert len({spec.fingerprint() for spec in specs}) == 3
+    x0 = [np.asarray(spec.sample(np.arange(4))["x0"]) for spec in specs]
+    assert not np.array_equal(x0[0], x0[1]), "2^53 + 1 must not draw as 2^53"
+    out = tmp_path / "run"
+    run(out, spec=specs[0])
+    with pytest.raises(ValueError, match="holds a sweep of a different spec"):
+        run(out, spec=specs[1], resume=True)
+    assert run(spec=specs[2]).metadata["seed"] == 2**63 - 1
+    with pytest.raises(ValueError, match=r"seed must be a whole number in \[0, 9223372036854775807\], got 9223372"):
+        tiny_spec(seed=2**63)
+    with pytest.raises(ValueError, match="written as an integer .* 1e\\+18 is a float"):
+        tiny_spec(seed=1e18)
+    assert tiny_spec(seed=7.0).seed == 7
+
+
+def test_a_delay_of_more_steps_than_jaxdelay_runs_is_refused_by_name(tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"plant.tau: the largest delay is 4.5e\+299 steps, more than 100000000"):
+        tiny_spec(T=1e-300)
+    with pytest.raises(ValueError, match="regulator.tau_p: the largest delay bound p = inf exceeds 1000"):
+        tiny_spec(T=1e-300, plant={"a": 0.5, "b": 2.0, "tau": 0.0}, regulator={"tau_p": 1e300})
+    with pytest.raises(ValueError, match=r"plant.d: the largest delay is 1e\+09 steps"):
+        tiny_spec(plant={"phi": 1.05, "gamma1": 1.0, "gamma2": 1.1, "d": 10**9})
+    config = tiny_config(tmp_path, TINY.replace("T = 0.1", "T = 1e-300"))
+    assert cli.main(["sweep", config, "--out", tmp_path / "run", "--devices", 2]) == 2
+    assert "plant.tau: the largest delay" in one_error_line(capsys) and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", ["sweep", "falsify", "worst", "sobol"])
+def test_a_spec_nested_thousands_deep_is_one_line(tmp_path, capsys, command):
+    config = tiny_config(tmp_path, "a = " + "[" * 4000 + "]" * 4000 + "\n")
+    assert cli.main([command, config, *(["--require", "d >= 0"] if command == "falsify" else [])]) == 2
+    assert "nested too deeply" in one_error_line(capsys)
+
+
+def test_a_spec_nested_thousands_deep_is_a_value_error_in_python_too():
+    with pytest.raises(ValueError, match="deep.toml: nested too deeply"):
+        SweepSpec.from_toml_text("a = " + "[" * 4000 + "]" * 4000 + "\n", "deep.toml")
+
+
+def test_a_kept_draw_index_beyond_any_draw_is_one_line(tmp_path, capsys):
+    huge = "999999999999999999999999999999"
+    assert cli.main(["sweep", tiny_config(tmp_path), "--out", tmp_path / "run", "--keep-trajectories", huge]) == 2
+    assert "--keep-trajectories: draw indices must be in [0, 4294967295]" in one_error_line(capsys)
+    # run_sweep itself: a ValueError naming the argument before anything runs, not numpy's OverflowError
+    with pytest.raises(ValueError, match=r"keep_trajectories must be draw indices in \[0, 3\], got \[9999"):
+        jd.run_sweep(tiny_spec(), None, keep_trajectories=[int(huge)], progress=False)
+
+
+def test_two_ctrl_c_50_ms_apart_are_one_line_and_exit_130(tmp_path):
+    # A second Ctrl-C used to land in JAX's cache clearing at exit: a traceback, or death by SIGINT or SIGSEGV.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal's shell starts the CLI
+    try:
+        process, _ = start_long_sweep(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    process.send_signal(signal.SIGINT)
+    time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert [line for line in stderr.splitlines() if line.startswith("jaxdelay")] == [
+        "jaxdelay sweep: interrupted: resume with --resume"
+    ]
+
+
+def test_sobol_checks_its_size_memory_and_out_before_it_computes(tmp_path, capsys, monkeypatch):
+    from jaxdelay.study import sobol
+
+    def never(*args, **kwargs):
+        raise AssertionError("computed")
+
+    monkeypatch.setattr(sobol, "run_values", never)
+    config = tiny_config(tmp_path)
+    argv = ["sobol", config, "--devices", 2, "--no-compile-cache", "--out"]
+    assert cli.main([*argv, tmp_path / "a", "--n", str(2**40)]) == 2
+    assert "n = 1099511627776 gives n (D + 2) = 6597069766656 runs of 4 factors" in one_error_line(capsys)
+    with monkeypatch.context() as patched:
+        patched.setattr(resources, "available_memory", lambda: 2**20)
+        assert cli.main([*argv, tmp_path / "a", "--n", "8"]) == 2
+    line = one_error_line(capsys)
+    assert "the Sobol' sample of 48 runs needs about" in line and "for SALib's bootstrap" in line
+    (tmp_path / "f").write_text("mine")
+    assert cli.main([*argv, tmp_path / "f", "--n", "8"]) == 2
+    assert "cannot write to --out" in one_error_line(capsys) and (tmp_path / "f").read_text() == "mine"
+    with monkeypatch.context() as patched:
+
+        def read_only(*args, **kwargs):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+        patched.setattr(cli.tempfile, "mkstemp", read_only)
+        assert cli.main([*argv, tmp_path / "ro", "--n", "8"]) == 2
+    assert "cannot write to --out" in (line := one_error_line(capsys)) and "Read-only file system" in line
+
+
+def test_the_sample_memory_counts_salibs_bootstrap():
+    from jaxdelay.study import sobol
+
+    seen = {}
+    real = resources.check_resources
+
+    def record(spec, engine, rows, n_chunks, *args, extra, task, **kwargs):
+        seen.update(rows=rows, extra=extra)
+        return real(spec, engine, rows, n_chunks, *args, extra=extra, task=task, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patched:
+        patched.setattr(resources, "check_resources", record)
+        sobol.check_resources(tiny_spec(), 2**16, devices=1)
+    assert seen["rows"] == 2**16 * 6
+    assert seen["extra"]["SALib's bootstrap"] >= 8 * 2**16 * sobol.RESAMPLES * 8  # measured: 8.1 such arrays
+
+
+def test_one_kept_trajectory_counts_the_block_the_kernel_computes():
+    spec = tiny_spec(n_steps=10**7)
+    engine = jd.study.engine.Engine(spec, 4, jd.study.devices.local_devices(1))
+    block = 64 * 10**7 * (engine.n + 5) * 8  # 64 trajectories: one kept draw runs in a block of copies (66 GB)
+    none = resources.estimate_memory(spec, engine, 4, [], True)
+    one = resources.estimate_memory(spec, engine, 4, [1], True)
+    assert one - none > block
+    assert resources.estimate_memory(spec, engine, 4, [64], True) == one, "a whole block either way"
+    assert resources.estimate_memory(spec, engine, 4, [1, 1], True) > one + block / 2, "two chunks, two blocks"
+    assert resources.estimate_memory(spec, engine, 4, [1], False) > one, "held in memory: the block and the copy"
+
+
+@pytest.mark.parametrize(
+    "text, chunk, keep",
+    [
+        (SPEC, CHUNK, [1, 9, 10]),
+        (TINY.replace("n_draws = 4", "n_draws = 300").replace("n_steps = 20", "n_steps = 100"), 128, [5]),
+        (TINY, 1, []),
+        # The spec text, in every file, is most of what this sweep writes.
+        (
+            TINY.replace("x0 = { uniform = [-5.0, 5.0] }", f"x0 = {{ choice = {np.linspace(-5, 5, 3000).tolist()} }}"),
+            2,
+            [],
+        ),
+    ],
+    ids=["kept", "one-kept-of-300", "chunks-of-one", "long-choice"],
+)
+def test_the_disk_estimate_is_within_10_percent_of_what_a_sweep_writes(tmp_path, text, chunk, keep):
+    spec = SweepSpec.from_toml_text(text)
+    out = tmp_path / "run"
+    jd.run_sweep(spec, out, chunk_size=chunk, devices=1, progress=False, keep_trajectories=keep)
+    written = sum(path.stat().st_size for path in out.rglob("*") if path.is_file())
+    engine = jd.study.engine.Engine(spec, chunk, jd.study.devices.local_devices(1))
+    kept = np.unique(np.asarray(keep, int) // chunk, return_counts=True)[1].tolist()
+    estimate = resources.estimate_disk(spec, engine, spec.n_draws, -(-spec.n_draws // chunk), kept)
+    assert abs(estimate / written - 1) < 0.10, (estimate, written)
+
+
+def test_requirements_evaluate_integer_columns_without_wrapping():
+    from jaxdelay.falsify import parse_predicate
+
+    columns = {"settle_step": np.array([300, -1, 0]), "k0": np.array([0, 2, 3])}
+    product = " * ".join(["settle_step"] * 14)  # 300^14 = 4.8e34: past int64, where it wrapped negative
+    assert parse_predicate(f"{product} >= 0")(columns).tolist() == [True, True, True]
+    assert parse_predicate("settle_step ** (0 - k0) >= 0")(columns).tolist() == [True, True, True]
+    with pytest.raises(ValueError, match="requirement 'settle_step >= 0' cannot be evaluated: could not convert"):
+        parse_predicate("settle_step >= 0")({"settle_step": np.array(["a", "b"])})
+
+
+def test_a_requirement_with_a_negative_integer_power_runs(tmp_path, capsys):
+    config = tiny_config(tmp_path)  # numpy refuses an integer to a negative integer power: this failed to evaluate
+    assert cli.main(["falsify", config, "--require", "d ** (0 - k0 - 1) >= 0"]) == 0, capsys.readouterr()
+    assert capsys.readouterr().out.startswith("no counterexample: all 4 draws satisfy")
+
+
+def test_a_failed_final_write_names_results_npz_and_keeps_the_chunks(tmp_path, capsys, monkeypatch):
+    replace = os.replace
+
+    def refuse(src, dst):
+        if os.fspath(dst).endswith("results.npz"):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), src, None, dst)
+        return replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", refuse)
+    out = tmp_path / "run"
+    argv = ["sweep", tiny_config(tmp_path), "--out", out, "--chunk-size", 2, "--devices", 2, "--no-progress"]
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys)
+    assert line.endswith(f"Permission denied ({out / 'results.npz'})") and ".tmp" not in line
+    assert len(chunk_files(out)) == 2 and not list(out.rglob("*.tmp"))
+    monkeypatch.undo()
+    assert cli.main([*argv, "--resume"]) == 0
+
+
+def test_show_refuses_results_whose_variant_column_their_spec_does_not_name(tmp_path, capsys):
+    ran = run(spec=tiny_spec())
+    columns = {**ran.columns, "variant": np.zeros(len(ran), np.int64)}
+    Results(columns, ran.spec, ran.metadata, ran.grid_axes).save(tmp_path / "results.npz")
+    assert cli.main(["show", tmp_path]) == 2
+    line = one_error_line(capsys)
+    assert "results.npz have a variant column but their spec lists no [[variants]]" in line
+
+
+def test_a_bad_by_or_a_variant_name_too_long_for_a_file_is_refused_before_the_sweep(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["sweep", tiny_config(tmp_path), "--out", out, "--devices", 2, "--no-progress"]
+    assert cli.main([*argv, "--by", "tauu"]) == 2
+    assert "--by: by must be one of ['p - d', 'p', 'd'] or a numeric column, got 'tauu'" in one_error_line(capsys)
+    long = "v" * 300
+    argv[1] = tiny_config(tmp_path, TINY + f'\n[[variants]]\nname = "{long}"\n')
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys)
+    assert "give the variant a shorter name" in line and "outcome_rates_vvv" in line and len(line) < 1000
+    assert not out.exists(), "refused before the sweep made its directory"
+
+
+def test_a_huge_value_is_echoed_short(tmp_path, capsys):
+    config = tiny_config(tmp_path, TINY.replace("x0 = { uniform = [-5.0, 5.0] }", 'x0 = "' + "a" * 10**6 + '"'))
+    assert cli.main(["sweep", config, "--out", tmp_path / "run"]) == 2
+    line = one_error_line(capsys)
+    assert "x0 must be a finite real number, got 'aaaa" in line and "..." in line and len(line) < 400
+
+
+# --- 10. --overwrite: a sweep started afresh, removing only what the sweep it replaces wrote ------------------
+
+
+def tiny_sweep(tmp_path, out, *extra, seed=3):
+    config = tiny_config(tmp_path, TINY.replace("seed = 3", f"seed = {seed}"))
+    return cli.main(["sweep", config, "--out", out, "--devices", 2, "--no-progress", *map(str, extra)])
+
+
+def test_overwrite_replaces_a_finished_sweep_and_leaves_no_stale_chunk(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert tiny_sweep(tmp_path, out, "--chunk-size", 1) == 0
+    assert len(chunk_files(out)) == 4
+    capsys.readouterr()
+    assert tiny_sweep(tmp_path, out, "--chunk-size", 2, seed=4) == 2
+    line = one_error_line(capsys)
+    assert "already holds a sweep" in line and "--overwrite" in line and "--resume" in line
+    assert tiny_sweep(tmp_path, out, "--chunk-size", 2, "--overwrite", seed=4) == 0
+    assert [path.name for path in chunk_files(out)] == ["chunk_000000.npz", "chunk_000001.npz"]
+    fresh = jd.run_sweep(tiny_spec(seed=4), chunk_size=2, devices=1, progress=False)
+    assert_same(load_results(out / "results.npz"), fresh)
+    assert json.loads((out / store.MANIFEST).read_text())["spec"]["seed"] == 4
+    assert (out / "outcome_rates.png").is_file()
+    left = ["chunks", "outcome_rates.png", "results.npz", "sweep.json", "sweep.lock"]
+    assert sorted(path.name for path in out.iterdir()) == left
+
+
+@pytest.mark.parametrize("foreign", ["notes.txt", "chunks/mine.npz", "figures/"])
+def test_overwrite_refuses_a_directory_holding_a_foreign_file_and_removes_nothing(tmp_path, capsys, foreign):
+    out = tmp_path / "run"
+    assert tiny_sweep(tmp_path, out, "--chunk-size", 2) == 0
+    if foreign.endswith("/"):
+        (out / foreign).mkdir()
+    else:
+        (out / foreign).write_text("the user's")
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    capsys.readouterr()
+    assert tiny_sweep(tmp_path, out, "--overwrite", seed=4) == 2
+    line = one_error_line(capsys)
+    assert foreign.rstrip("/") in line and "did not write" in line and "nothing was removed" in line
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+
+
+def test_overwrite_with_resume_or_while_the_lock_is_held_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert tiny_sweep(tmp_path, out, "--overwrite", "--resume") == 2
+    assert "--overwrite and --resume cannot be combined" in one_error_line(capsys)
+    assert not out.exists()
+    with pytest.raises(ValueError, match="overwrite and resume cannot be combined"):
+        jd.run_sweep(tiny_spec(), out, overwrite=True, resume=True, progress=False)
+    assert tiny_sweep(tmp_path, out) == 0
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file() and path.name != store.LOCK}
+    capsys.readouterr()
+    with store.lock_directory(out):
+        assert tiny_sweep(tmp_path, out, "--overwrite", seed=4) == 2
+    assert "is in use by another jaxdelay process" in one_error_line(capsys)
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file() and path.name != store.LOCK} == before

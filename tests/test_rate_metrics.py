@@ -149,3 +149,65 @@ def test_the_oracle_controller_settles_exactly_when_the_closed_form_says(draws):
     got = metrics_of(plant, config, x0, controller="oracle")
     np.testing.assert_array_equal(got["settle_step"], got["oracle_settle_step"])
     assert np.all(got["excess_settle"] == 0) and np.all(got["oracle_settle_step"] >= 0)
+
+
+# --- the rules at their boundaries, on hand-computed oracle runs (README, "Rates, effort and the oracle") ---------
+#: A 17-step horizon, not a multiple of 8: the decay-rate window starts at ceil(3/8 17) = ceil(6.375) = 7 (the
+#: floor would be 6) and holds steps 7..16, exactly the minimum of 10. The oracle from rest applies u_0 only, so
+#: x_k = phi^k x0 for k <= d, x_{d+1} = phi^{d+1} x0 gamma2 / (phi gamma1 + gamma2) and x_k = 0 after.
+EDGE_STEPS, EDGE_X0 = 17, 2.0
+EDGE_START = 7
+EDGES = {  # name: (phi, gamma1, gamma2, d); "paper" is the paper's plant (45)
+    "paper_d15": (1.05, 1.0, 1.1, 15),  # horizon d + 2: x_16 off the geometric line, last in the window
+    "paper_d16": (1.05, 1.0, 1.1, 16),  # horizon d + 1: x_k = 1.05^k x0 on every step
+    "halving_d15": (0.5, 1.0, 0.0, 15),  # x_16 = 0 exactly (powers of 2): the window ends there, 9 steps
+    "whole_step_d3": (1.05, 1.0, 0.0, 3),  # gamma2 = 0: x_4 = 0
+    "tiny_gamma2_d3": (1.05, 1.0, 1e-6, 3),  # x_4 = 1.05^4 x0 1e-6 / 1.050001, below 1e-3 |x0|
+    "paper_d3": (1.05, 1.0, 1.1, 3),  # x_4 = 1.05^4 x0 1.1 / 2.15 = 1.24, above it
+}
+
+
+@pytest.fixture(scope="module")
+def edges():
+    phi, g1, g2, d = (np.array(v) for v in zip(*EDGES.values(), strict=True))
+    config = jd.RegulatorConfig(p=5, phi_min=0.5, gamma_min=0.01)
+    x0 = np.full(len(EDGES), EDGE_X0)
+    got = metrics_of(jd.DiscretePlant(phi, g1, g2, d), config, x0, steps=EDGE_STEPS, controller="oracle")
+    return {name: {k: v[i] for k, v in got.items()} for i, name in enumerate(EDGES)}
+
+
+def test_the_decay_window_starts_at_the_ceiling_of_three_eighths_of_the_horizon(edges):
+    """Over steps 7..16 (m = 10) y_j = log10 |x| lies on a line of slope log10 1.05, except the last, which is
+    log10(1.1 / 2.15) lower: the least-squares slope is log10 1.05 + 6 log10(1.1 / 2.15) / (m (m + 1))."""
+    assert EDGE_START == math.ceil(3 * EDGE_STEPS / 8) != 3 * EDGE_STEPS // 8
+    m = EDGE_STEPS - EDGE_START
+    out = edges["paper_d15"]
+    assert out["decay_defined"]
+    slope = np.log10(1.05) + 6 * np.log10(1.1 / 2.15) / (m * (m + 1))
+    np.testing.assert_allclose(out["decay_rate"], -slope, rtol=1e-10)
+    # Steps 7..15 before x_16 = 0: nine steps, one short of the minimum (from step 6 there would be ten).
+    halving = edges["halving_d15"]
+    assert not halving["decay_defined"] and halving["decay_rate"] == 0.0
+
+
+def test_the_decay_rate_is_defined_on_a_window_of_exactly_the_minimum_ten_steps(edges):
+    out = edges["paper_d16"]
+    assert EDGE_STEPS - EDGE_START == 10 and out["decay_defined"]
+    np.testing.assert_allclose(out["decay_rate"], -np.log10(1.05), rtol=1e-12)
+
+
+@pytest.mark.parametrize("name, settles", [("whole_step_d3", 4), ("tiny_gamma2_d3", 4), ("paper_d3", 5)])
+def test_the_oracle_settles_at_d_plus_1_where_x_d_plus_1_is_within_the_band_else_at_d_plus_2(edges, name, settles):
+    """A whole-step delay (gamma2 = 0) leaves x_{d+1} = 0; a small gamma2 leaves it within 1e-3 |x0|; the paper's
+    plant (45) leaves it outside. The kernel's own oracle run settles on the same step."""
+    out = edges[name]
+    assert out["oracle_settle_step"] == settles and out["settle_step"] == settles
+    assert out["excess_settle"] == 0
+
+
+@pytest.mark.parametrize("name", ["paper_d15", "paper_d16"])
+def test_the_oracle_does_not_settle_within_a_horizon_of_d_plus_2_steps_or_fewer(edges, name):
+    """x_{d+1} (or x_d) is outside the band at the last step, 16: not settled (-1), as settle_step says."""
+    out = edges[name]
+    assert out["oracle_settle_step"] == -1 and out["settle_step"] == -1
+    assert out["excess_settle"] == 0  # both count as settling at the horizon

@@ -146,6 +146,15 @@ def test_a_sample_maps_into_each_distribution(spec):
         sobol.run_values(spec, {**v, "delay_fraction": np.array([0.0, 0.25, 0.5])})
 
 
+def test_the_outputs_by_hand(spec):
+    """``failure`` is 1 off convergence; ``log10_settle`` reads a settling step of -1 (never, by the horizon)
+    as the horizon, n_steps = 200 here: log10(1 + 200); and log10(1 + 9) = 1, log10(1 + 0) = 0."""
+    columns = {"outcome": np.array([0, 1, 2, 0], np.int8), "settle_step": np.array([9, -1, -1, 0])}
+    failure, log10_settle = (sobol.SPEC_OUTPUTS[name][0] for name in ("failure", "log10_settle"))
+    assert failure(columns, spec).tolist() == [0.0, 1.0, 1.0, 0.0]
+    assert log10_settle(columns, spec).tolist() == [1.0, np.log10(201.0), np.log10(201.0), 0.0]
+
+
 def test_the_engine_path_is_the_sweep_of_the_same_draws(spec):
     """A sweep's own draws, fed back as explicit values, give the sweep's results: the Sobol' path samples the
     plant and runs the kernel exactly as ``run_sweep`` does (to 1e-12; integers exactly)."""
@@ -217,6 +226,6 @@ def test_without_salib_the_command_says_how_to_get_it(tmp_path, capsys, monkeypa
     config.write_text(SPEC)
     for name in ("SALib", "SALib.analyze", "SALib.sample"):  # importing SALib now raises ImportError
         monkeypatch.setitem(sys.modules, name, None)
-    assert cli.main(["sobol", config, "--n", "8", "--out", tmp_path, "--no-compile-cache"]) == 1
+    assert cli.main(["sobol", config, "--n", "8", "--out", tmp_path, "--no-compile-cache"]) == 2  # bad input
     err = capsys.readouterr().err.strip()
     assert err == "jaxdelay sobol: error: Sobol' indices need SALib, an optional extra: pip install 'jaxdelay[gsa]'"

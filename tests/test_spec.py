@@ -13,12 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
 
 import jaxdelay
 from jaxdelay import paper
 from jaxdelay.model.plant import delay_bound_steps, zoh
 from jaxdelay.study.schema import QUANTITIES, QUANTITY_ID
 from jaxdelay.study.spec import DEFAULT_SPEC_TOML, SweepSpec, default_spec
+from jaxdelay.testing import sweep_specs
 
 BASE = {
     "seed": 0,
@@ -227,6 +229,138 @@ def test_fields_are_read_only_and_replace_revalidates():
 
 
 # ----------------------------------------------------------------------------------------------------
+# Deriving a spec (evolve) and writing it (to_toml).
+# ----------------------------------------------------------------------------------------------------
+
+#: A spec with a setting in every table: controller options, theta0, stresses, metrics, sensitivity, a grid.
+RICH = {
+    "seed": 5,
+    "n_steps": 40,
+    "T": 0.05,
+    "controller": "multi_model",
+    "x0": {"uniform": [-2.0, 2.0]},
+    "plant": {"a": {"uniform": [0.0, 0.5]}, "b": 3.0, "d": {"integers": [0, 3]}, "delay_fraction": 0.25},
+    "regulator": {
+        "p": 3,
+        "P0": {"log_uniform": [1.0, 50.0]},
+        "theta0": {"nominal": {"a": 0.2, "b": 3.0}},
+        "project_theta0": False,
+        "forgetting": 0.7,
+        "hysteresis": 0.0,
+    },
+    "stress": {"noise_std": 0.01, "u_max": {"uniform": [2.0, 6.0]}, "drift": 0.1, "noise_draw": 7},
+    "metrics": {"settle_tol": 1e-4, "lyapunov": False},
+    "sensitivity": {"peak_ratio_above": 100.0},
+    "grid": {"replicates": 2, "k0": [0, 2], "gamma_min": [0.01, 0.1]},
+}
+
+
+def test_evolve_sets_nested_keys_and_carries_everything_else():
+    rich = SweepSpec.from_dict(RICH)
+    derived = rich.evolve({"plant.a": 0.125, "regulator.P0": 5.0, "stress.u_max": 4.0, "grid.replicates": 3})
+    expected = copy.deepcopy(RICH)
+    expected["plant"]["a"], expected["regulator"]["P0"], expected["stress"]["u_max"] = 0.125, 5.0, 4.0
+    expected["grid"]["replicates"] = 3
+    assert derived == SweepSpec.from_dict(expected)
+    assert derived.n_draws == 4 * 3 and [n for n, _ in derived.grid_axes] == ["k0", "gamma_min"]
+    # the top-level fields as keywords; None removes (the grid, and with it the axes' quantities go elsewhere)
+    flat = rich.evolve({"regulator.k0": 1, "regulator.gamma_min": 0.01}, grid=None, n_draws=6)
+    expected = copy.deepcopy(RICH)
+    del expected["grid"]
+    expected.update(n_draws=6, regulator={**RICH["regulator"], "k0": 1, "gamma_min": 0.01})
+    assert flat == SweepSpec.from_dict(expected) and flat.grid is None
+    assert flat.scenario == rich.scenario and flat.theta0 == rich.theta0 and flat.noise_draw == 7
+    # a mapping replaces its table whole; a key of an absent table creates it; removing an absent key is no change
+    assert rich.evolve(stress={"noise_std": 0.5}).stress == {"noise_std": 0.5}
+    assert spec().evolve({"stress.u_max": 2.0}).scenario.saturation
+    assert spec().evolve({"stress.u_max": None, "sensitivity.peak_ratio_above": None}) == spec()
+    assert spec().evolve({"regulator.p": None, "regulator.tau_p": 0.5}).p_max == 5
+    assert spec().replace(seed=3) == spec().evolve(seed=3) == spec({"seed": 3})
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"x0.uniform": [0.0, 1.0]}, r"x0\.uniform: x0 is 2\.0, not a table"),
+        ({"regulator.p.integers": [0, 1]}, r"regulator\.p\.integers: regulator\.p is 5, not a table"),
+        ({"plant.zeta": 1.0}, r"plant\.zeta is not a known key"),
+        ({"regulator.forgetting": 0.5}, r"regulator\.forgetting = 0\.5 has no meaning with controller = 'paper'"),
+        ({"regulator.p": None}, r"regulator\.p and regulator\.tau_p: give exactly one"),
+        ({"": 1}, r"a key to change must be a dotted name"),
+        ({3: 1}, r"a key to change must be a dotted name"),
+    ],
+)
+def test_evolve_errors_name_the_key(changes, match):
+    with pytest.raises(ValueError, match=match):
+        spec({"x0": 2.0}).evolve(changes)
+
+
+def test_evolve_refuses_a_key_given_twice():
+    with pytest.raises(ValueError, match="n_draws is given twice"):
+        spec().evolve({"n_draws": 3}, n_draws=4)
+
+
+def test_noise_draw_replays_one_draws_noise_in_every_draw():
+    """With stress.noise_draw = i every draw measures the noise of draw i: four draws of one fixed plant are then
+    equal, bit for bit, to draw i of the spec without it, whose own four draws differ (their noise does)."""
+    noisy = spec({"n_draws": 4, "n_steps": 40, "x0": 2.0, "plant": {"a": 0.3, "b": 1.0, "tau": 0.15}}).evolve(
+        {"stress.noise_std": 0.05}
+    )
+    own = jaxdelay.run_sweep(noisy, None, progress=False).columns
+    pinned = jaxdelay.run_sweep(noisy.evolve({"stress.noise_draw": 2}), None, progress=False).columns
+    assert len(set(own["final_abs_x"].tolist())) == 4
+    for name, column in pinned.items():
+        if name != "draw":
+            np.testing.assert_array_equal(column, np.repeat(own[name][2:3], 4, axis=0), err_msg=name)
+    assert "noise_draw" not in noisy.to_dict()["stress"]  # absent from the canonical form unless set
+
+
+@settings(max_examples=150, deadline=None)
+@given(sweep_specs())
+def test_to_toml_reads_back_to_the_same_spec(s):
+    text = s.to_toml()
+    again = SweepSpec.from_toml_text(text)
+    assert again == s and list(again.grid_axes) == list(s.grid_axes), text
+    # every value exactly, with its type (1 and 1.0 differ in JSON): floats as their repr, booleans, strings
+    assert json.dumps(tomllib.loads(text), sort_keys=True) == json.dumps(s.to_dict(), sort_keys=True)
+
+
+@pytest.mark.parametrize(
+    "s",
+    [default_spec(), SweepSpec.from_dict(RICH), spec(VARIANTS["theta0"]).evolve(d_hat=1, controller="fixed_delay_rls")],
+    ids=["default", "rich", "fixed_delay_rls"],
+)
+def test_to_toml_writes_every_table(s):
+    text = s.to_toml()
+    assert SweepSpec.from_toml_text(text) == s
+    loaded = tomllib.loads(text)
+    assert set(loaded) == set(s.to_dict())
+    assert list(loaded.get("grid", {})) == list(s.to_dict().get("grid", {}))  # the axes in order
+
+
+def test_to_toml_writes_booleans_strings_and_exact_floats():
+    s = SweepSpec.from_dict(RICH).evolve(
+        {"plant.b": 0.1 + 0.2, "regulator.hysteresis": 5e-324},
+        variants=[{"name": "\u00fcber", "project_theta0": True, "forgetting": 0.9}],
+    )
+    text = s.to_toml()
+    assert "b = 0.30000000000000004" in text and "hysteresis = 5e-324" in text
+    assert "lyapunov = false" in text and "project_theta0 = false" in text
+    assert 'controller = "multi_model"' in text and '"\u00fcber"' in text
+    assert SweepSpec.from_toml_text(text) == s
+
+
+@settings(max_examples=4, deadline=None)
+@given(sweep_specs(max_draws=4, max_steps=40, max_p=3, variants=False))
+def test_a_spec_read_back_from_its_toml_sweeps_bit_for_bit_the_same(s):
+    first = jaxdelay.run_sweep(s, None, progress=False).columns
+    again = jaxdelay.run_sweep(SweepSpec.from_toml_text(s.to_toml()), None, progress=False).columns
+    assert list(first) == list(again)
+    for name in first:
+        assert first[name].dtype == again[name].dtype and first[name].tobytes() == again[name].tobytes(), name
+
+
+# ----------------------------------------------------------------------------------------------------
 # Errors.
 # ----------------------------------------------------------------------------------------------------
 
@@ -347,6 +481,11 @@ ERRORS = [
     ({**GRID_D, "grid.b": [{"uniform": [0.5, 1.0]}], "plant.b": DELETE}, r"grid\.b must list fixed values"),
     ({**GRID_D, "grid.d": [0, -1]}, r"grid\.d must be >= 0"),
     ({**GRID_D, "grid.p": [1, 2.5]}, r"grid\.p must be a whole number"),
+    # stress.noise_draw
+    ({"stress.noise_draw": 3}, r"stress\.noise_draw needs stress\.noise_std"),
+    ({"stress.noise_std": 0.1, "stress.noise_draw": -1}, r"stress\.noise_draw must be a whole number in \[0, "),
+    ({"stress.noise_std": 0.1, "stress.noise_draw": 2**32}, r"stress\.noise_draw must be a whole number in \[0, "),
+    ({"stress.noise_std": 0.1, "stress.noise_draw": {"integers": [0, 3]}}, r"stress\.noise_draw must be a whole"),
 ]
 
 

@@ -194,6 +194,22 @@ def test_bad_variants_are_errors_naming_the_key(text, match):
         spec(BASE + text)
 
 
+#: fixed_delay_rls's whole d_hat lies in [0, p] (README, "Baselines and stresses"), p the one the variant runs
+#: with: the draw's own (grid p = [2, 4]: d_hat <= 2), its own whole number, or with p = "d" the draw's true
+#: delay (grid d = [0, 2, 4]: d_hat <= 0; a draw with d = 0 has p = 0, where d_hat = 1 is outside [0, p]).
+@pytest.mark.parametrize("own_p, largest", [("", 2), ("p = 3\n", 3), ('p = "d"\n', 0)], ids=["own", "3", "d"])
+def test_a_fixed_delay_variants_d_hat_is_at_most_the_smallest_p_it_runs_with(own_p, largest):
+    def with_d_hat(d_hat):
+        return spec(BASE + f'[[variants]]\nname = "a"\ncontroller = "fixed_delay_rls"\n{own_p}d_hat = {d_hat}\n')
+
+    assert with_d_hat(largest).parsed_variants[0].d_hat == largest
+    refused = (
+        rf'variants\[0\]\.d_hat must be "p", "d" or a whole number in \[0, smallest p = {largest}\], got {largest + 1}'
+    )
+    with pytest.raises(ValueError, match=refused):
+        with_d_hat(largest + 1)
+
+
 @pytest.mark.parametrize(
     "text, match",
     [
@@ -335,3 +351,114 @@ def test_the_cli_runs_falsify_with_one_variant(tmp_path):
     assert code == 2 and "choose one of ['paper', 'told_d', 'known_delay', 'oracle', 'metric'] with --variant" in err
     code, _, err = falsify("--variant", "told_d")
     assert code == 2 and "only a sweep with [[variants]] runs it" in err
+
+
+# Initial estimates and covariances compared on common draws: the paper's start against a nominal model's, and
+# the paper's P0 = 5 against a larger one and a drawn one (drawn from the subkey the spec's own P0 uses).
+STARTS = """
+[[variants]]
+name = "paper"
+[[variants]]
+name = "nominal"
+theta0 = { nominal = { a = 0.5, b = 15.0 } }
+[[variants]]
+name = "P0_50"
+P0 = 50.0
+[[variants]]
+name = "P0_drawn"
+P0 = { log_uniform = [1.0, 100.0] }
+"""
+#: BASE with one fixed p = 4 (no p axis), where theta0 may be a vector of p + 3 numbers.
+FIXED_P = BASE.replace("p = [2, 4]\n", "").replace("[grid]", "[regulator]\np = 4\n[grid]")
+VECTORS = """
+[[variants]]
+name = "paper"
+[[variants]]
+name = "vector"
+theta0 = [1.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2]
+[[variants]]
+name = "p2"
+p = 2
+theta0 = [1.0, 0.3, 0.3, 0.3, 0.3]
+"""
+
+STARTS_ALONE = {
+    "nominal": "[regulator]\ntheta0 = { nominal = { a = 0.5, b = 15.0 } }\n",
+    "P0_50": "[regulator]\nP0 = 50.0\n",
+}
+
+
+@pytest.mark.parametrize("text", [BASE + STARTS, FIXED_P + VECTORS], ids=["nominal_and_P0", "vectors"])
+def test_theta0_and_P0_variants_are_bitwise_the_sweeps_of_their_own_specs(text):
+    with_variants = spec(text)
+    results = jd.run_sweep(with_variants, chunk_size=10, devices=1, progress=False)
+    for name in with_variants.variant_names:
+        alone = with_variants.variant_spec(name)
+        assert not alone.parsed_variants
+        rows = jd.run_sweep(alone, chunk_size=10, devices=1, progress=False)
+        mine = results.variant(name)
+        for column, values in rows.columns.items():
+            np.testing.assert_array_equal(mine.columns[column], values, err_msg=f"{name}: {column}")
+    # The overrides act: the initial estimate and P0 change the runs, on the same draws.
+    paper = results.variant("paper").columns
+    for name in with_variants.variant_names[1:]:
+        mine = results.variant(name).columns
+        np.testing.assert_array_equal(mine["x0"], paper["x0"])
+        assert not np.array_equal(mine["control_effort"], paper["control_effort"]), name
+    if "P0_drawn" in with_variants.variant_names:
+        P0 = results.variant("P0_drawn").columns["P0"]
+        assert ((P0 >= 1.0) & (P0 < 100.0)).all() and len(np.unique(P0)) == len(P0)
+
+
+def test_theta0_and_P0_variants_say_what_they_set_and_read_back():
+    starts = spec(BASE + STARTS)
+    assert starts.variant_spec("nominal").regulator["theta0"] == {"nominal": {"a": 0.5, "b": 15.0}}
+    assert starts.variant_spec("nominal") == spec(BASE.replace("[grid]", STARTS_ALONE["nominal"] + "[grid]"))
+    assert starts.variant_spec("P0_50") == spec(BASE.replace("[grid]", STARTS_ALONE["P0_50"] + "[grid]"))
+    assert starts.variant_spec("paper") == spec(BASE)  # the paper's start and P0 = 5: nothing to carry
+    assert dict(starts.variants[3]) == {"name": "P0_drawn", "controller": "paper", "P0": {"log_uniform": (1.0, 100.0)}}
+    assert jd.SweepSpec.from_toml_text(starts.to_toml()) == starts
+    assert [v.theta0 for v in spec(FIXED_P + VECTORS).parsed_variants] == [
+        None,
+        (1.0, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2),
+        (1.0, 0.3, 0.3, 0.3, 0.3),
+    ]
+    # A variant without theta0 or P0 runs with the spec's own.
+    inherited = spec(
+        FIXED_P.replace("p = 4\n", "p = 4\nP0 = 7.0\ntheta0 = [1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]\n") + VECTORS
+    )
+    assert inherited.parsed_variants[0].theta0 == inherited.theta0 == (1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
+    assert inherited.variant_spec("paper").regulator["P0"] == 7.0
+
+
+@pytest.mark.parametrize(
+    "base, text, match",
+    [
+        (BASE, "theta0 = [1.0, 0.4, 0.4, 0.4, 0.4]", r"variants\[0\]\.theta0 as a vector needs the variant's p fixed"),
+        (BASE, 'p = "d"\ntheta0 = [1.0, 0.4]', r"variants\[0\]\.theta0 as a vector .* p = \"d\""),
+        (FIXED_P, "theta0 = [1.0, 0.4, 0.4]", r"variants\[0\]\.theta0 must have p \+ 3 = 7 entries, got 3"),
+        (FIXED_P, "p = 2\ntheta0 = [1.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4]", r"variants\[0\]\.theta0 must have p \+ 3 = 5"),
+        (FIXED_P, 'theta0 = [1.0, "x", 0.4, 0.4, 0.4, 0.4, 0.4]', r"variants\[0\]\.theta0"),
+        (BASE, "theta0 = { nominal = { a = 0.5 } }", r"variants\[0\]\.theta0\.nominal takes exactly a and b"),
+        (BASE, "theta0 = { nominal = { a = 0.5, b = -1.0 } }", r"variants\[0\]\.theta0\.nominal"),
+        (BASE, "theta0 = { paper = true }", r"variants\[0\]\.theta0 must be a list of p \+ 3 numbers or"),
+        (BASE, "P0 = 0.0", r"variants\[0\]\.P0 must be > 0"),
+        (BASE, "P0 = { uniform = [-1.0, 1.0] }", r"variants\[0\]\.P0"),
+        (
+            BASE.replace("d = [0, 2, 4]", "d = [0, 2, 4]\nP0 = [5.0, 50.0]"),
+            "P0 = 1.0",
+            r"variants\[0\]\.P0: regulator.P0 is a grid axis",
+        ),
+    ],
+)
+def test_bad_theta0_and_P0_overrides_are_errors_naming_the_key(base, text, match):
+    with pytest.raises(ValueError, match=match):
+        spec(base + f'[[variants]]\nname = "a"\n{text}\n')
+
+
+def test_a_variant_changing_p_under_a_spec_theta0_vector_needs_its_own():
+    vector = FIXED_P.replace("p = 4\n", "p = 4\ntheta0 = [1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]\n")
+    with pytest.raises(ValueError, match=r"variants\[0\]\.p: .*give it a variants\[0\]\.theta0 of its own"):
+        spec(vector + '[[variants]]\nname = "a"\np = 2\n')
+    own = spec(vector + '[[variants]]\nname = "a"\np = 2\ntheta0 = [1.0, 0.3, 0.3, 0.3, 0.3]\n').variant_spec("a")
+    assert own.regulator["p"] == 2 and own.theta0 == (1.0, 0.3, 0.3, 0.3, 0.3)

@@ -2,7 +2,7 @@
 the worst-case search by gradient ascent through the closed loop (``worst``; needs optax, the ``search`` extra)."""
 
 from jaxdelay.falsify.predicate import OUTCOME_CONSTANTS, Predicate, parse_predicate
-from jaxdelay.falsify.shrink import FalsifyResult, falsify, spec_toml
+from jaxdelay.falsify.shrink import FalsifyResult, falsify
 from jaxdelay.falsify.worst import OBJECTIVES, WorstCaseResult, WorstPlant, objective_gradient, worst_case
 
 __all__ = [
@@ -15,6 +15,5 @@ __all__ = [
     "falsify",
     "objective_gradient",
     "parse_predicate",
-    "spec_toml",
     "worst_case",
 ]

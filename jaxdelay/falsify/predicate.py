@@ -2,7 +2,9 @@
 
 ``parse_predicate`` parses with ``ast`` and walks the tree, allowing only column names, numbers, arithmetic,
 comparisons and and/or/not; nothing is ever passed to ``eval``. The result is evaluated element-wise on numpy
-columns.
+columns, every one as float64: integer columns (``settle_step``, ``d``) then never wrap around in a product, and
+``k0 ** -1`` is a number, not numpy's refusal of negative integer powers. The integers a sweep writes
+(steps, delays, indices below 2^53) are exact in float64.
 """
 
 from __future__ import annotations
@@ -82,9 +84,12 @@ class Predicate:
         if missing:
             raise ValueError(f"requirement {self.text!r} uses unknown column(s) {', '.join(missing)}")
         n = len(next(iter(columns.values()))) if columns else 0
-        with np.errstate(all="ignore"):
-            value = np.asarray(self._eval(self._tree.body, columns))
-        return np.broadcast_to(value.astype(bool), (n,)).copy()
+        try:
+            with np.errstate(all="ignore"):
+                value = np.asarray(self._eval(self._tree.body, columns))
+            return np.broadcast_to(value.astype(bool), (n,)).copy()
+        except (ArithmeticError, TypeError, ValueError) as err:  # columns that are not numbers, or not of one length
+            raise ValueError(f"requirement {self.text!r} cannot be evaluated: {err}") from None
 
     def _eval(self, node, columns):
         if isinstance(node, ast.BoolOp):
@@ -109,8 +114,8 @@ class Predicate:
             return out
         if isinstance(node, ast.Name):
             if node.id in columns:
-                return np.asarray(columns[node.id])
-            return np.int64(OUTCOME_CONSTANTS[node.id])
+                return np.asarray(columns[node.id], dtype=np.float64)
+            return np.float64(OUTCOME_CONSTANTS[node.id])
         return np.float64(node.value) if not isinstance(node.value, bool) else np.bool_(node.value)
 
 

@@ -6,9 +6,19 @@ columns (a safe expression such as ``"settle_step >= 0 and peak_ratio < 1e3"``, 
 ``jaxdelay.falsify.predicate.parse_predicate``, or a callable), returns the draws that violate it, and shrinks
 the first violation (smaller ``d`` and ``p``, ``x0`` and the parameters with fewer significant digits, ``|x0|``
 kept at the spec's magnitude: ``x0_scale``) by re-running
-small fixed-value specs through the same engine. ``spec_toml`` writes the single-draw spec that reproduces
-the counterexample. ``jaxdelay falsify CONFIG.toml --require EXPR`` is its command line (exit code 1 when a
-counterexample exists, 0 when none does, 2 for a bad spec or requirement).
+small fixed-value specs through the same engine. A fixed-value spec (``fixed_spec``) is the region's spec
+derived by ``SweepSpec.evolve`` with its drawn quantities set: the controller, ``d_hat``, the regulator options,
+``theta0``, the stresses, ``[metrics]`` and ``[sensitivity]`` stay the region's, so the shrinking runs the loop
+the region ran, and with measurement noise every run replays the first failure's noise stream
+(``stress.noise_draw``). Candidates stay inside the region (``_in_region``), so every setting the region's spec
+accepted (a whole-number ``d_hat`` at most the smallest p) holds for them too.
+
+The single-draw spec of the counterexample is run once more before it is reported, and the columns reported
+are that run's: ``reproduced`` says whether it still violates the requirement; where it does not, the same spec
+with ``x0`` one ulp either way tells whether that is rounding (``rounding_sensitive``) or a failure to replay the
+case, and the report says which. ``SweepSpec.to_toml`` writes it. ``jaxdelay falsify CONFIG.toml --require
+EXPR`` is the command line (exit code 1 when a counterexample exists, 0 when none does, 2 for a bad spec or
+requirement).
 """
 
 from __future__ import annotations
@@ -22,10 +32,9 @@ import numpy as np
 from jaxdelay.falsify.predicate import parse_predicate
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.model import paper
-from jaxdelay.study.engine import column_dtypes
-from jaxdelay.study.parse import thaw
+from jaxdelay.study.engine import column_dtypes, outcome_class
 from jaxdelay.study.results import Results
-from jaxdelay.study.schema import QUANTITIES
+from jaxdelay.study.schema import QUANTITIES, STRESS_QUANTITIES
 from jaxdelay.study.spec import SweepSpec
 from jaxdelay.study.sweep import run_sweep
 
@@ -33,18 +42,16 @@ __all__ = [
     "REGULATOR_NAMES",
     "FalsifyResult",
     "falsify",
+    "fixed_names",
     "fixed_spec",
     "plant_names",
     "sample_region",
-    "spec_toml",
     "x0_scale",
 ]
 
 
-#: The per-draw regulator settings a fixed-value spec needs (``theta0`` travels separately).
+#: The per-draw regulator settings a fixed-value spec fixes (its other regulator settings are the region's).
 REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
-#: The regulator's settings that are the same for every draw, copied from the region as they are.
-REGULATOR_FIXED = ("theta0", "projection", "rls", "project_theta0")
 
 
 def plant_names(spec: SweepSpec) -> tuple[str, ...]:
@@ -52,7 +59,7 @@ def plant_names(spec: SweepSpec) -> tuple[str, ...]:
     d``, continuous ``a, b, tau`` or ``a, b, d, delay_fraction``."""
     if spec.form == "discrete":
         return ("phi", "gamma1", "gamma2", "d")
-    if "tau" in spec.plant:
+    if "tau" in spec.sources:  # in [plant] or a grid axis
         return ("a", "b", "tau")
     return ("a", "b", "d", "delay_fraction")
 
@@ -65,28 +72,29 @@ def _row(columns: Mapping[str, np.ndarray], i: int) -> dict:
     return {name: col[i].item() for name, col in columns.items()}
 
 
+def fixed_names(spec: SweepSpec) -> tuple[str, ...]:
+    """Every quantity a fixed-value spec of ``spec`` fixes: ``plant_names``, ``x0``, ``REGULATOR_NAMES`` and the
+    spec's ``[stress]`` quantities (a stress drawn from a distribution is fixed at the draw's value)."""
+    return (*plant_names(spec), "x0", *REGULATOR_NAMES, *(n for n in STRESS_QUANTITIES if n in spec.sources))
+
+
 def fixed_spec(base: SweepSpec, values: Mapping, axes: Mapping[str, list] | None = None) -> SweepSpec:
-    """A spec of ``base``'s form, horizon, metrics and ``theta0`` with every quantity fixed at ``values``
-    (``plant_names``, ``x0`` and ``REGULATOR_NAMES``), except ``axes`` (name -> candidate list) as a grid."""
+    """``base`` with every quantity it draws (``fixed_names``) fixed at ``values``, except ``axes`` (name ->
+    candidate list), which become its grid, one replicate per cell; one draw without ``axes``.
+
+    Derived with ``SweepSpec.evolve``, so everything else is ``base``'s: horizon, seed, controller, ``d_hat``,
+    every regulator option and ``theta0``, ``[stress]`` (``noise_draw`` included), ``[metrics]`` and
+    ``[sensitivity]``. ``p`` is given as ``regulator.p`` (``tau_p`` is dropped: the bound is the value).
+    A value the spec does not accept with the rest (a whole-number ``d_hat`` above ``p``) is a ``ValueError``
+    naming its key."""
     axes = dict(axes or {})
-    plant = {k: values[k] for k in plant_names(base) if k not in axes}
-    regulator = {k: values[k] for k in REGULATOR_NAMES if k not in axes}
-    regulator.update({k: thaw(base.regulator[k]) for k in REGULATOR_FIXED if k in base.regulator})
-    mapping = {
-        "seed": base.seed,
-        "n_steps": base.n_steps,
-        "T": base.T,
-        "plant": plant,
-        "regulator": regulator,
-        "metrics": dict(base.metrics),
-    }
-    if "x0" not in axes:
-        mapping["x0"] = values["x0"]
-    if axes:
-        mapping["grid"] = {"replicates": 1, **axes}
-    else:
-        mapping["n_draws"] = 1
-    return SweepSpec.from_dict(mapping)
+    names = fixed_names(base)
+    missing = [n for n in names if n not in values and n not in axes]
+    if missing:
+        raise ValueError(f"a fixed-value spec of this spec needs values of {', '.join(missing)}")
+    changes = {QUANTITIES[n].key: None if n in axes else values[n] for n in names}
+    changes["regulator.tau_p"] = None
+    return base.evolve(changes, grid={"replicates": 1, **axes} if axes else None, n_draws=None if axes else 1)
 
 
 def _sig_digits(v: float) -> int:
@@ -146,7 +154,7 @@ def x0_scale(spec: SweepSpec) -> float:
     ``x0`` by ``c`` gives the same closed loop, scaled by ``c``, as keeping ``x0`` and multiplying ``P0`` by
     ``c^2`` (u, eta and zeta of (6)-(9) scale by ``c``, so (17)-(18) are unchanged with ``P0 / c^2``;
     tests/test_falsify.py checks it). A failure "shrunk" to ``x0 = 1e-3`` on a spec of unit states is a failure
-    with ``P0`` a million times the spec's, which the spec never draws.
+    with ``P0`` a millionth of the spec's (an adaptation gain a million times smaller), which the spec never draws.
     """
     sources = spec.sources
     return float(max(abs(sources.smallest("x0")), abs(sources.largest("x0"))))
@@ -178,13 +186,24 @@ class FalsifyResult:
         n_draws: draws run; ``n_failures`` of them violate the requirement.
         results: every draw run (a ``Results``); ``failures`` is its selection of the violating draws.
         first_failure: parameters and metrics of the lowest-index violating draw, or ``None``.
-        counterexample: the shrunk, simplest violating case found: a dict of its parameters (the spec's
-            own plant form, ``x0``, ``p``, ``phi_min``, ``gamma_min``, ``P0``, ``k0``) followed by its metrics;
-            ``None`` when nothing fails. Without shrinking it is ``first_failure``.
-        counterexample_spec: a single-draw ``SweepSpec`` with those fixed values, which reproduces it.
+        counterexample: the shrunk, simplest violating case found: a dict of its parameters (``fixed_names``:
+            the spec's own plant form, ``x0``, ``p``, ``phi_min``, ``gamma_min``, ``P0``, ``k0`` and its
+            stresses) followed by its metrics; ``None`` when nothing fails. Without shrinking it is
+            ``first_failure``.
+        counterexample_spec: the single-draw ``SweepSpec`` with those fixed values, everything else the
+            region's (controller, options, ``theta0``, ``[stress]``, ``[metrics]``, ``[sensitivity]``); with
+            measurement noise it replays the noise the failing draw saw (``stress.noise_draw``).
         shrink_runs: engine runs spent shrinking.
-        reproduced: whether the single-draw spec still violates the requirement (a draw past a large
-            transient can hinge on rounding, and the shrink runs pad vectors differently from the region).
+        reproduced: whether ``counterexample_spec``, run on its own before it is reported, violates the
+            requirement; ``counterexample``'s metrics are then that run's, so the printed spec's sweep gives
+            them bit for bit. True when nothing failed.
+        replay: the columns of that run (``None`` when nothing failed).
+        rounding_sensitive: ``None`` when reproduced. Otherwise whether ``counterexample_spec`` with ``x0`` one
+            ulp lower or higher (``np.nextafter``) ends in another outcome class than without, or violates the
+            requirement: the case hinges on the last bit, which the way a run computes it can decide (the
+            shrink grid's plant comes from grid values, the single-draw spec's from constants, and XLA may
+            round the ZOH (5) of the two differently). ``False``: the spec does not replay the case and no
+            rounding explains it, a bug; the report says so.
     """
 
     predicate: str
@@ -196,6 +215,8 @@ class FalsifyResult:
     counterexample_spec: SweepSpec | None
     shrink_runs: int
     reproduced: bool
+    replay: dict | None = None
+    rounding_sensitive: bool | None = None
 
     @property
     def found(self) -> bool:
@@ -210,24 +231,37 @@ class FalsifyResult:
         """The counterexample's parameters alone (what ``counterexample_spec`` fixes)."""
         if self.counterexample_spec is None:
             return None
-        names = (*plant_names(self.counterexample_spec), "x0", *REGULATOR_NAMES)
-        return {k: self.counterexample[k] for k in names}
+        return {k: self.counterexample[k] for k in fixed_names(self.counterexample_spec)}
 
     def report(self) -> str:
-        """A human-readable account: how many draws fail and the minimal counterexample."""
+        """A human-readable account: how many draws fail, the minimal counterexample and the spec that replays
+        it (or, where that spec did not, what it gave instead and why)."""
         if not self.found:
             return f"no counterexample: all {self.n_draws} draws satisfy {self.predicate!r}"
         lines = [f"{self.n_failures} of {self.n_draws} draws violate {self.predicate!r}"]
         params = self.parameters()
-        lines.append(
-            f"minimal counterexample ({self.shrink_runs} shrink runs"
-            f"{'' if self.reproduced else '; NOT reproduced by its single-draw spec: rounding-sensitive'}):"
-        )
+        replayed = "; re-run from its single-draw spec" if self.reproduced else ""
+        lines.append(f"minimal counterexample ({self.shrink_runs} shrink runs{replayed}):")
         lines.append("  " + ", ".join(f"{k} = {v!r}" for k, v in params.items()))
         metrics = {k: v for k, v in self.counterexample.items() if k not in params}
         lines.append("  " + ", ".join(f"{k} = {_short(v)}" for k, v in metrics.items()))
-        lines.append("reproduce it with this spec:")
-        lines.extend(("  " + line).rstrip() for line in spec_toml(self.counterexample_spec).splitlines())
+        if self.reproduced:
+            lines.append("reproduce it with this spec:")
+        else:
+            differ = [k for k in metrics if k in self.replay and not _same(self.replay[k], metrics[k])]
+            lines.append(
+                "NOT reproduced: the single-draw spec below, run on its own, satisfies the requirement with "
+                + ", ".join(f"{k} = {_short(self.replay[k])}" for k in differ)
+                + (
+                    "; it is rounding-sensitive: x0 moved by one ulp changes its outcome class or violates the "
+                    "requirement"
+                    if self.rounding_sensitive
+                    else "; x0 moved by one ulp changes neither its outcome class nor the verdict, so no rounding "
+                    "explains it: the spec does not replay the case (a bug in jaxdelay)"
+                )
+            )
+            lines.append("the single-draw spec:")
+        lines.extend(("  " + line).rstrip() for line in self.counterexample_spec.to_toml().splitlines())
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -238,25 +272,9 @@ def _short(v) -> str:
     return f"{v:.6g}" if isinstance(v, float) else repr(v)
 
 
-def spec_toml(spec: SweepSpec) -> str:
-    """A spec as TOML text that ``SweepSpec.from_toml_text`` reads back to an equal spec (used to print
-    ``counterexample_spec``)."""
-    data = spec.to_dict()
-    lines = [f"{k} = {_toml_value(data[k])}" for k in ("seed", "n_draws", "n_steps", "T", "x0") if k in data]
-    for table in ("plant", "regulator", "metrics", "grid"):
-        if data.get(table):
-            lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in data[table].items()]
-    return "\n".join(lines) + "\n"
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    return repr(v)
+def _same(a, b) -> bool:
+    """Whether two column values are equal bit for bit (as their column's numpy values)."""
+    return np.asarray(a).dtype == np.asarray(b).dtype and np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
 def _as_predicate(requirement, column_types: Mapping[str, np.dtype]) -> tuple[Callable, str]:
@@ -294,14 +312,11 @@ def sample_region(spec: SweepSpec, n_draws: int, name: str = "max_draws") -> Swe
     the seed and i, so they are the same draws, however many the spec has), with a grid ``n_draws // n_cells``
     replicates of every cell (``name`` is the argument a too small ``n_draws`` is reported as)."""
     if not spec.grid_axes:
-        return spec.replace(n_draws=n_draws)
+        return spec.evolve(n_draws=n_draws)
     replicates = n_draws // spec.n_cells
     if replicates < 1:
         raise ValueError(f"{name} = {n_draws} is smaller than the spec's {spec.n_cells} grid cells")
-    mapping = spec.to_dict()
-    mapping.pop("n_draws")
-    mapping["grid"] = {**mapping["grid"], "replicates": replicates}
-    return SweepSpec.from_dict(mapping)
+    return spec.evolve({"grid.replicates": replicates})
 
 
 class _Shrinker:
@@ -429,8 +444,9 @@ def falsify(
             ``x0_scale``; then the plant's
             and the regulator's real parameters toward the paper's defaults and fewer significant digits)
             are run through the same engine, keeping the simplest candidate that still violates, until a
-            pass changes nothing or ``max_shrink_runs`` runs are spent. The counterexample's own single-draw
-            spec is then run once more, to confirm it (``reproduced``).
+            pass changes nothing or ``max_shrink_runs`` runs are spent. Every run has the spec's controller,
+            options and stresses (``fixed_spec``). The counterexample's own single-draw spec is then run
+            once more, its columns reported (``reproduced``, ``rounding_sensitive``).
         devices: local JAX devices for each run.
 
     Returns:
@@ -455,7 +471,9 @@ def falsify(
     if len(failures) == 0:
         return FalsifyResult(text, len(results), results, failures, None, None, None, 0, True)
     first = _row(failures.columns, int(np.argmin(failures.columns["draw"])))
-    values = {k: first[k] for k in (*plant_names(region), "x0", *REGULATOR_NAMES)}
+    if "noise_std" in region.sources and region.noise_draw is None:  # every run replays the first failure's noise
+        region = region.evolve({"stress.noise_draw": first["draw"]})
+    values = {k: first[k] for k in fixed_names(region)}
     row, runs = first, 0
     if shrink and max_shrink_runs > 0:
         shrinker = _Shrinker(region, predicate, devices, int(max_shrink_runs))
@@ -463,12 +481,30 @@ def falsify(
         runs = shrinker.runs
     counterexample_spec = fixed_spec(region, values)
     check = _run(counterexample_spec, devices)
+    replay = _row(check.columns, 0)
     reproduced = not bool(predicate(check.columns)[0])
+    rounding_sensitive = None
     if reproduced:
-        row = _row(check.columns, 0)
+        row = replay
+    else:  # the same spec with x0 one ulp lower and higher: does the case hinge on the last bit?
+        x0 = values["x0"]
+        nudges = {"x0": [float(np.nextafter(x0, -np.inf)), float(np.nextafter(x0, np.inf))]}
+        nudged = _run(fixed_spec(region, values, nudges), devices).columns
+        other_class = outcome_class(nudged["outcome"]) != outcome_class(replay["outcome"])
+        rounding_sensitive = bool(np.any(other_class | ~predicate(nudged)))
     metric_names = [k for k in row if k not in values and k not in ("draw", "cell")]
     counterexample = {**values, **{k: row[k] for k in metric_names}}
     counterexample["outcome_name"] = OUTCOMES[int(row["outcome"])]
     return FalsifyResult(
-        text, len(results), results, failures, first, counterexample, counterexample_spec, runs, reproduced
+        text,
+        len(results),
+        results,
+        failures,
+        first,
+        counterexample,
+        counterexample_spec,
+        runs,
+        reproduced,
+        replay,
+        rounding_sensitive,
     )

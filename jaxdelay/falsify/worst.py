@@ -4,19 +4,44 @@
 of ``wcgain`` / ``robstab`` in MATLAB's Robust Control Toolbox) for a spec's region. It runs a random batch of
 the spec's draws through the sweep engine, takes the ``n_starts`` worst as starting points and climbs the
 objective from each by projected gradient ascent (optax's Adam, projected onto the box of the spec's supports),
-all starts at once through the sweep's own kernel (``jaxdelay.loop.kernel.batch_metrics``). Every plant it
-reports is re-run through the engine from its own single-draw spec and through the plain-numpy oracle
-``jaxdelay.reference.simulate``, and both values are reported.
+all starts at once through the sweep's own kernel (``jaxdelay.loop.kernel.batch_metrics``) and its own input
+path (``jaxdelay.study.engine.Engine.inputs``). Every plant it reports is re-run from its own single-draw spec
+(``jaxdelay.falsify.shrink.fixed_spec``, which carries every setting of the spec) through the engine and,
+where the plain-numpy oracle ``jaxdelay.reference.simulate`` runs that loop, through it too.
+
+What runs. Every controller (``paper`` with its options ``projection``, ``rls``, ``project_theta0``;
+``oracle``; ``fixed_delay_rls`` with any ``d_hat``; ``multi_model`` with ``forgetting`` and ``hysteresis``),
+every ``theta0`` (the paper's, a vector, ``{ nominal = ... }``), the stresses ``u_max`` (saturation),
+``drift`` and ``delay_change_step`` / ``d_after``, and ``[metrics]``' ``settle_tol`` and
+``divergence_bound``, as the sweep runs them. Refused before anything runs, each a ``ValueError`` naming
+the key: ``stress.noise_std`` (a noisy draw's objective belongs to its own noise stream, which the gradient
+holds fixed and which no single-draw spec can reproduce: its draw 0 has another stream) and
+``[[variants]]`` (one controller per draw; choose one with ``SweepSpec.variant_spec``). The ascent leaves
+V (24) and the rate columns out of its kernel (they rank nothing); the confirming re-runs report them.
 
 What is searched. Every real quantity the spec draws from a ``uniform`` or ``log_uniform`` range (``a``,
-``b``, ``tau`` or ``delay_fraction``, or ``phi``, ``gamma1``, ``gamma2``; ``x0``; ``phi_min``, ``gamma_min``,
-``P0``), within that range, in coordinates where the range is ``[0, 1]`` (log coordinates for
-``log_uniform``), so one learning rate fits quantities of every scale. Whole numbers (``d``, ``p``, ``k0``),
-``choice`` quantities and grid axes are held at each start's value: the delay ``d`` stays whole, so a
-searched ``tau`` moves within ``[d T, (d + 1) T)`` (the sub-sample delay fraction of (5)) and the start's
-``d`` is kept. The path from the searched values to the kernel's inputs is the sampler's own
-(``jaxdelay.study.sampler.derived``: ZOH sampling (5) of (4)) and ``jaxdelay.loop.inputs.with_values``
-(bitwise equal to the sweep's ``draw_inputs``).
+``b``, ``tau`` or ``delay_fraction``, or ``phi``, ``gamma1``, ``gamma2``; ``phi_min``, ``gamma_min``,
+``P0``; the stresses ``u_max`` and ``drift``), within that range, in coordinates where the range is
+``[0, 1]`` (log coordinates for ``log_uniform``), so one learning rate fits quantities of every scale.
+Whole numbers (``d``, ``p``, ``k0``, ``delay_change_step``, ``d_after``), ``choice`` quantities and grid
+axes are held at each start's value: the delay ``d`` stays whole, so a searched ``tau`` moves within
+``[d T, (d + 1) T)`` (the sub-sample delay fraction of (5)) and the start's ``d`` is kept. The path from the
+searched values to the kernel's inputs is the sampler's own (``jaxdelay.study.sampler.derived``: ZOH
+sampling (5) of (4)), ``jaxdelay.loop.inputs.with_values`` (bitwise equal to the sweep's ``draw_inputs``)
+and, for the stresses, the engine's ``StressParams`` with the searched ``a``, ``b``, ``tau``, ``u_max`` and
+``drift`` put in (drift re-samples the plant from ``a``, ``b``, ``tau`` at every step).
+
+x0 is not searched: every plant runs at the spec's magnitude. The regulator is not scale invariant, but
+``(c x0, P0)`` runs exactly the loop of ``(x0, c^2 P0)`` scaled by ``c`` (``shrink.x0_scale``): what ``|x0|``
+changes is ``P0 x0^2``, the adaptation gain measured against the signal. Searched within its range, ``x0``
+went to the range's zero crossing (x0 = 4.5e-6 in one result), where ``P0 x0^2`` is a vanishing gain that
+no ``P0`` the spec draws gives at the magnitude of its states. So a spec whose ``x0`` is a distribution is
+searched with ``x0`` fixed at the end of its range of largest magnitude (``x0 = { uniform = [-2, 2] }``: -2),
+the random batch included (each draw keeps its other values: every quantity has its own subkey); the
+part of ``P0 x0^2`` the spec means to vary is searched through ``P0`` where ``P0`` is a range. The sign is
+no loss: the loop is odd in ``x0`` (``-x0`` runs ``-x``, ``-u``, ``-eta`` and the same ``theta_hat`` bit for
+bit, saturation, drift and a delay change included), so every metric is even in it. A fixed ``x0`` or an
+``x0`` grid axis (each cell's own, chosen by hand) is run as given.
 
 The objectives (``OBJECTIVES``), each ranked so that larger is worse:
 
@@ -33,11 +58,16 @@ steps, L of (19) and (21) clips components and (22) resets psi_hat when all are 
 metrics freeze at its divergence step. ``jax.grad`` returns the derivative of the piece the trajectory lies
 on: where L clips a component, the clipped value (``phi_min``, 0, ``gamma_min / (p + 2)``) does not depend
 on the estimate, so no derivative flows through that component at that step, while it does flow into
-``phi_min`` and ``gamma_min``. The jumps of the objective where (22) switches on or off, or where another
-step becomes the peak, are invisible to it; Adam's bounded steps cross them, and each start keeps the
-best point it visited. Between such switches the gradient equals central finite differences
-(tests/test_worst.py). A start whose draw has diverged is a failure already: it is not moved further (its
-gradient past the divergence step would be the derivative of an overflow).
+``phi_min`` and ``gamma_min``. The other controllers and the stresses are piecewise smooth the same way:
+``fixed_delay_rls``' and ``multi_model``'s guards are such clips; a saturated step's input is ``u_max``,
+whose derivative flows into ``u_max`` and not into the commanded input; ``multi_model``'s choice of model
+(an argmin with hysteresis) is a piecewise-constant index, so its gradient is that of the loop with the
+switching sequence held; the oracle is smooth. The jumps of the objective where (22) or a guard switches on
+or off, where another model is chosen, or where another step becomes the peak, are invisible to it; Adam's
+bounded steps cross them, and each start keeps the best point it visited. Between such switches the
+gradient equals central finite differences (tests/test_worst.py). A start whose draw has diverged is a
+failure already: it is not moved further (its gradient past the divergence step would be the derivative of
+an overflow).
 
 Reverse mode, with ``jax.checkpoint`` on the scan body: the gradient keeps one carry per step, not every
 intermediate of every step. ``projection = "metric"`` solves its projection with a ``lax.while_loop``, which
@@ -45,18 +75,35 @@ reverse mode cannot differentiate: there the gradient is computed in forward mod
 Jacobian-vector product per searched quantity (the same derivative, at about ``1 + m`` forward runs for
 ``m`` searched quantities; tests/test_worst.py checks both modes agree on the paper's L).
 
+Confirmation. ``jaxdelay.reference.simulate`` is an independent loop of the paper's regulator, with every
+option it has (``projection``, ``rls``, ``project_theta0``; ``theta0`` as a vector or ``nominal = (a, b, T)``),
+and without stresses. For such a spec a plant is ``confirmed`` when the engine's re-run of its single-draw
+spec and the reference agree (``confirmed_by = ("engine", "reference")``). No independent loop exists for the
+other controllers or for a stress, and confirming them through the reference would run another loop: there
+the reference is not run (``reference_value`` and ``reference`` are None) and ``confirmed`` means that the
+engine's re-run of the single-draw spec agrees with the search's own evaluation (``confirmed_by =
+("engine",)``): the reproducing spec reproduces the plant, through the same equations compiled twice. The
+report says which. Agreement is the same outcome class and, unless both failed, the objective within
+``CONFIRM_RTOL`` (a settling step exactly).
+
 Budget. ``budget`` counts closed-loop simulations: each draw of the random batch is one, and each evaluation
 of a start with its gradient is one (a gradient costs a few forward runs in time: ``benchmarks/worst_case.py``
 measures it). The confirming re-runs are not counted.
+
+``WorstCaseResult.save(out_dir)`` writes the worst plant's single-draw spec (``worst.toml``) and every plant
+found with the search's account (``worst.json``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+import re
 from collections.abc import Mapping
 from functools import partial
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -64,12 +111,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdelay import reference
-from jaxdelay.falsify.shrink import REGULATOR_NAMES, fixed_spec, plant_names, sample_region, spec_toml
+from jaxdelay.falsify.shrink import fixed_names, fixed_spec, plant_names, sample_region
 from jaxdelay.loop import kernel, metrics
 from jaxdelay.loop.accumulate import CONVERGED, DIVERGED, MetricSettings
-from jaxdelay.loop.inputs import draw_inputs, with_values
+from jaxdelay.loop.inputs import with_values
 from jaxdelay.loop.metrics import OUTCOMES
-from jaxdelay.study.engine import outcome_class
+from jaxdelay.model.config import NominalTheta0
+from jaxdelay.options import CONTROLLER_OPTIONS
+from jaxdelay.study.columns import censored_values
+from jaxdelay.study.engine import Engine, outcome_class
+from jaxdelay.study.results import write_atomic
 from jaxdelay.study.sampler import derived
 from jaxdelay.study.spec import SweepSpec
 from jaxdelay.study.sweep import run_sweep
@@ -86,8 +137,13 @@ __all__ = [
     "worst_case",
 ]
 
-#: The real quantities the search moves when the spec draws them from a ``uniform`` or ``log_uniform`` range.
-SEARCHED = ("a", "b", "tau", "delay_fraction", "phi", "gamma1", "gamma2", "x0", "phi_min", "gamma_min", "P0")
+#: The real quantities the search moves when the spec draws them from a ``uniform`` or ``log_uniform`` range
+#: (not ``x0``: module docstring).
+SEARCHED = (
+    *("a", "b", "tau", "delay_fraction", "phi", "gamma1", "gamma2"),
+    *("phi_min", "gamma_min", "P0"),
+    *("u_max", "drift"),
+)
 
 #: The objectives: the column each ranks by and what it means (module docstring).
 OBJECTIVES = {
@@ -107,21 +163,26 @@ CONFIRM_RTOL = 1e-6
 _HOLD_MARGIN = 1e-9
 # The columns the kernel's inputs are built from (``draw_inputs``, ``with_values``), besides the plant's own.
 _INPUT_COLUMNS = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0")
+# The StressParams fields that are values of the searched plant or stress (the rest are whole numbers, held).
+_STRESS_VALUES = ("u_max", "drift", "a", "b", "tau")
 # log of zero guards: below the smallest normal float the log's argument is clipped (zero gradient there).
 _TINY = float(np.finfo(np.float64).tiny)
+# The files ``WorstCaseResult.save`` writes, and the temporaries a killed save of them leaves
+# (``jaxdelay.study.results.temporary_path``).
+_SAVED = ("worst.toml", "worst.json")
+_SAVED_TEMPORARY = re.compile(r"\.worst\.(toml|json)\.[0-9a-f]{12}\.tmp")
 
 
 def objective_scores(objective: str, columns: Mapping, n_steps: int) -> np.ndarray:
     """The objective of each draw, larger is worse, from its metric columns (``peak_ratio``, ``final_abs_x``,
     ``settle_step``): ``log(peak_ratio)``, ``final_abs_x``, or ``settle_step`` with -1 (not settled) as
-    ``n_steps``."""
+    ``n_steps``, as the columns' declaration reads it (``jaxdelay.study.columns.censored_values``)."""
     if objective == "log_peak_ratio":
         with np.errstate(divide="ignore"):
             return np.log(np.asarray(columns["peak_ratio"], np.float64))
     if objective == "final_abs_x":
         return np.asarray(columns["final_abs_x"], np.float64)
-    settle = np.asarray(columns["settle_step"])
-    return np.where(settle >= 0, settle, n_steps).astype(np.float64)
+    return censored_values(columns, "settle_step", n_steps=n_steps)[0]
 
 
 def _ascent(objective: str, out: Mapping, x0):
@@ -161,18 +222,36 @@ def reference_metrics(run: Mapping, x0: float, n_steps: int, settle_tol: float, 
     }
 
 
+def _agree(objective: str, one: tuple, other: tuple) -> bool:
+    """Whether two evaluations ``(objective value, outcome code)`` of one plant agree: the same outcome class
+    and, unless both failed, the objective within ``CONFIRM_RTOL`` (a settling step exactly)."""
+    (value, outcome), (value_other, outcome_other) = one, other
+    if outcome_class(outcome) != outcome_class(outcome_other):
+        return False
+    if outcome_class(outcome) == outcome_class(DIVERGED):
+        return True
+    if objective == "settle_step":
+        return value == value_other
+    return abs(value - value_other) <= CONFIRM_RTOL * max(abs(value), abs(value_other))
+
+
 @dataclasses.dataclass(frozen=True)
 class WorstPlant:
-    """One plant the search found (the best point one start visited), confirmed by two re-runs.
+    """One plant the search found (the best point one start visited), confirmed by re-runs (module docstring,
+    "Confirmation").
 
     Attributes:
-        parameters: its values, the spec's plant form with ``x0`` and ``p, phi_min, gamma_min, P0, k0``.
+        parameters: its values (``jaxdelay.falsify.shrink.fixed_names``): the spec's plant form, ``x0``,
+            ``p, phi_min, gamma_min, P0, k0`` and the spec's ``[stress]`` quantities.
         spec: the single-draw ``SweepSpec`` that reproduces it (``toml`` is its text).
         value: the objective as the search evaluated it.
         engine_value: the objective of ``spec`` run through the sweep engine; ``engine`` its metric row.
-        reference_value: the objective of the same plant run through ``jaxdelay.reference.simulate``;
-            ``reference`` its metrics (``reference_metrics``).
-        confirmed: the engine and the reference agree (``CONFIRM_RTOL``).
+        reference_value: the objective of the same plant run through ``jaxdelay.reference.simulate`` with the
+            same options; ``reference`` its metrics (``reference_metrics``). Both None where the reference does
+            not run this loop (another controller, a stress).
+        confirmed: the re-runs agree (``CONFIRM_RTOL``): the engine's with the reference's, or, where there is no
+            reference, with the search's own evaluation.
+        confirmed_by: ``("engine", "reference")`` or ``("engine",)``: what ``confirmed`` rests on.
         start_draw, start_value: the random draw it started from and that draw's objective.
     """
 
@@ -180,10 +259,11 @@ class WorstPlant:
     spec: SweepSpec
     value: float
     engine_value: float
-    reference_value: float
+    reference_value: float | None
     engine: dict
-    reference: dict
+    reference: dict | None
     confirmed: bool
+    confirmed_by: tuple
     start_draw: int
     start_value: float
 
@@ -199,7 +279,27 @@ class WorstPlant:
 
     @property
     def toml(self) -> str:
-        return spec_toml(self.spec)
+        """``spec`` as TOML text (``SweepSpec.to_toml``)."""
+        return self.spec.to_toml()
+
+    def record(self) -> dict:
+        """What ``worst.json`` holds of this plant (``WorstCaseResult.save``), before non-finite floats are
+        written as strings."""
+        return {
+            "parameters": self.parameters,
+            "value": self.value,
+            "engine_value": self.engine_value,
+            "reference_value": self.reference_value,
+            "outcome": self.outcome,
+            "reference_outcome": None if self.reference is None else OUTCOMES[int(self.reference["outcome"])],
+            "confirmed": self.confirmed,
+            "confirmed_by": list(self.confirmed_by),
+            "start_draw": self.start_draw,
+            "start_value": self.start_value,
+            "engine": self.engine,
+            "reference": self.reference,
+            "toml": self.toml,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,6 +310,8 @@ class WorstCaseResult:
         objective: the objective's name (``OBJECTIVES``).
         plants: the best point of each start, worst first (by the engine's re-run), each a ``WorstPlant``.
         searched: the quantities the ascent moved (the rest were held at each start's value).
+        x0: the initial state every plant ran at (module docstring: the spec's ``x0`` at its magnitude), or None
+            where ``x0`` is a grid axis (each cell's own).
         budget, simulations: the simulations allowed and spent (random batch plus start evaluations).
         n_random, n_starts, n_iterations: the random batch, the starts, the ascent steps of each.
         random_best: the worst objective of the random batch; ``random_failures`` how many of it failed.
@@ -221,6 +323,7 @@ class WorstCaseResult:
     objective: str
     plants: tuple
     searched: tuple
+    x0: float | None
     budget: int
     simulations: int
     n_random: int
@@ -241,24 +344,114 @@ class WorstCaseResult:
             f"worst {self.objective} ({OBJECTIVES[self.objective]}) over {self.simulations} simulations: "
             f"{self.n_random} random draws ({self.random_failures} failed, worst {self.random_best:.6g}), then "
             f"{self.n_starts} starts x {self.n_iterations} ascent steps on {', '.join(self.searched) or 'nothing'}",
+            ("x0 as each grid cell gives it" if self.x0 is None else f"x0 = {self.x0!r} for every plant")
+            + " (x0 is not searched: a smaller |x0| acts as a smaller P0)",
             "first failing plant after "
             + (f"{self.first_failure_at} simulations" if self.first_failure_at is not None else "none found"),
         ]
         for rank, plant in enumerate(self.plants, 1):
+            if plant.reference_value is None:
+                values = f"{plant.engine_value:.6g} (engine), {plant.value:.6g} (search)"
+                check = (
+                    "confirmed by the engine alone (no reference runs this controller or stress)"
+                    if plant.confirmed
+                    else "NOT confirmed: its spec's engine run and the search disagree (rounding-sensitive)"
+                )
+            else:
+                values = (
+                    f"{plant.engine_value:.6g} (engine), {plant.reference_value:.6g} (reference), "
+                    f"{plant.value:.6g} (search)"
+                )
+                check = (
+                    "confirmed by the engine and the reference"
+                    if plant.confirmed
+                    else "NOT confirmed: engine and reference disagree (rounding-sensitive)"
+                )
             lines.append(
-                f"#{rank}: {self.objective} = {plant.engine_value:.6g} (engine), {plant.reference_value:.6g} "
-                f"(reference), {plant.value:.6g} (search); {plant.outcome}"
-                f"{'' if plant.confirmed else '; NOT confirmed: engine and reference disagree (rounding-sensitive)'}; "
+                f"#{rank}: {self.objective} = {values}; {plant.outcome}; {check}; "
                 f"from draw {plant.start_draw} at {plant.start_value:.6g}"
             )
             lines.append("  " + ", ".join(f"{k} = {v!r}" for k, v in plant.parameters.items()))
-        if self.plants:
-            lines.append("reproduce the worst with this spec:")
-            lines.extend(("  " + line).rstrip() for line in self.worst.toml.splitlines())
+        lines.append("reproduce the worst with this spec:")
+        lines.extend(("  " + line).rstrip() for line in self.worst.toml.splitlines())
         return "\n".join(lines)
 
     def __str__(self) -> str:
         return self.report()
+
+    def save(self, out_dir) -> list[Path]:
+        """Write ``worst.toml`` and ``worst.json`` into ``out_dir`` (created if missing).
+
+        ``worst.toml`` is the worst plant's single-draw spec (``WorstPlant.toml``): ``SweepSpec.from_toml`` of
+        it sweeps that plant. ``worst.json`` holds the search (objective, budget, simulations, random batch,
+        starts, ascent steps, searched quantities, x0, history) and every plant found, worst first
+        (``WorstPlant.record``: parameters, the search's, engine's and reference's values and metrics, outcome,
+        confirmation, start draw, reproducing TOML). JSON has no NaN or infinity: a float that is not finite
+        is written as the string ``"nan"``, ``"inf"`` or ``"-inf"``; None (no reference, no failure) as null.
+
+        Each file is written under a temporary name beside it and renamed into place, so a reader finds the
+        old file or the new one, never a part. An ``out_dir`` that holds anything else (besides the
+        temporaries a killed save left, which are removed) is refused before anything is written: the
+        files there are not this method's to replace.
+
+        Returns:
+            The paths written: ``[out_dir / "worst.toml", out_dir / "worst.json"]``.
+
+        Raises:
+            ValueError: ``out_dir`` is not a directory, or holds other files (naming the first).
+        """
+        out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"out_dir {out} exists and is not a directory")
+        if out.is_dir():
+            for entry in sorted(out.iterdir()):
+                if entry.name not in _SAVED and not _SAVED_TEMPORARY.fullmatch(entry.name):
+                    raise ValueError(
+                        f"out_dir {out} holds {entry}, which WorstCaseResult.save did not write; choose an empty "
+                        "or new directory"
+                    )
+        out.mkdir(parents=True, exist_ok=True)
+        for entry in out.iterdir():
+            if _SAVED_TEMPORARY.fullmatch(entry.name):
+                entry.unlink()
+        record = {
+            "objective": self.objective,
+            "objective_meaning": OBJECTIVES[self.objective],
+            "non_finite": 'a float that is not finite is written as the string "nan", "inf" or "-inf"',
+            "budget": self.budget,
+            "simulations": self.simulations,
+            "n_random": self.n_random,
+            "n_starts": self.n_starts,
+            "n_iterations": self.n_iterations,
+            "searched": list(self.searched),
+            "x0": self.x0,
+            "random_best": self.random_best,
+            "random_failures": self.random_failures,
+            "first_failure_at": self.first_failure_at,
+            "history": self.history,
+            "plants": [plant.record() for plant in self.plants],
+        }
+        paths = [out / name for name in _SAVED]
+        write_atomic(paths[0], lambda f: f.write(self.worst.toml.encode()))
+        text = json.dumps(_json_safe(record), indent=1, allow_nan=False) + "\n"
+        write_atomic(paths[1], lambda f: f.write(text.encode()))
+        return paths
+
+
+def _json_safe(value):
+    """``value`` with numpy scalars and arrays as Python values, tuples as lists and non-finite floats as the
+    strings ``"nan"``, ``"inf"``, ``"-inf"``."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value
 
 
 class _Box(NamedTuple):
@@ -295,8 +488,12 @@ def _decode(z, lo, hi, log: tuple):
     """Values from unit coordinates ``z`` (traced; the inverse of ``_encode``), inside the box ``[lo, hi]``."""
     linear = lo + z * (hi - lo)
     if any(log):
-        logged = jnp.exp(jnp.log(lo) + z * (jnp.log(hi) - jnp.log(lo)))
-        linear = jnp.where(jnp.asarray(log), logged, linear)
+        logarithmic = jnp.asarray(log)
+        # The log branch of a linear range (whose lo may be <= 0) would be NaN, and the derivative of the where
+        # below multiplies the unselected branch's by zero: 0 * NaN poisoned every gradient, so no start moved.
+        lo_log, hi_log = jnp.where(logarithmic, lo, 1.0), jnp.where(logarithmic, hi, 1.0)
+        logged = jnp.exp(jnp.log(lo_log) + z * (jnp.log(hi_log) - jnp.log(lo_log)))
+        linear = jnp.where(logarithmic, logged, linear)
     return jnp.clip(linear, lo, hi)
 
 
@@ -327,7 +524,8 @@ class _Problem(NamedTuple):
 
 
 class _Setup(NamedTuple):
-    """One search's static problem and its per-start arrays: held values, the kernel inputs' structure."""
+    """One search's static problem and its per-start arrays: held values, the kernel inputs' structure
+    ``(DrawParams, Start, StressParams or None)``."""
 
     problem: _Problem
     held: dict
@@ -352,7 +550,11 @@ def _setup(spec: SweepSpec, objective: str, columns: Mapping, box_log: tuple, ch
         checkpoint=bool(checkpoint),
     )
     held = {k: jnp.asarray(v) for k, v in columns.items() if k in held_names}
-    structure = draw_inputs(columns, n=spec.p_max + 3, rls=spec.options.rls, theta0=spec.theta0)
+    # The sweep's own input path (padded length, theta0, fixed_delay_rls' d_hat, the stresses); the draw
+    # indices only number noise streams, which the search refuses.
+    engine = Engine(spec, 1, jax.local_devices()[:1])
+    indices = columns.get("draw", np.arange(len(columns["x0"])))
+    structure = engine.inputs(columns, indices, spec.scenario)
     return _Setup(problem, held, structure)
 
 
@@ -362,11 +564,14 @@ def _evaluate(problem: _Problem, values, held: dict, structure):
     v = dict(held)
     v.update({name: values[:, j] for j, name in enumerate(problem.names)})
     columns = derived(v, form=problem.form, T=problem.T)
-    params, start = with_values(*structure, columns)
+    params, start, stress = structure
+    params, start = with_values(params, start, columns)
+    if stress is not None:  # drift re-samples the plant from a, b, tau at every step: the searched ones
+        stress = stress._replace(**{name: columns[name] for name in _STRESS_VALUES if name in columns})
     out = kernel.batch_metrics(
         params,
         start,
-        None,
+        stress,
         n_steps=problem.n_steps,
         history_length=problem.history_length,
         settings=problem.settings,
@@ -475,25 +680,21 @@ def objective_gradient(
 
 _NOTHING_TO_SEARCH = (
     "nothing to search: the spec draws none of " + ", ".join(SEARCHED) + " from a uniform or log_uniform range "
-    "(whole numbers, choices and grid axes are held)"
+    "(whole numbers, choices and grid axes are held; x0 runs at the spec's magnitude)"
 )
 
 
 def _check_objective(spec, objective) -> None:
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
-    spec.refuse_variants("the worst-case search")
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    if spec.scenario.controller != "paper":
+    spec.refuse_variants("the worst-case search")
+    if spec.scenario.noise:
         raise ValueError(
-            f"controller = {spec.scenario.controller!r}: worst_case searches the paper's regulator (the plants it "
-            "finds are confirmed with jaxdelay.reference, which runs that one)"
-        )
-    if spec.scenario.stresses:
-        raise ValueError(
-            f"[stress] ({', '.join(spec.scenario.stresses)}): worst_case searches plants and regulator settings "
-            "without stresses; remove the [stress] table"
+            "stress.noise_std: worst_case searches deterministic loops; with measurement noise a plant's objective "
+            "belongs to its draw's noise stream, which the gradient holds fixed and no single-draw spec reproduces "
+            "(its draw 0 has another); remove noise_std from [stress] (falsify runs noisy draws)"
         )
 
 
@@ -520,6 +721,18 @@ def _check_args(spec, objective, budget, n_starts, n_random, learning_rate) -> i
     return int(n_random)
 
 
+def _region(spec: SweepSpec) -> SweepSpec:
+    """The spec the search runs: ``x0`` drawn from a distribution fixed at the end of its range of largest
+    magnitude (module docstring; every other quantity keeps its draws, each from its own subkey), and no
+    ``[sensitivity]`` (its re-runs rank nothing and would compile another kernel)."""
+    mapping = spec.to_dict()
+    mapping.pop("sensitivity", None)
+    if "x0" in spec.sources.dists and spec.sources.dists["x0"].random:
+        low, high = spec.sources.smallest("x0"), spec.sources.largest("x0")
+        mapping["x0"] = low if abs(low) >= abs(high) else high
+    return SweepSpec.from_dict(mapping)
+
+
 def worst_case(
     spec: SweepSpec,
     objective: str = "log_peak_ratio",
@@ -536,14 +749,15 @@ def worst_case(
     """Search a spec's region for the plants with the worst ``objective`` by multi-start gradient ascent.
 
     Args:
-        spec: the uncertainty box: the paper's regulator (``controller = "paper"``), no ``[stress]``.
+        spec: the uncertainty box: any controller and its options, any ``theta0``, the stresses but
+            ``noise_std`` (module docstring, "What runs"); ``x0`` runs at its magnitude ("x0 is not searched").
         objective: ``"log_peak_ratio"``, ``"final_abs_x"`` or ``"settle_step"`` (``OBJECTIVES``; module
             docstring).
         budget: simulations in all: ``n_random`` random draws, then ``(budget - n_random) // n_starts`` ascent
             steps of every start (each step one simulation per start).
         n_starts: how many of the worst random draws to climb from.
-        n_random: the random batch (the spec's first draws, or replicates of each grid cell); default half
-            the budget, at least ``n_starts``.
+        n_random: the random batch (the spec's first draws, or replicates of each grid cell, with ``x0`` at
+            its magnitude); default half the budget, at least ``n_starts``.
         learning_rate: Adam's step in unit coordinates of each searched range.
         n_report: how many plants (the best point of each of the best starts, duplicates dropped) to re-run,
             confirm and return.
@@ -553,46 +767,49 @@ def worst_case(
         progress: called as ``progress(iteration, n_iterations, worst_so_far)`` after each ascent step.
 
     Returns:
-        A ``WorstCaseResult``: the plants worst first, each with a reproducing spec and the engine's and the
-        reference's values of the objective.
+        A ``WorstCaseResult``: the plants worst first, each with a reproducing spec, the engine's value of the
+        objective and the reference's where the reference runs that loop (module docstring, "Confirmation").
 
     Raises:
-        ValueError: a bad argument, another controller, a ``[stress]`` table, nothing to search, or a budget
-            too small for one step of every start, before anything runs.
+        ValueError: a bad argument, ``stress.noise_std``, ``[[variants]]``, nothing to search, or a budget too
+            small for one step of every start, before anything runs.
     """
     n_random = _check_args(spec, objective, budget, n_starts, n_random, learning_rate)
     _optax()  # before anything runs
-    batch = run_sweep(sample_region(spec, n_random, "n_random"), None, devices=devices, progress=False)
+    region = _region(spec)
+    batch = run_sweep(sample_region(region, n_random, "n_random"), None, devices=devices, progress=False)
     columns = batch.columns
     n_random = len(batch)  # a grid rounds it down to whole replicates of every cell
     n_iterations = (budget - n_random) // n_starts
-    random_scores = objective_scores(objective, columns, spec.n_steps)
+    random_scores = objective_scores(objective, columns, region.n_steps)
     failed = columns["outcome"] != CONVERGED
     first_failure_at = int(np.argmax(failed)) + 1 if failed.any() else None
     starts = np.argsort(-random_scores, kind="stable")[:n_starts]
     start_columns = {k: np.asarray(v)[starts] for k, v in columns.items()}
     n_starts = len(starts)
 
-    names = _searched(spec)
-    box = _box(spec, names, start_columns)
-    setup = _setup(spec, objective, start_columns, box.log, checkpoint)
+    names = _searched(region)
+    box = _box(region, names, start_columns)
+    setup = _setup(region, objective, start_columns, box.log, checkpoint)
     optimizer, step = _compiled_step(setup.problem, float(learning_rate))
     z = jnp.asarray(_encode(np.stack([start_columns[n] for n in names], axis=1), box))
     opt_state = optimizer.init(z)
     bounds = (jnp.asarray(box.lo), jnp.asarray(box.hi))
     best = random_scores[starts].copy()
+    best_outcome = start_columns["outcome"].copy()
     best_values = {n: start_columns[n].astype(np.float64) for n in names}
     history = [float(random_scores.max())]
     spent = n_random
     for iteration in range(n_iterations):
         z, opt_state, kept, values = step(z, opt_state, bounds, setup.held, setup.structure)
         kept, values = jax.device_get((kept, values))
-        scores = objective_scores(objective, kept, spec.n_steps)
+        scores = objective_scores(objective, kept, region.n_steps)
         if first_failure_at is None and np.any(kept["outcome"] != CONVERGED):
             first_failure_at = spent + int(np.argmax(kept["outcome"] != CONVERGED)) + 1
         spent += n_starts
         better = scores > best
         best = np.where(better, scores, best)
+        best_outcome = np.where(better, kept["outcome"], best_outcome)
         for name in names:
             best_values[name] = np.where(better, values[name], best_values[name])
         history.append(max(history[-1], float(best.max())))
@@ -603,12 +820,14 @@ def worst_case(
     for i in np.argsort(-best, kind="stable"):
         row = {k: start_columns[k][i].item() for k in start_columns}
         row.update({n: float(best_values[n][i]) for n in names})
-        key = tuple(row[k] for k in (*plant_names(spec), "x0", *REGULATOR_NAMES))
+        parameters = {k: row[k] for k in fixed_names(region)}
+        key = tuple(parameters.values())
         if key in seen:
             continue
         seen.add(key)
-        draw, start_value = int(start_columns["draw"][i]), float(random_scores[starts][i])
-        plants.append(_confirm(spec, objective, row, float(best[i]), draw, start_value, devices))
+        searched = (float(best[i]), int(best_outcome[i]))
+        start = (int(start_columns["draw"][i]), float(random_scores[starts][i]))
+        plants.append(_confirm(region, objective, parameters, searched, start, devices))
         if len(plants) == max(1, int(n_report)):
             break
     plants.sort(key=lambda plant: -plant.engine_value)
@@ -616,6 +835,7 @@ def worst_case(
         objective=objective,
         plants=tuple(plants),
         searched=names,
+        x0=None if "x0" in region.sources.axes else float(region.sources.dists["x0"].params[0]),
         budget=int(budget),
         simulations=spent,
         n_random=n_random,
@@ -628,47 +848,64 @@ def worst_case(
     )
 
 
-def _confirm(spec: SweepSpec, objective: str, row: dict, value: float, draw: int, start_value: float, devices: int):
-    """Re-run one found plant from its own single-draw spec through the engine and through the reference."""
-    names = (*plant_names(spec), "x0", *REGULATOR_NAMES)
-    parameters = {k: row[k] for k in names}
-    single = fixed_spec(spec, parameters)
-    engine = {k: v[0].item() for k, v in run_sweep(single, None, devices=devices, progress=False).columns.items()}
+def _reference_runs(scenario) -> bool:
+    """Whether ``jaxdelay.reference.simulate`` runs the loop of ``scenario``: the paper's regulator, no stress."""
+    return scenario.controller == "paper" and not scenario.stresses
+
+
+def _reference_run(single: SweepSpec, engine: Mapping) -> dict:
+    """The reference's run of the one plant of ``single`` (its columns ``engine``), with ``single``'s options:
+    every option the paper's regulator has (``CONTROLLER_OPTIONS``, the reference's keywords of the same names)
+    and its ``theta0`` (a ``NominalTheta0`` as ``nominal = (a, b, T)``, a vector, or the paper's)."""
+    theta0 = single.theta0
+    if isinstance(theta0, NominalTheta0):
+        start = {"nominal": (theta0.a, theta0.b, theta0.T)}
+    else:
+        start = {"theta0": None if theta0 is None else list(theta0)}
+    options = {name: getattr(single.options, name) for name in CONTROLLER_OPTIONS["paper"]}
     with np.errstate(all="ignore"):
-        run = reference.simulate(
+        return reference.simulate(
             engine["phi"],
             engine["gamma1"],
             engine["gamma2"],
             int(engine["d"]),
             int(engine["p"]),
             engine["x0"],
-            spec.n_steps,
+            single.n_steps,
             phi_min=engine["phi_min"],
             gamma_min=engine["gamma_min"],
             P0=engine["P0"],
-            theta0=None if spec.theta0 is None else list(spec.theta0),
             k0=int(engine["k0"]),
-            projection=spec.options.projection,
-            rls=spec.options.rls,
+            **start,
+            **options,
         )
-    ref = reference_metrics(run, engine["x0"], spec.n_steps, spec.settle_tol, spec.divergence_bound)
-    engine_value = float(objective_scores(objective, {k: [engine[k]] for k in ref}, spec.n_steps)[0])
-    reference_value = float(objective_scores(objective, {k: [ref[k]] for k in ref}, spec.n_steps)[0])
-    same_class = outcome_class(engine["outcome"]) == outcome_class(ref["outcome"])
-    both_failed = same_class and outcome_class(engine["outcome"]) == outcome_class(DIVERGED)
-    if objective == "settle_step":
-        close = engine_value == reference_value
+
+
+def _confirm(region: SweepSpec, objective: str, parameters: dict, searched: tuple, start: tuple, devices: int):
+    """Re-run one found plant from its own single-draw spec through the engine and, where it runs that loop,
+    the reference; ``searched`` is the search's ``(value, outcome)``, ``start`` its ``(draw, value)``."""
+    single = fixed_spec(region, parameters)
+    engine = {k: v[0].item() for k, v in run_sweep(single, None, devices=devices, progress=False).columns.items()}
+    n_steps = single.n_steps
+    engine_value = float(objective_scores(objective, {k: [v] for k, v in engine.items()}, n_steps)[0])
+    ref = reference_value = None
+    if _reference_runs(single.scenario):
+        run = _reference_run(single, engine)
+        ref = reference_metrics(run, engine["x0"], n_steps, single.settle_tol, single.divergence_bound)
+        reference_value = float(objective_scores(objective, {k: [v] for k, v in ref.items()}, n_steps)[0])
+        other, confirmed_by = (reference_value, ref["outcome"]), ("engine", "reference")
     else:
-        close = abs(engine_value - reference_value) <= CONFIRM_RTOL * max(abs(engine_value), abs(reference_value))
+        other, confirmed_by = searched, ("engine",)
     return WorstPlant(
         parameters=parameters,
         spec=single,
-        value=value,
+        value=searched[0],
         engine_value=engine_value,
         reference_value=reference_value,
         engine=engine,
         reference=ref,
-        confirmed=bool(same_class and (both_failed or close)),
-        start_draw=draw,
-        start_value=start_value,
+        confirmed=_agree(objective, (engine_value, engine["outcome"]), other),
+        confirmed_by=confirmed_by,
+        start_draw=start[0],
+        start_value=start[1],
     )

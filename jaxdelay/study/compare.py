@@ -7,17 +7,30 @@ is of per-draw differences, not of two separate rates:
 * ``median``: the median of ``metric(variant) - metric(baseline)`` over the cell's pairs, with the exact
   distribution-free interval of the sign test (``jaxdelay.study.stats.median_interval``, at least the
   requested confidence);
-* ``better``, ``same``, ``worse``: the shares of pairs where the variant is better, equal, worse
-  (lower is better, except ``decay_rate``, where higher is);
+* ``better``, ``same``, ``worse``: the shares of pairs where the variant is better, equal, worse, in the
+  metric's declared direction (``jaxdelay.study.columns.COLUMNS``: lower is better, except ``decay_rate``
+  and ``diverge_step``, where higher is);
 * failure (outcome other than ``converged``): ``fail``, ``fail_baseline`` (rates) and McNemar's exact
   test on the discordant pairs (``b``: only the variant fails, ``c``: only the baseline does).
 
 A cell is the baseline's: a draw's pair is counted in the grid cell of the baseline's row, so with ``p`` a grid
 axis, a variant whose ``p`` is its own (``p = "d"``, the draw's delay) is listed under the baseline's ``p``.
 
-For ``decay_rate`` only pairs where both rates are defined (``decay_defined``) count towards the median;
-for ``settle_step`` a draw that does not settle counts as settling at ``n_steps`` (censored, as
-``excess_settle`` is). Plain numpy; drawing is ``jaxdelay.plots.compare``.
+Only a column declared with a direction can be compared (a parameter, ``outcome``, a flag or a diagnostic
+such as ``n_projection`` is a ``ValueError`` that lists those that can). Every metric is read through the
+declaration (``jaxdelay.study.columns.censored_values``), so no sentinel is compared as a value:
+
+* censored at the horizon: ``settle_step`` and ``diverge_step`` read -1 ("never by the horizon") as
+  ``n_steps``, ``settle_time`` as ``n_steps * T``; ``excess_settle`` holds it already (a draw that does not
+  settle counts as settling at ``n_steps``). A pair where only the baseline never settled is a pair the
+  variant does better (its difference ``value - horizon``, a bound), one where only the variant never
+  settled is worse, and one where neither settled is the same (difference 0);
+* undefined: a pair counts towards the median and the shares only where both rows are defined:
+  ``decay_rate`` where ``decay_defined``, ``final_theta_error`` where ``representable``,
+  ``n_lyapunov_increase`` and ``max_lyapunov_increase`` where ``n_lyapunov_increase`` is not -1 (V (24)
+  evaluated); ``n_compared`` of the ``n`` pairs count.
+
+Plain numpy; drawing is ``jaxdelay.plots.compare``.
 """
 
 from __future__ import annotations
@@ -27,31 +40,37 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.columns import COLUMNS, HIGHER, censored_values, comparable
 from jaxdelay.study.stats import mcnemar_exact, median_interval
 
-__all__ = ["DEFAULT_METRIC", "HIGHER_IS_BETTER", "Comparison", "compare"]
+__all__ = ["DEFAULT_METRIC", "Comparison", "compare"]
 
 #: The metric compared unless another is named: settling beyond the oracle's, censored at the horizon.
 DEFAULT_METRIC = "excess_settle"
-#: Metrics where a larger value is the better one (for every other, smaller is better).
-HIGHER_IS_BETTER = frozenset({"decay_rate"})
 _CONVERGED = OUTCOMES.index("converged")
 
 
-def _values(columns: dict, metric: str, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(values, usable)`` of ``metric`` per row."""
-    value = np.asarray(columns[metric], dtype=np.float64)
-    usable = np.ones(value.shape, bool)
-    if metric == "settle_step":
-        value = np.where(value >= 0, value, float(n_steps))
-    if metric == "decay_rate" and "decay_defined" in columns:
-        usable = np.asarray(columns["decay_defined"], bool)
-    return value, usable
+def _check_metric(columns: dict, metric: str) -> None:
+    """A ``ValueError`` unless ``metric`` is a column of ``columns`` with a declared direction; it lists
+    those that are, each with its rule."""
+    choices = comparable(columns)
+    if metric in choices:
+        return
+    if metric not in columns:
+        why = "is not a column of these results"
+    elif metric not in COLUMNS:
+        why = "has no declaration in jaxdelay.study.columns.COLUMNS"
+    else:
+        why = f"has no better direction ({COLUMNS[metric].text})"
+    listed = "; ".join(f"{name} ({COLUMNS[name].reading})" for name in choices)
+    raise ValueError(f"metric {metric!r} {why}: the metric must be one of {listed}")
 
 
 def compare(results, metric: str = DEFAULT_METRIC, baseline: str | None = None, confidence: float = 0.95):
     """The ``Comparison`` of every variant of ``results`` (a ``Results`` with ``[[variants]]``) against
-    ``baseline`` (default: the first variant) on ``metric`` (a numeric column), overall and per grid cell."""
+    ``baseline`` (default: the first variant) on ``metric``, overall and per grid cell. ``metric`` is a column
+    declared with a direction (``jaxdelay.study.columns.comparable``), read by its declaration: censored
+    entries at the horizon of the results' spec (``n_steps``, ``T``), undefined pairs left out."""
     names = results.variant_names
     if len(names) < 2:
         raise ValueError("compare needs results of a spec with at least two [[variants]]")
@@ -59,11 +78,8 @@ def compare(results, metric: str = DEFAULT_METRIC, baseline: str | None = None, 
     if baseline not in names:
         raise ValueError(f"baseline must be one of {list(names)}, got {baseline!r}")
     columns = results.columns
-    numeric = sorted(n for n, c in columns.items() if c.dtype != np.bool_ and np.issubdtype(c.dtype, np.number))
-    if metric not in numeric:
-        raise ValueError(f"metric must be a numeric column, one of {numeric}, got {metric!r}")
-    n_steps = int(results.spec.get("n_steps", 0))
-    value, usable = _values(columns, metric, n_steps)
+    _check_metric(columns, metric)
+    value, usable = censored_values(columns, metric, n_steps=results.spec.get("n_steps"), T=results.spec.get("T"))
     failed = columns["outcome"] != _CONVERGED
     variant, draw = columns["variant"], columns["draw"]
     n_draws = int(draw.max(initial=-1)) + 1
@@ -93,7 +109,7 @@ def compare(results, metric: str = DEFAULT_METRIC, baseline: str | None = None, 
 
 
 def _row(name, cell, values, base_values, usable, fails, base_fails, pair, metric, confidence) -> dict:
-    sign = -1.0 if metric in HIGHER_IS_BETTER else 1.0
+    sign = -1.0 if COLUMNS[metric].better == HIGHER else 1.0
     diff = (values - base_values)[pair & usable]
     low, high, achieved = median_interval(diff, confidence) if diff.size else (None, None, 0.0)
     n = int(np.count_nonzero(pair))
@@ -142,9 +158,17 @@ class Comparison:
         return {name: values[int(i)] for (name, values), i in zip(self.grid_axes, position, strict=True)}
 
     def to_dict(self) -> dict:
-        """A JSON-able dict, grid values in each row."""
+        """A JSON-able dict, grid values in each row; ``reading`` is the metric's rule in words (its direction,
+        censoring and where it is undefined: ``jaxdelay.study.columns.Column.reading``)."""
         rows = [{**row, **self.cell_values(row["cell"])} for row in self.rows]
-        return {"metric": self.metric, "baseline": self.baseline, "confidence": self.confidence, "rows": rows}
+        reading = COLUMNS[self.metric].reading
+        return {
+            "metric": self.metric,
+            "reading": reading,
+            "baseline": self.baseline,
+            "confidence": self.confidence,
+            "rows": rows,
+        }
 
     def __str__(self) -> str:
         axes = [name for name, _ in self.grid_axes]
@@ -168,9 +192,9 @@ class Comparison:
             table.append(cells)
         widths = [max(len(line[j]) for line in table) for j in range(len(header))]
         lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
-        better = "higher" if self.metric in HIGHER_IS_BETTER else "lower"
         title = (
-            f"Paired on common draws against {self.baseline!r}: {self.metric} (variant - baseline; {better} is "
-            "better); failure = not converged, McNemar's exact test (b: only the variant fails, c: only the baseline)"
+            f"Paired on common draws against {self.baseline!r}: {self.metric} (variant - baseline; "
+            f"{COLUMNS[self.metric].reading}); failure = not converged, McNemar's exact test (b: only the variant "
+            "fails, c: only the baseline)"
         )
         return "\n".join([title, *lines])

@@ -11,7 +11,30 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["check_positive_int", "enable_compilation_cache", "local_devices", "use_cpu_devices"]
+__all__ = [
+    "available_cores",
+    "check_positive_int",
+    "cpu_device_limit",
+    "enable_compilation_cache",
+    "local_devices",
+    "use_cpu_devices",
+]
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, where the system has one): the most CPU devices
+    worth splitting the CPU into (``use_cpu_devices``), one core each."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def cpu_device_limit() -> int:
+    """The most CPU devices this process can have usefully: ``available_cores``, or the count it already set
+    with ``use_cpu_devices`` if that is more (a process that split its CPU before, as the test suite does). More
+    devices than cores only pad every kernel call (999 devices on 2 cores: each call 999 blocks of draws)."""
+    return max(available_cores(), jax.config.jax_num_cpu_devices)
 
 
 def check_positive_int(name: str, value) -> int:

@@ -99,7 +99,8 @@ class _Run(NamedTuple):
     scenario: Scenario
     d_hat: object  # fixed_delay_rls's d_hat: "p", "d" or a whole number (None for other controllers)
     p: object  # None (the draws' p), "d" (their true delay) or a whole number
-    stress: tuple  # ((name, Distribution), ...): a variant's [stress] overrides, () for none
+    theta0: object  # the initial estimate (``jaxdelay.study.parse.initial_estimate``)
+    sampled: tuple  # ((name, Distribution), ...): a variant's P0 and [stress] overrides, () for none
     n: int  # the padded length of theta for this kernel, p_max + 3
     metrics: object  # the compiled, sharded metrics kernel
     other_rls: Scenario | None  # the sensitivity re-run with the other form of (18); None without one
@@ -124,14 +125,13 @@ class Engine:
         self.devices = list(devices)
         #: Draws per kernel call (every device's chunk padded to whole blocks).
         self.call_size = -(-chunk_size // BLOCK) * BLOCK * len(self.devices)
-        self.theta0 = spec.theta0  # built once (a nominal theta0 samples its plant)
         self.history_length = spec.history_length
         self.scenario = spec.scenario
         self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound)
         variants = spec.parsed_variants
         #: The kernels: one per variant, or the spec's own (no ``variant`` column then).
-        self.runs = [self._run(v.scenario, v.d_hat, v.p, v.stress) for v in variants] or [
-            self._run(spec.scenario, spec.d_hat, None, ())
+        self.runs = [self._run(v.scenario, v.d_hat, v.p, v.theta0, v.sampled) for v in variants] or [
+            self._run(spec.scenario, spec.d_hat, None, spec.theta0, ())
         ]
         self.has_variants = bool(variants)
         self.n = max(run.n for run in self.runs)
@@ -140,7 +140,7 @@ class Engine:
     def _compiled(self, scenario: Scenario):
         return sharded_metrics(self.spec.n_steps, self.history_length, self.settings, tuple(self.devices), scenario)
 
-    def _run(self, scenario: Scenario, d_hat, p, stress: tuple) -> _Run:
+    def _run(self, scenario: Scenario, d_hat, p, theta0, sampled: tuple) -> _Run:
         spec = self.spec
         p_max = spec.p_max if p is None else (spec.d_max if p == "d" else p)
         if d_hat == "d":  # theta0 must hold psi_{d+1} for fixed_delay_rls's initial guess
@@ -151,7 +151,7 @@ class Engine:
             options = scenario.options
             other = scenario.replace(options=dataclasses.replace(options, rls=_OTHER_RLS[options.rls]))
         compiled = self._compiled(scenario)
-        return _Run(scenario, d_hat, p, stress, p_max + 3, compiled, other, other and self._compiled(other))
+        return _Run(scenario, d_hat, p, theta0, sampled, p_max + 3, compiled, other, other and self._compiled(other))
 
     @property
     def labels_assumptions(self) -> bool:
@@ -168,26 +168,27 @@ class Engine:
         inputs ``(params, start, stress)`` for these draw indices."""
         run = self.runs[0] if run is None else run
         columns = self.run_draws(self.sample(indices), indices, run)
-        return columns, self.inputs(columns, indices, run.scenario, run.n, run.d_hat)
+        return columns, self.inputs(columns, indices, run.scenario, run)
 
     def run_draws(self, columns: dict, indices, run: _Run) -> dict:
-        """Sampled columns as ``run``'s variant sees them: its ``p`` in the ``p`` column and its ``[stress]``
-        overrides drawn (``jaxdelay.study.sampler.compiled_overrides``); the rest common to every variant."""
+        """Sampled columns as ``run``'s variant sees them: its ``p`` in the ``p`` column and its ``P0`` and
+        ``[stress]`` overrides drawn (``jaxdelay.study.sampler.compiled_overrides``); the rest common to every
+        variant."""
         if run.p is not None:
             p = columns["d"] if run.p == "d" else np.full_like(columns["p"], run.p)
             columns = {**columns, "p": np.asarray(p, columns["p"].dtype)}
-        if run.stress:
-            drawn = compiled_overrides(self.spec.seed, run.stress)(jnp.asarray(indices, jnp.int64))
+        if run.sampled:
+            drawn = compiled_overrides(self.spec.seed, run.sampled)(jnp.asarray(indices, jnp.int64))
             columns = {**columns, **jax.device_get(drawn)}
         return columns
 
-    def inputs(self, columns: dict, indices, scenario: Scenario, n: int | None = None, d_hat=None):
+    def inputs(self, columns: dict, indices, scenario: Scenario, run: _Run | None = None):
         """The kernel's padded inputs ``(params, start, stress)`` for sampled columns, for ``scenario``'s kernel
-        (``stress`` is None when it needs none); ``n`` and ``d_hat`` default to the spec's."""
-        n = self.runs[0].n if n is None else n
-        params, start = draw_inputs(columns, n=n, rls=scenario.options.rls, theta0=self.theta0)
-        d_hat = self.runs[0].d_hat if d_hat is None else d_hat
-        stress = self.stress_params(columns, indices, d_hat) if scenario.needs_stress_params else None
+        (``stress`` is None when it needs none), with ``run``'s width, ``d_hat`` and initial estimate (default
+        the first kernel's)."""
+        run = self.runs[0] if run is None else run
+        params, start = draw_inputs(columns, n=run.n, rls=scenario.options.rls, theta0=run.theta0)
+        stress = self.stress_params(columns, indices, run.d_hat) if scenario.needs_stress_params else None
         return params, start, stress
 
     def run(self, indices: np.ndarray) -> dict[str, np.ndarray]:
@@ -212,7 +213,7 @@ class Engine:
         (default the first), whose variant's overrides replace their columns (``run_draws``)."""
         run = self.runs[0] if run is None else run
         columns = self.run_draws(columns, indices, run)
-        inputs = self.inputs(columns, indices, run.scenario, run.n, run.d_hat)
+        inputs = self.inputs(columns, indices, run.scenario, run)
         metric_columns = jax.device_get(run.metrics(*inputs))
         metric_columns["settle_time"] = settle_time(metric_columns["settle_step"], self.spec.T)
         if self.labels_assumptions:
@@ -239,7 +240,7 @@ class Engine:
             columns, (params, start, stress) = self.draws(indices[padded], run)  # sampled once for every re-run
             reruns = [run.metrics(params, start._replace(x0=start.x0 * (1.0 + X0_NUDGE)), stress)]
             if run.other_rls is not None:
-                other = self.inputs(columns, indices[padded], run.other_rls, run.n, run.d_hat)
+                other = self.inputs(columns, indices[padded], run.other_rls, run)
                 reruns.append(run.metrics_other_rls(*other))
             for rerun in reruns:
                 outcome = jax.device_get(rerun["outcome"])[: chosen.size]
@@ -268,7 +269,8 @@ class Engine:
         if "delay_change_step" in c:
             values["change_step"] = c["delay_change_step"]
         if "noise_std" in c:
-            values["noise_key"] = noise_keys(spec.seed, QUANTITY_ID["noise_stream"], indices)
+            streams = indices if spec.noise_draw is None else np.full(len(indices), spec.noise_draw)
+            values["noise_key"] = noise_keys(spec.seed, QUANTITY_ID["noise_stream"], streams)
         return stress_params(len(indices), **values)
 
 

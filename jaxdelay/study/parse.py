@@ -17,7 +17,7 @@ from types import MappingProxyType
 from typing import NamedTuple
 
 from jaxdelay import _validate
-from jaxdelay.model.config import check_nominal
+from jaxdelay.model.config import NominalTheta0, check_nominal
 from jaxdelay.model.plant import delay_bound_steps
 from jaxdelay.options import CONTROLLERS, NUMBER_OPTIONS, Options, Scenario, number_option
 from jaxdelay.study.schema import (
@@ -36,6 +36,7 @@ from jaxdelay.study.schema import (
 )
 
 __all__ = [
+    "MAX_DELAY",
     "MAX_P",
     "MAX_STEPS",
     "MAX_VARIANTS",
@@ -64,29 +65,45 @@ MAX_P = 1000
 MAX_STEPS = 10**8
 #: The most [[variants]] one spec may list (each compiles its own kernel).
 MAX_VARIANTS = 32
+#: The longest plant delay, in steps: a delay past the longest horizon never reaches the plant, which keeps its
+#: last d + 2 inputs (``SweepSpec.history_length``). Checked before any delay in steps is cast to int64, which
+#: wraps past 2^63: tau = 0.45 at T = 1e-300 is 4.5e299 steps.
+MAX_DELAY = MAX_STEPS
 
 
 def number(key: str, value, what: str = "a finite real number") -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{key} must be {what}, got {value!r}")
+        raise ValueError(f"{key} must be {what}, got {_validate.shown(value)}")
     try:
         x = float(value)
     except OverflowError:
         x = math.inf
     if not math.isfinite(x):
-        raise ValueError(f"{key} must be {what}, got {value!r}")
+        raise ValueError(f"{key} must be {what}, got {_validate.shown(value)}")
     return x
 
 
 def whole(key: str, value, lo: int | None = None, hi: int | None = None) -> int:
+    """``value`` as an int in ``[lo, hi]`` (default ``[-MAX_WHOLE, MAX_WHOLE]``).
+
+    An integer is taken exactly, never through float64, whose whole numbers thin out past ``2^53``: a seed of
+    ``2^53 + 1`` stays ``2^53 + 1`` (rounded, it would run, and resume, as the seed ``2^53``). A float must be
+    whole, and beyond ``2^53`` it is refused: it no longer says which whole number was written.
+    """
     if lo is None:
         what = "a whole number"
     else:
         what = f"a whole number >= {lo}" if hi is None else f"a whole number in [{lo}, {hi}]"
-    x = number(key, value, what)
     lo_, hi_ = (-MAX_WHOLE if lo is None else lo), (MAX_WHOLE if hi is None else hi)
+    exact = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    x = int(value) if exact else number(key, value, what)
     if x != math.floor(x) or not lo_ <= x <= hi_:
-        raise ValueError(f"{key} must be {what}, got {value!r}")
+        raise ValueError(f"{key} must be {what}, got {_validate.shown(value)}")
+    if not exact and abs(x) > MAX_WHOLE:
+        raise ValueError(
+            f"{key} must be {what} written as an integer (no decimal point or exponent): {_validate.shown(value)} is a "
+            "float, and floats are whole numbers exactly only up to 2^53"
+        )
     return int(x)
 
 
@@ -95,7 +112,7 @@ def table(key: str, value) -> Mapping:
     if value is None:
         return {}
     if not isinstance(value, Mapping):
-        raise ValueError(f"{key or 'the spec'} must be a table (mapping), got {value!r}")
+        raise ValueError(f"{key or 'the spec'} must be a table (mapping), got {_validate.shown(value)}")
     allowed = SECTION_KEYS[key]
     for name in value:
         if name not in allowed:
@@ -106,7 +123,7 @@ def table(key: str, value) -> Mapping:
 
 def _list(key: str, value) -> Sequence:
     if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
-        raise ValueError(f"{key} must be a list, got {value!r}")
+        raise ValueError(f"{key} must be a list, got {_validate.shown(value)}")
     return value
 
 
@@ -117,7 +134,7 @@ def parse_quantity(q: Quantity, key: str, value) -> Distribution:
         allowed = ("integers", "choice") if q.integer else DISTRIBUTION_KINDS
         if len(value) != 1 or next(iter(value)) not in allowed:
             kinds = " or ".join(f"{{ {k} = [...] }}" for k in allowed)
-            raise ValueError(f"{key} must be a {'whole ' * q.integer}number or {kinds}, got {value!r}")
+            raise ValueError(f"{key} must be a {'whole ' * q.integer}number or {kinds}, got {_validate.shown(value)}")
         kind, params = next(iter(value.items()))
         params = _list(key, params)
         if kind == "choice":
@@ -126,7 +143,7 @@ def parse_quantity(q: Quantity, key: str, value) -> Distribution:
             params = tuple(number_(key, v) for v in params)
         else:
             if len(params) != 2:
-                raise ValueError(f"{key}: {kind} takes [lo, hi], got {list(params)!r}")
+                raise ValueError(f"{key}: {kind} takes [lo, hi], got {_validate.shown(list(params))}")
             bound = whole if kind == "integers" else number
             lo, hi = bound(key, params[0]), bound(key, params[1])
             if lo > hi or (lo == hi and kind != "integers"):
@@ -140,7 +157,7 @@ def parse_quantity(q: Quantity, key: str, value) -> Distribution:
         dist = Distribution("fixed", (number_(key, value),), q.integer)
     lo, hi, reached = dist.bounds()
     if not q.support.admits(lo, hi, reached):
-        raise ValueError(f"{key} must be {q.support.text}, got {value!r}")
+        raise ValueError(f"{key} must be {q.support.text}, got {_validate.shown(value)}")
     return dist
 
 
@@ -150,7 +167,9 @@ def _parse_axis(name: str, values) -> Distribution:
     if not values:
         raise ValueError(f"{key} must list at least one value, got []")
     if any(isinstance(v, Mapping) for v in values):
-        raise ValueError(f"{key} must list fixed values (a grid axis takes no distributions), got {values!r}")
+        raise ValueError(
+            f"{key} must list fixed values (a grid axis takes no distributions), got {_validate.shown(values)}"
+        )
     fixed = [parse_quantity(QUANTITIES[name], key, v) for v in values]
     return Distribution("choice", tuple(f.params[0] for f in fixed), QUANTITIES[name].integer)
 
@@ -229,6 +248,9 @@ def _delay_bound(draws: Draws, regulator: Mapping, form: str, T: float) -> float
     tau_p = number("regulator.tau_p", regulator["tau_p"], "a fixed number >= 0")
     if tau_p < 0:
         raise ValueError(f"regulator.tau_p must be a fixed number >= 0, got {tau_p!r}")
+    steps = tau_p / T  # may be inf
+    if steps >= MAX_P + 1:  # refused before delay_bound_steps casts it to int64, which wraps past 2^63
+        raise ValueError(_p_too_large("regulator.tau_p", math.floor(steps) if steps < 2**63 else steps))
     p = int(delay_bound_steps(tau_p, T))
     draws.dists["p"] = Distribution("fixed", (p,), True)
     advice = "to study d > p set regulator.p instead"
@@ -248,27 +270,52 @@ def _delay_bound(draws: Draws, regulator: Mapping, form: str, T: float) -> float
     return tau_p
 
 
+def _p_too_large(where: str, p) -> str:
+    return (
+        f"{where}: the largest delay bound p = {p:.6g} exceeds {MAX_P}, the largest jaxdelay runs (each draw holds "
+        "two (p + 3) x (p + 3) matrices)"
+    )
+
+
+def _check_delay(where: str, steps: float) -> None:
+    """Refuse a largest delay of ``steps`` steps beyond ``MAX_DELAY``."""
+    if steps > MAX_DELAY:
+        raise ValueError(
+            f"{where}: the largest delay is {steps:.6g} steps, more than {MAX_DELAY}, the longest jaxdelay runs (a "
+            "delay past the longest horizon never reaches the plant)"
+        )
+
+
+def _check_delays(draws: Draws, T: float) -> None:
+    """The plant's largest delays in steps (``tau / T``, ``d``, ``d_after``) against ``MAX_DELAY``."""
+    for name in ("tau", "d", "d_after"):
+        if name in draws:
+            _check_delay(draws.where(name), draws.largest(name) / T if name == "tau" else draws.largest(name))
+
+
 def _theta0(draws: Draws, regulator: Mapping, T: float) -> list[float] | dict | None:
     """The canonical ``regulator.theta0``: absent, a list of ``p + 3`` numbers (a fixed p), or
     ``{"nominal": {"a": A, "b": B}}`` (``jaxdelay.model.config.NominalTheta0`` with the spec's T, any p)."""
     if "theta0" not in regulator:
         return None
     if isinstance(regulator["theta0"], Mapping):
-        return {"nominal": _nominal(regulator["theta0"], T)}
+        return {"nominal": _nominal("regulator.theta0", regulator["theta0"], T)}
     if draws.smallest("p") != draws.largest("p"):
         raise ValueError(
             f"regulator.theta0 needs a fixed p (one value, or regulator.tau_p), but {draws.where('p')} "
             f"ranges over {draws.smallest('p')}..{draws.largest('p')}"
         )
-    p = draws.largest("p")
-    theta0 = [number("regulator.theta0", v) for v in _list("regulator.theta0", regulator["theta0"])]
+    return _theta0_vector("regulator.theta0", regulator["theta0"], draws.largest("p"))
+
+
+def _theta0_vector(key: str, value, p: int) -> list[float]:
+    theta0 = [number(key, v) for v in _list(key, value)]
     if len(theta0) != p + 3:
-        raise ValueError(f"regulator.theta0 must have p + 3 = {p + 3} entries, got {len(theta0)}")
+        raise ValueError(f"{key} must have p + 3 = {p + 3} entries, got {len(theta0)}")
     return theta0
 
 
-def _nominal(value: Mapping, T: float) -> dict[str, float]:
-    key = "regulator.theta0"
+def _nominal(key: str, value: Mapping, T: float) -> dict[str, float]:
     if list(value) != ["nominal"] or not isinstance(value["nominal"], Mapping):
         raise ValueError(f"{key} must be a list of p + 3 numbers or {{ nominal = {{ a = A, b = B }} }}, got {value!r}")
     nominal = value["nominal"]
@@ -279,6 +326,14 @@ def _nominal(value: Mapping, T: float) -> dict[str, float]:
         )
     a, b, *_ = check_nominal(nominal["a"], nominal["b"], T, where=f"{key}.nominal")
     return {"a": a, "b": b}
+
+
+def initial_estimate(theta0, T: float) -> tuple[float, ...] | NominalTheta0 | None:
+    """The kernel's initial estimate for a canonical ``theta0`` (``_theta0``): a fixed vector, a
+    ``NominalTheta0`` with the spec's T, or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
+    if isinstance(theta0, Mapping):
+        return NominalTheta0(theta0["nominal"]["a"], theta0["nominal"]["b"], T)
+    return None if theta0 is None else tuple(theta0)
 
 
 def _controller(controller, d_hat, draws: Draws, form: str):
@@ -305,6 +360,18 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     if "drift" in draws and form != "continuous":
         raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
     return controller, d_hat
+
+
+def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
+    """``stress.noise_draw``: absent (each draw measures its own noise stream), or the draw index whose stream
+    every draw measures; it needs measurement noise (``stress.noise_std``)."""
+    if "noise_draw" not in stress:
+        return None
+    if "noise_std" not in draws:
+        raise ValueError(
+            "stress.noise_draw needs stress.noise_std: it chooses whose measurement-noise stream every draw sees"
+        )
+    return whole("stress.noise_draw", stress["noise_draw"], 0, MAX_DRAWS - 1)
 
 
 def _metrics(metrics: Mapping) -> dict:
@@ -400,7 +467,8 @@ class Variant(NamedTuple):
     scenario: Scenario  # the base spec's, with the variant's controller and regulator options
     d_hat: object  # fixed_delay_rls's assumed delay: "p", "d" (the draw's true delay) or a whole number
     p: object  # None (the draw's own p), "d" (the draw's true delay) or a whole number
-    stress: tuple = ()  # ((name, Distribution), ...): the [stress] quantities it samples otherwise
+    theta0: object = None  # its initial estimate (``initial_estimate``): the spec's unless it sets its own
+    sampled: tuple = ()  # ((name, Distribution), ...): P0 and the [stress] quantities it samples otherwise
 
 
 def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
@@ -419,29 +487,47 @@ def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
     return int(d_hat)
 
 
-def _variant_stress(key: str, entry: Mapping, draws: Draws) -> tuple:
-    """A variant's ``[stress]`` overrides, ``((name, Distribution), ...)`` in ``QUANTITIES`` order.
+def _variant_sampled(key: str, entry: Mapping, draws: Draws) -> tuple:
+    """A variant's ``P0`` and ``[stress]`` overrides, ``((name, Distribution), ...)`` in ``QUANTITIES`` order.
 
     Only a stress the spec itself has can be overridden: every variant then compiles the same stresses in
     (a value that means "off", such as ``noise_std = 0``, runs bitwise as the unstressed loop) and every
     variant's rows have the same columns. A grid axis cannot be overridden: it defines the draw's cell."""
     out = []
-    for name in (n for n in QUANTITIES if QUANTITIES[n].section == "stress" and n in entry):
-        where = f"{key}.{name}"
+    for name in (n for n in QUANTITIES if (QUANTITIES[n].section == "stress" or n == "P0") and n in entry):
+        where, spec_key = f"{key}.{name}", QUANTITIES[name].key
         if name in draws.axes:
-            raise ValueError(
-                f"{where}: stress.{name} is a grid axis (it defines the cells); a variant cannot change it"
-            )
+            raise ValueError(f"{where}: {spec_key} is a grid axis (it defines the cells); a variant cannot change it")
         if name not in draws.dists:
             raise ValueError(
-                f"{where}: the spec has no stress.{name} to override; set one in [stress] (a value that is off, such "
+                f"{where}: the spec has no {spec_key} to override; set one in [stress] (a value that is off, such "
                 "as noise_std = 0, drift = 0 or a delay_change_step past the horizon, runs as without it)"
             )
         out.append((name, parse_quantity(QUANTITIES[name], where, entry[name])))
+        if name == "d_after":
+            _check_delay(where, out[-1][1].bounds()[1])
     return tuple(out)
 
 
-def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tuple[list[dict], list[Variant]]:
+def _variant_theta0(key: str, value, draws: Draws, p, T: float) -> list[float] | dict:
+    """A variant's canonical ``theta0``: ``{ nominal = ... }`` (any p), or ``p + 3`` numbers for the one p it
+    runs with (its own whole number, or the spec's fixed p)."""
+    if isinstance(value, Mapping):
+        return {"nominal": _nominal(key, value, T)}
+    if p == "d" or (p is None and draws.smallest("p") != draws.largest("p")):
+        runs = (
+            'p = "d", the draw\'s own delay'
+            if p == "d"
+            else f"{draws.where('p')} ranging over {draws.smallest('p')}..{draws.largest('p')}"
+        )
+        raise ValueError(
+            f"{key} as a vector needs the variant's p fixed (a whole-number p, or a fixed p in the spec), but it "
+            f"runs with {runs}; give {{ nominal = {{ a = A, b = B }} }} instead"
+        )
+    return _theta0_vector(key, value, draws.largest("p") if p is None else p)
+
+
+def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0, T: float) -> tuple[list[dict], list[Variant]]:
     """Check a spec's ``[[variants]]``: ``(canonical tables, Variant s)``."""
     if isinstance(variants, (str, bytes, Mapping)) or not isinstance(variants, Sequence) or not variants:
         raise ValueError(f"variants must be a non-empty list of tables ([[variants]]), got {variants!r}")
@@ -469,9 +555,11 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
                 raise ValueError(
                     f'{key}.p must be "d" (the draw\'s true delay) or a whole number in [0, {MAX_P}], got {p!r}'
                 )
-        if p is not None and theta0 is not None and not isinstance(theta0, Mapping):
+        own_theta0 = None if "theta0" not in entry else _variant_theta0(f"{key}.theta0", entry["theta0"], draws, p, T)
+        if p is not None and own_theta0 is None and theta0 is not None and not isinstance(theta0, Mapping):
             raise ValueError(
-                f"{key}.p: a variant cannot change p with a fixed regulator.theta0 vector (it has p + 3 entries)"
+                f"{key}.p: a variant cannot change p with a fixed regulator.theta0 vector (it has p + 3 entries); "
+                f"give it a {key}.theta0 of its own"
             )
         controller = _validate.choice(f"{key}.controller", entry.get("controller", base.controller), CONTROLLERS)
         try:
@@ -488,8 +576,9 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
         }
         inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
         d_hat = _variant_d_hat(key, inherited, controller, draws, p)
-        stress = _variant_stress(key, entry, draws)
-        out.append(Variant(name, scenario, d_hat, p, stress))
+        sampled = _variant_sampled(key, entry, draws)
+        estimate = initial_estimate(theta0 if own_theta0 is None else own_theta0, T)
+        out.append(Variant(name, scenario, d_hat, p, estimate, sampled))
         canonical.append(
             {
                 k: v
@@ -499,7 +588,8 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0) -> tup
                     "d_hat": d_hat,
                     "p": p,
                     **changes,
-                    **{n: dist.to_value() for n, dist in stress},
+                    "theta0": own_theta0,
+                    **{n: dist.to_value() for n, dist in sampled},
                 }.items()
                 if v is not None
             }
@@ -541,14 +631,12 @@ def parse_spec(
         raise ValueError(
             f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows (need a * T < 709)"
         )
+    _check_delays(draws, T_)
     tau_p = _delay_bound(draws, regulator_, form, T_)  # first: with tau_p it sets p, which d_hat is checked against
     if draws.largest("p") > MAX_P:
-        raise ValueError(
-            f"{draws.where('p') if tau_p is None else 'regulator.tau_p'}: the largest delay bound p = "
-            f"{draws.largest('p')} exceeds {MAX_P}, the largest jaxdelay runs (each draw holds two (p + 3) x (p + 3) "
-            "matrices)"
-        )
+        raise ValueError(_p_too_large(draws.where("p") if tau_p is None else "regulator.tau_p", draws.largest("p")))
     controller_, d_hat_ = _controller(controller, d_hat, draws, form)
+    noise_draw = _noise_draw(stress_, draws)
     if "x0" not in draws:
         raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
     for name, default in REGULATOR_DEFAULTS.items():
@@ -599,10 +687,10 @@ def parse_spec(
     canonical.update(
         controller=None if controller_ == CONTROLLERS[0] else controller_,
         d_hat=d_hat_,
-        stress=section("stress") or None,
+        stress={**section("stress"), **({} if noise_draw is None else {"noise_draw": noise_draw})} or None,
         variants=None,
     )
     parsed_variants = ()
     if variants is not None:
-        canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0)
+        canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0, T_)
     return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants))

@@ -26,7 +26,7 @@ from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.study.compare import DEFAULT_METRIC, compare
 from jaxdelay.study.summary import SUMMARY_KEYS, Summary, summarize
 
-__all__ = ["Results", "load_results", "temporary_path"]
+__all__ = ["Results", "load_results", "temporary_path", "write_atomic"]
 
 _FORMAT = {"format": "jaxdelay.results", "version": 1}
 _RESERVED = ("__format__", "__spec__", "__metadata__", "__grid__")
@@ -538,29 +538,43 @@ def temporary_path(path) -> str:
 
 def _write_npz(path: str, arrays: dict) -> None:
     """Write ``arrays`` (name -> array or ``_Joined``) as an uncompressed ``.npz`` at ``path``, atomically."""
+
+    def fill(f) -> None:
+        # What np.savez writes (stored .npy members, zip64 so members may pass 4 GB), one member at a time.
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for name, value in arrays.items():
+                with zf.open(name + ".npy", "w", force_zip64=True) as member:
+                    if isinstance(value, _Joined):
+                        _write_joined(member, value)
+                    else:
+                        np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+    write_atomic(path, fill)
+
+
+def write_atomic(path, fill) -> None:
+    """Write the file ``path`` whole or not at all: ``fill(f)`` writes its bytes into a binary file object, a
+    temporary beside ``path`` (``temporary_path``) that is fsynced, renamed over ``path`` and its directory
+    fsynced, so a crash or an error leaves the old file or the new one, never a part. A failed write is an
+    ``OSError`` naming ``path``, not the temporary."""
     directory = os.path.dirname(os.path.abspath(path))
     tmp = temporary_path(path)
-    # os.open with O_EXCL, not mkstemp: the file gets the umask's usual mode rather than 0600.
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
+        # os.open with O_EXCL, not mkstemp: the file gets the umask's usual mode rather than 0600.
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         with os.fdopen(fd, "wb") as f:
-            # What np.savez writes (stored .npy members, zip64 so members may pass 4 GB), one member at a time.
-            with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-                for name, value in arrays.items():
-                    with zf.open(name + ".npy", "w", force_zip64=True) as member:
-                        if isinstance(value, _Joined):
-                            _write_joined(member, value)
-                        else:
-                            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            fill(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as err:
         try:
             os.unlink(tmp)
-        except FileNotFoundError:
+        except OSError:  # never created, or not removable (a sweep directory's next run removes it): the error is err
             pass
-        if isinstance(err, OSError) and err.errno is not None and err.filename is None:  # a write: say where
+        # A failed write names no file, and a failed create or rename names the temporary one, which the reader
+        # never asked for: say which file could not be written.
+        if isinstance(err, OSError) and err.errno is not None and err.filename in (None, tmp):
             raise OSError(err.errno, err.strerror, path) from err
         raise
     if os.name == "posix":  # make the rename itself durable; directories cannot be opened on Windows

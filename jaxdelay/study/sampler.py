@@ -72,7 +72,7 @@ def _sampled(draw_key, dists) -> dict:
 @functools.lru_cache(maxsize=64)
 def compiled_overrides(seed: int, dists: tuple):
     """Draw indices -> the quantities ``dists`` (``((name, Distribution), ...)``: a ``[[variants]]`` entry's
-    stress overrides), each from the subkey the full sampler gives it, so a variant's value of a quantity is
+    P0 and stress overrides), each from the subkey the full sampler gives it, so a variant's value of a quantity is
     the one a spec setting it so would draw; compiled, shared by equal arguments."""
     return jax.jit(jax.vmap(lambda i: _sampled(jax.random.fold_in(jax.random.key(seed), i), dists)))
 

@@ -128,9 +128,10 @@ SECTION_KEYS = {
         "stress",
         "variants",
     ),
-    "stress": STRESS_QUANTITIES,
-    # A [[variants]] table: a name and overrides of the controller, the regulator's static choices and the
-    # values of the spec's stresses.
+    # The sampled stresses, and ``noise_draw``: every draw measures the noise stream of that draw index.
+    "stress": (*STRESS_QUANTITIES, "noise_draw"),
+    # A [[variants]] table: a name and overrides of the controller, the regulator's static choices, its initial
+    # estimate and covariance and the values of the spec's stresses.
     "variants": (
         "name",
         "controller",
@@ -141,6 +142,8 @@ SECTION_KEYS = {
         "project_theta0",
         "forgetting",
         "hysteresis",
+        "theta0",
+        "P0",
         *STRESS_QUANTITIES,
     ),
     "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),

@@ -15,14 +15,18 @@ The pipeline, one function each:
   order), the model, and ``SALib.analyze.sobol`` with bootstrap intervals, for each output. The tests run
   the same function on the Ishigami function, whose indices are known.
 
-``sobol(spec, n)`` is all of it (``jaxdelay sobol CONFIG.toml`` on the command line). SALib is an optional
-extra: ``pip install 'jaxdelay[gsa]'``.
+``sobol(spec, n)`` is all of it (``jaxdelay sobol CONFIG.toml`` on the command line), after
+``check_resources(spec, n)``: the memory of ``n (D + 2)`` runs (the sweep's model, ``jaxdelay.study.resources``),
+the sample and SALib's bootstrap, checked against what the machine has before anything runs. SALib is an
+optional extra: ``pip install 'jaxdelay[gsa]'``.
 
 The outputs: ``failure`` (1 where the outcome is not converged) and ``log10_settle``, ``log10(1 + settle
 step)``. Saltelli's estimators need an output at every sample point, so a draw that does not converge has
-its settling step censored at the horizon ``n_steps``: read ``log10_settle``'s indices as those of the
-speed of convergence alone only when few draws are censored (the mean of ``failure`` is that fraction);
-where many are, they mix speed with failure, which ``failure``'s indices measure by themselves.
+its settling step censored at the horizon ``n_steps``, as the columns' declaration reads it
+(``jaxdelay.study.columns.censored_values``: a ``settle_step`` of -1 is ``n_steps``): read
+``log10_settle``'s indices as those of the speed of convergence alone only when few draws are censored (the
+mean of ``failure`` is that fraction); where many are, they mix speed with failure, which ``failure``'s
+indices measure by themselves.
 """
 
 from __future__ import annotations
@@ -35,18 +39,24 @@ import numpy as np
 
 from jaxdelay import _validate
 from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study import resources
+from jaxdelay.study.columns import censored_values
 from jaxdelay.study.devices import check_positive_int, local_devices
 from jaxdelay.study.engine import Engine
 from jaxdelay.study.sampler import compiled_given
+from jaxdelay.study.schema import MAX_DRAWS
 from jaxdelay.study.spec import SweepSpec
 from jaxdelay.study.sweep import default_chunk_size
+from jaxdelay.study.warnings import StudyWarning, sobol_warnings
 
 __all__ = [
     "CONF_LEVEL",
     "RESAMPLES",
     "SPEC_OUTPUTS",
     "SobolResult",
+    "SALIB_ARRAYS",
     "analyze",
+    "check_resources",
     "draws_from_sample",
     "problem",
     "run_values",
@@ -57,6 +67,9 @@ __all__ = [
 #: Bootstrap resamples of each index, and the level of its interval (SALib's defaults).
 RESAMPLES = 100
 CONF_LEVEL = 0.95
+#: SALib's analysis of one output holds about this many arrays of ``n x RESAMPLES`` float64s at its peak (the
+#: bootstrap's indices and the resampled outputs; measured 8.1 at n = 2^16 and 2^18 with 3 and 8 factors).
+SALIB_ARRAYS = 8.2
 _CONVERGED = OUTCOMES.index("converged")
 
 
@@ -65,7 +78,7 @@ def _failure(columns: dict, spec: SweepSpec) -> np.ndarray:
 
 
 def _log10_settle(columns: dict, spec: SweepSpec) -> np.ndarray:
-    settle = np.where(columns["outcome"] == _CONVERGED, columns["settle_step"], spec.n_steps)
+    settle, _ = censored_values(columns, "settle_step", n_steps=spec.n_steps)  # defined on every draw
     return np.log10(1.0 + settle)
 
 
@@ -165,9 +178,7 @@ def run_values(spec: SweepSpec, draws: dict[str, np.ndarray], *, devices=None, c
         inside = np.isin(v, dist.params) if dist.kind == "choice" else np.isfinite(v) & (v >= lo) & (v <= hi)
         if not np.all(inside):
             raise ValueError(f"draws[{name!r}] must lie in the spec's {dist.to_value()}, got {v[~inside][0].item()!r}")
-    devices_ = local_devices(devices)
-    chunk_size = default_chunk_size(n_draws, len(devices_)) if chunk_size is None else chunk_size
-    engine = Engine(spec, check_positive_int("chunk_size", chunk_size), devices_)
+    engine = _engine(spec, n_draws, devices, chunk_size)
     given = compiled_given(spec)
     parts = []
     for first in range(0, n_draws, engine.call_size):
@@ -178,6 +189,31 @@ def run_values(spec: SweepSpec, draws: dict[str, np.ndarray], *, devices=None, c
         computed = engine.run_columns(columns, padded)
         parts.append({name: column[: indices.size] for name, column in computed.items()})
     return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
+
+
+def _engine(spec: SweepSpec, n_draws: int, devices, chunk_size) -> Engine:
+    """The engine ``run_values`` runs ``n_draws`` draws with."""
+    devices_ = local_devices(devices)
+    chunk_size = default_chunk_size(n_draws, len(devices_)) if chunk_size is None else chunk_size
+    return Engine(spec, check_positive_int("chunk_size", chunk_size), devices_)
+
+
+def check_resources(spec: SweepSpec, n: int, *, devices=None, chunk_size=None) -> None:
+    """Refuse (``ValueError``, one line with the estimate, before anything runs) ``n`` base samples of ``spec``
+    that this machine cannot hold: the ``n (D + 2)`` runs (``jaxdelay.study.resources.check_resources``, as a
+    sweep of them in memory), the sample and its outputs, and SALib's bootstrap (``SALIB_ARRAYS``); or that are
+    more than ``MAX_DRAWS`` runs (each run's draw index goes into its noise key as a uint32)."""
+    names = _check_spec(spec)
+    _check_n(n)
+    n_runs = n * (len(names) + 2)
+    if n_runs > MAX_DRAWS:
+        raise ValueError(f"n = {n} gives n (D + 2) = {n_runs} runs of {len(names)} factors, more than {MAX_DRAWS}")
+    engine = _engine(spec, n_runs, devices, chunk_size)
+    extra = {
+        "the sample and its outputs": n_runs * 8 * (2 * len(names) + 2) + n_runs * resources.row_bytes(spec),
+        "SALib's bootstrap": int(SALIB_ARRAYS * n * RESAMPLES * 8),
+    }
+    resources.check_resources(spec, engine, n_runs, 1, extra=extra, task=f"the Sobol' sample of {n_runs} runs")
 
 
 def spec_model(spec: SweepSpec, *, devices=None, chunk_size=None) -> Callable[[np.ndarray], dict[str, np.ndarray]]:
@@ -208,6 +244,8 @@ class SobolResult:
         means: ``{output: mean over the runs}`` (for ``failure``, the failure rate, which is also the
             fraction of runs whose ``log10_settle`` is censored).
         outputs: ``{output: what it is}``.
+        warnings: ``StudyWarning`` s about the indices (``jaxdelay.study.warnings.sobol_warnings``: a
+            ``failure`` output with too few failures, or successes, for its indices to mean anything).
     """
 
     names: tuple[str, ...]
@@ -218,6 +256,7 @@ class SobolResult:
     constant: dict
     means: dict
     outputs: dict
+    warnings: tuple[StudyWarning, ...] = ()
 
     def to_dict(self) -> dict:
         """A JSON-able dict (lists of floats)."""
@@ -232,6 +271,7 @@ class SobolResult:
             "constant": {k: float(v) for k, v in self.constant.items()},
             "means": {k: float(v) for k, v in self.means.items()},
             "outputs": dict(self.outputs),
+            "warnings": [w._asdict() for w in self.warnings],
         }
 
     def table(self) -> str:
@@ -256,6 +296,11 @@ class SobolResult:
         return "\n".join(lines)
 
 
+def _check_n(n) -> None:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 4 or n & (n - 1):
+        raise ValueError(f"n must be a power of 2 >= 4 (the Sobol' sequence's balance needs one), got {n!r}")
+
+
 def analyze(
     problem: dict,
     model: Callable[[np.ndarray], dict[str, np.ndarray]],
@@ -274,11 +319,10 @@ def analyze(
         outputs: ``{output: description}`` for the table (default: the output names).
 
     Returns:
-        ``SobolResult``. Non-finite outputs are a ``ValueError`` (a model's outputs are data: it must
-        classify failures, never return NaN).
+        ``SobolResult``, with ``sobol_warnings`` of an output named ``failure``. Non-finite outputs are a
+        ``ValueError`` (a model's outputs are data: it must classify failures, never return NaN).
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 4 or n & (n - 1):
-        raise ValueError(f"n must be a power of 2 >= 4 (the Sobol' sequence's balance needs one), got {n!r}")
+    _check_n(n)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
     sample_sobol, analyze_sobol = _salib()
@@ -307,6 +351,7 @@ def analyze(
         constant=constant,
         means=means,
         outputs=outputs or {out: out for out in results},
+        warnings=tuple(sobol_warnings(int(X.shape[0]), means["failure"])) if "failure" in means else (),
     )
 
 
@@ -315,8 +360,10 @@ def sobol(spec: SweepSpec, n: int = 1024, *, seed: int | None = None, devices=No
 
     ``n`` is SALib's base sample size (a power of 2; ``n (D + 2)`` runs of ``spec.n_steps`` steps for ``D``
     random quantities; the spec's ``n_draws`` is not used); ``seed`` defaults to the spec's. A spec with a
-    ``[grid]`` or ``[sensitivity]``, or without a random quantity, is a ``ValueError``.
+    ``[grid]`` or ``[sensitivity]``, or without a random quantity, and a sample this machine cannot hold
+    (``check_resources``) are a ``ValueError``, before anything runs.
     """
+    check_resources(spec, n, devices=devices, chunk_size=chunk_size)
     return analyze(
         problem(spec),
         spec_model(spec, devices=devices, chunk_size=chunk_size),

@@ -59,7 +59,9 @@ Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresse
     ``fixed_delay_rls`` only, ``d_hat = "p"`` (default: each draw's p), ``"d"`` (each draw's true delay:
     the known-delay adaptive regulator) or a whole number in ``[0, smallest p]``. ``[stress]`` takes
     sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt, continuous form only),
-    ``delay_change_step`` and ``d_after`` (whole, together). A stress that is
+    ``delay_change_step`` and ``d_after`` (whole, together); and, fixed, ``noise_draw`` (a draw index, with
+    ``noise_std``): every draw then measures the noise stream of that draw instead of its own, so that a
+    single-draw spec replays the noise a draw of another spec saw (the falsifier's shrinking). A stress that is
     absent is off and not compiled in. Like the other quantities they may be grid axes. Every controller
     runs with every stress, ``[sensitivity]`` and the regulator options it has: ``projection`` is the
     paper's regulator's alone, ``rls`` also ``fixed_delay_rls``'s (``jaxdelay.options.CONTROLLER_OPTIONS``);
@@ -68,17 +70,28 @@ Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresse
 Variants on common draws
     ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of
     ``controller``, ``d_hat`` (as above), ``p`` (``"d"``: the regulator told each draw's true delay, or a
-    whole number), the regulator options ``projection``, ``rls``, ``project_theta0`` and the values of the
+    whole number), the regulator options ``projection``, ``rls``, ``project_theta0``, the initial estimate
+    ``theta0`` and covariance ``P0`` (in the forms ``[regulator]`` takes: ``theta0`` as ``{ nominal = ... }``
+    for any p, or ``p + 3`` numbers for the one p the variant runs with, its own whole-number ``p`` or the
+    spec's fixed p; ``P0`` a number or a distribution, not where it is a grid axis) and the values of the
     spec's ``[stress]`` quantities (numbers or distributions; only a stress the spec has, and not a grid
     axis: every variant compiles the same stresses, and ``noise_std = 0`` in ``[stress]`` is off for the
-    variants that keep it); what a variant does not override is the spec's. Every draw runs under every
-    variant with the same sampled plant, x0 and noise stream (common random numbers; an overridden stress
-    quantity is drawn from the subkey the spec's own would use); the results have one row per draw and
-    variant, with a ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw.
-    The ``p`` column holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each
-    variant compiles one kernel; with ``[sensitivity]`` each variant re-runs its own checked rows. Not with
-    kept trajectories (not implemented). ``variant_spec(name)`` is one variant as a spec of its own (for
-    the falsifier, the worst-case search and Sobol' indices, which refuse ``[[variants]]``).
+    variants that keep it); what a variant does not override is the spec's (a variant that changes ``p``
+    under the spec's ``theta0`` vector gives its own). Every draw runs under every variant with the same
+    sampled plant, x0 and noise stream (common random numbers; an overridden ``P0`` or stress quantity is
+    drawn from the subkey the spec's own would use), so paired draws compare initial estimates; the results
+    have one row per draw and variant, with a ``variant`` column indexing ``SweepSpec.variant_names``,
+    ordered by variant, then draw. The ``p`` column holds the bound the variant's regulator was given;
+    ``cell`` stays the draw's cell. Each variant compiles one kernel; with ``[sensitivity]`` each variant
+    re-runs its own checked rows. Not with kept trajectories (not implemented). ``variant_spec(name)`` is one
+    variant as a spec of its own (for the falsifier, the worst-case search and Sobol' indices, which refuse
+    ``[[variants]]``).
+
+Deriving and writing specs
+    ``spec.evolve({"plant.a": 1.0, "regulator.tau_p": None}, n_draws=1, grid=None)`` is a spec derived from
+    another: its canonical form with the named (dotted) keys set or removed, everything else carried, checked
+    anew. Every place in the package that makes a spec from a spec goes through it. ``spec.to_toml()`` writes
+    every table the spec has; ``SweepSpec.from_toml_text(spec.to_toml()) == spec`` for every spec.
 
 Reproducibility
     Draw ``i`` uses only ``draw_key = fold_in(key(seed), i)``, and each random quantity its own
@@ -99,12 +112,14 @@ from importlib import resources
 
 import jax
 import jax.numpy as jnp
+import tomli_w
 
 from jaxdelay.model.config import NominalTheta0
 from jaxdelay.model.plant import delay_bound_steps
 from jaxdelay.options import Options, Scenario
-from jaxdelay.study.parse import Draws, freeze, parse_spec, table, thaw
+from jaxdelay.study.parse import Draws, freeze, initial_estimate, parse_spec, table, thaw
 from jaxdelay.study.sampler import compiled_sampler
+from jaxdelay.study.schema import QUANTITIES
 
 __all__ = ["DEFAULT_SPEC_TOML", "SweepSpec", "default_spec"]
 
@@ -154,13 +169,20 @@ class SweepSpec:
 
     @classmethod
     def from_toml_text(cls, text: str, name: str = "<string>") -> SweepSpec:
-        """A spec from TOML text; errors (syntax or content) are ValueErrors prefixed with ``name``."""
+        """A spec from TOML text; errors (syntax or content) are ValueErrors prefixed with ``name``.
+
+        Tables or arrays nested thousands deep make the TOML parser and the checks recurse past Python's limit;
+        no spec nests more than a few levels, so that too is a ``ValueError``, not a ``RecursionError``."""
         try:
             data = tomllib.loads(text)
+            return cls.from_dict(data)
         except tomllib.TOMLDecodeError as err:
             raise ValueError(f"{name}: invalid TOML: {err}") from err
-        try:
-            return cls.from_dict(data)
+        except RecursionError:
+            raise ValueError(
+                f"{name}: nested too deeply to read (tables or arrays nested thousands deep); a sweep spec nests "
+                "at most a few levels"
+            ) from None
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from err
 
@@ -174,9 +196,56 @@ class SweepSpec:
             raise ValueError(f"cannot read the sweep spec {path}: {err}") from err
         return cls.from_toml_text(text, str(path))
 
+    def evolve(self, changes: Mapping[str, object] | None = None, /, **fields) -> SweepSpec:
+        """The spec derived from this one by setting keys of its canonical form (``to_dict``), validated anew.
+
+        Every key is a dotted path into the nested structure of the TOML file: a top-level field
+        (``n_draws``, ``grid``, ``controller``) or a key of a table (``plant.a``, ``regulator.theta0``,
+        ``stress.noise_std``, ``grid.replicates``); ``changes`` takes the dotted ones, ``fields`` top-level
+        ones as keywords (``spec.evolve({"plant.a": 1.0, "regulator.tau_p": None}, n_draws=1, grid=None)``).
+        A value replaces whatever is at its key (a mapping replaces that table whole); ``None`` removes the
+        key (an absent key stays absent). A key whose table is absent creates the table. Keys are applied in
+        order, ``changes`` first. What is not named is carried as it is: the controller, ``d_hat``, every
+        regulator option, ``theta0``, ``[stress]``, ``[metrics]``, ``[sensitivity]``, the grid and the
+        variants; with a grid, ``n_draws`` follows from it (cells times replicates) unless given. This is the
+        one way the package derives a spec from another (the falsifier's fixed-value specs, ``sample_region``,
+        ``variant_spec``): a spec edited by copying chosen fields loses the others.
+
+        Raises:
+            ValueError: a key that is not a string, one named twice, one whose path runs through a value that
+                is not a table (naming the key), or anything ``from_dict`` rejects in the result (naming its
+                dotted key).
+        """
+        changes = dict(changes or {})
+        twice = sorted(set(changes) & set(fields))
+        if twice:
+            raise ValueError(f"{twice[0]} is given twice, in changes and as a keyword")
+        data = self.to_dict()
+        if self.grid is not None:  # derived from the grid, which the changes may change
+            del data["n_draws"]
+        for key, value in {**changes, **fields}.items():
+            if not isinstance(key, str) or not key:
+                raise ValueError(f"a key to change must be a dotted name such as 'plant.a', got {key!r}")
+            *path, last = key.split(".")
+            where = data
+            for depth, name in enumerate(path):
+                if where.get(name) is None:
+                    if value is None:
+                        break
+                    where[name] = {}
+                where = where[name]
+                if not isinstance(where, dict):
+                    raise ValueError(f"{key}: {'.'.join(path[: depth + 1])} is {where!r}, not a table")
+            else:
+                if value is None:
+                    where.pop(last, None)
+                else:
+                    where[last] = thaw(value)
+        return SweepSpec.from_dict(data)
+
     def replace(self, **changes) -> SweepSpec:
-        """A copy with top-level fields replaced (``spec.replace(seed=1)``), validated anew."""
-        return dataclasses.replace(self, **changes)
+        """A copy with top-level fields replaced (``spec.replace(seed=1)``): ``evolve`` with keywords."""
+        return self.evolve(**changes)
 
     # -- canonical form -----------------------------------------------------------------------------
 
@@ -184,6 +253,12 @@ class SweepSpec:
         """The canonical, fully-defaulted, JSON-serialisable nested dict; ``from_dict`` round-trips it."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return {name: thaw(value) for name, value in fields.items() if value is not None}
+
+    def to_toml(self) -> str:
+        """The spec as TOML text (every table it has, the grid's axes in order; tomli-w's writer: floats as
+        their exact repr, booleans as true / false, strings escaped as TOML requires), which
+        ``from_toml_text`` reads back to an equal spec (the same fingerprint)."""
+        return tomli_w.dumps(self.to_dict())
 
     def fingerprint(self) -> str:
         """sha256 hex of the canonical JSON (sorted keys). Sorting loses the order of the grid axes, which
@@ -252,10 +327,7 @@ class SweepSpec:
     def theta0(self) -> tuple[float, ...] | NominalTheta0 | None:
         """The initial estimate: a fixed vector, a ``NominalTheta0`` (``regulator.theta0 = { nominal = {...} }``
         with the spec's T), or None for the paper's ``[0.1, 0.4, ..., 0.4]``."""
-        theta0 = self.regulator.get("theta0")
-        if isinstance(theta0, Mapping):
-            return NominalTheta0(theta0["nominal"]["a"], theta0["nominal"]["b"], self.T)
-        return theta0
+        return initial_estimate(self.regulator.get("theta0"), self.T)
 
     @property
     def scenario(self) -> Scenario:
@@ -277,8 +349,8 @@ class SweepSpec:
 
     def variant_spec(self, name: str) -> SweepSpec:
         """The spec without ``[[variants]]`` that runs variant ``name`` alone: the same draws with its
-        controller, ``d_hat``, regulator options and ``[stress]`` values, and a whole-number ``p`` as
-        ``regulator.p``; the sweep of it gives that variant's rows of this spec's sweep.
+        controller, ``d_hat``, regulator options, ``theta0``, ``P0`` and ``[stress]`` values, and a whole-number
+        ``p`` as ``regulator.p``; the sweep of it gives that variant's rows of this spec's sweep.
 
         ``ValueError`` for a name the spec does not list, and for a variant whose bound is the draw's own
         delay (``p = "d"``) or that changes ``p`` where ``p`` is a grid axis: no spec without variants says so.
@@ -291,19 +363,13 @@ class SweepSpec:
             raise ValueError(
                 f"variant {name!r} has {why}: only a sweep with [[variants]] runs it; choose another variant"
             )
-        fields = self.to_dict()
-        del fields["variants"]
-        fields["controller"] = variant.pop("controller")
-        fields.pop("d_hat", None)
-        if "d_hat" in variant:
-            fields["d_hat"] = variant.pop("d_hat")
-        if "p" in variant:
-            fields["regulator"].pop("tau_p", None)
-            fields["regulator"]["p"] = variant.pop("p")
         del variant["name"]
-        for key, value in variant.items():  # the regulator options and the stress values it overrides
-            fields["stress" if key in fields.get("stress", {}) else "regulator"][key] = value
-        return SweepSpec.from_dict(fields)
+        changes = {"variants": None, "controller": variant.pop("controller"), "d_hat": variant.pop("d_hat", None)}
+        if "p" in variant:
+            changes["regulator.tau_p"] = None
+        # The rest are the regulator options, theta0, P0 and the stress values it overrides, each at its own key.
+        changes.update({QUANTITIES[k].key if k in QUANTITIES else f"regulator.{k}": v for k, v in variant.items()})
+        return self.evolve(changes)
 
     @property
     def variant_names(self) -> tuple[str, ...]:
@@ -314,13 +380,19 @@ class SweepSpec:
     def history_length(self) -> int:
         """Past inputs the plant keeps: the largest delay before and after a change (in any variant), plus 2."""
         after = [int(self.sources.largest("d_after"))] if "d_after" in self.sources else []
-        after += [int(dist.bounds()[1]) for v in self.parsed_variants for name, dist in v.stress if name == "d_after"]
+        after += [int(dist.bounds()[1]) for v in self.parsed_variants for name, dist in v.sampled if name == "d_after"]
         return max([self.d_max, *after]) + 2
 
     @property
     def options(self) -> Options:
         """The regulator's static kernel choices (``projection``, ``rls``)."""
         return self.scenario.options
+
+    @property
+    def noise_draw(self) -> int | None:
+        """``stress.noise_draw``: the draw index whose measurement-noise stream every draw sees, or None (each
+        draw its own)."""
+        return None if self.stress is None else self.stress.get("noise_draw")
 
     @property
     def sensitivity_threshold(self) -> float | None:

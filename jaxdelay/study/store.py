@@ -9,6 +9,7 @@ Layout (``out`` given to ``run_sweep``)::
     out/results.npz             every draw, once the sweep is complete (one process)
     out/shard_001.npz           one process's draws, in a multi-process run (``merge`` joins them)
     out/sweep.001.lock          process 1's own lock in a multi-process run
+    out/*.png                   the figures ``jaxdelay sweep`` draws from the results (``figure_files``)
 
 What is promised, and how (tests/test_faults.py tries each):
 
@@ -18,10 +19,17 @@ What is promised, and how (tests/test_faults.py tries each):
   holder's pid and host. The operating system releases the lock of a killed process, so a crash never leaves
   the directory blocked. ``flock`` locks are local to a machine, except on file systems that map them to
   their own locks (NFS since Linux 2.6.12).
-* **Nothing it did not write is overwritten.** A directory without a manifest that holds results, shards or
-  chunks is refused; the manifest is written whole under a temporary name and linked into place (a link fails
-  if the name exists; renamed where the file system has no hard links), so it never exists half written,
-  which processes 1.. of a multi-process run would read.
+* **Nothing it did not write is overwritten.** A directory without a manifest must hold nothing but what a
+  sweep that stopped before writing its manifest leaves (its lock files, a temporary manifest, an empty
+  ``chunks/``); anything else, a figure or a note of the user's, is named and refused, before the lock file is
+  created (``foreign_files``). A lock file holds nothing but its holder's record, so one with other content is
+  not ours and is refused, never truncated. The manifest is written whole under a temporary name and linked
+  into place (a link fails if the name exists; renamed where the file system has no hard links), so it never
+  exists half written, which processes 1.. of a multi-process run would read.
+* **An overwrite removes only what a sweep wrote.** ``overwrite=True`` on a directory holding a sweep removes,
+  under the lock, its manifest, chunks, results, shards, figures and their temporary files, and nothing else:
+  a directory holding anything besides them is refused, naming it, before anything is removed. The manifest
+  goes last, so an overwrite cut short leaves a directory that can still be overwritten.
 * **Verified chunks.** A chunk file is written to a temporary file, fsynced and renamed, so after a SIGKILL
   each chunk is complete or absent. It records the sha256 of every array it holds (the list of arrays
   with them); a chunk that cannot be read, or whose arrays differ from the record, or that belongs to another
@@ -58,6 +66,8 @@ __all__ = [
     "SweepDirectory",
     "array_hashes",
     "chunk_path",
+    "figure_files",
+    "foreign_files",
     "hash_sources",
     "lock_directory",
     "manifest_defaults",
@@ -72,6 +82,10 @@ LOCK = "sweep.lock"
 _MANIFEST_FORMAT = "jaxdelay.sweep"
 _MANIFEST_WAIT_S = 120  # how long processes 1.. wait for process 0 to create the manifest
 _CHUNK_DIR = "chunks"
+#: What a lock file may hold: nothing, or the record of its holder (``_take``), which a killed holder leaves.
+_LOCK_RECORD = re.compile(rb"(pid \d+ on [^\n]*\n)?")
+_LOCK_NAME = re.compile(r"sweep(\.\d{3})?\.lock")
+_MAX_LOCK_RECORD = 4096
 _PACKAGE = Path(__file__).resolve().parents[1]
 
 #: What a resume must match, in the order it is checked: the spec, how it is cut into chunks, which draws keep
@@ -104,6 +118,20 @@ def source_hash() -> str:
     """``hash_sources`` of this jaxdelay, computed once per process. Any edit may change a draw's rounding, so
     a resume needs the same source."""
     return hash_sources(_PACKAGE)
+
+
+def figure_files(variant_names, grid_axes) -> list[tuple[str, str | None, str | None]]:
+    """``(file name, variant, heatmap metric)`` of each figure ``jaxdelay sweep`` draws from a sweep's results
+    (metric ``None``: the outcome rates). With variants, each variant's rows are a sweep of their own: one set
+    of figures each."""
+    figures = []
+    for name in variant_names or [None]:
+        suffix = "" if name is None else f"_{name}"
+        if len(grid_axes) >= 2:
+            figures += [(f"settle_heatmap{suffix}.png", name, "settle_median")]
+            figures += [(f"failure_heatmap{suffix}.png", name, "failure_rate")]
+        figures.append((f"outcome_rates{suffix}.png", name, None))
+    return figures
 
 
 def hash_sources(package) -> str:
@@ -165,11 +193,17 @@ def _take(fcntl, path: Path, mode: int, out: Path) -> int:
     exclusive holder is alive, and a record there is a killed one's). So whenever a lock is refused, the
     record in its file names the live holder."""
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        # Not through a symbolic link: the record would be written into whatever file it names.
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
     except OSError as err:
         raise ValueError(f"cannot create the lock file {path}: {err.strerror or err}") from None
     try:
         fcntl.flock(fd, mode | fcntl.LOCK_NB)
+        if not _is_lock_record(os.pread(fd, _MAX_LOCK_RECORD + 1, 0)):
+            raise ValueError(
+                f"{path} holds something jaxdelay did not write (its lock files hold only 'pid N on HOST'), which "
+                "it will not overwrite; move it away, or choose another out"
+            )
     except BlockingIOError:
         os.close(fd)
         raise ValueError(
@@ -183,6 +217,39 @@ def _take(fcntl, path: Path, mode: int, out: Path) -> int:
     if mode == fcntl.LOCK_EX:
         os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
     return fd
+
+
+def _is_lock_record(data: bytes) -> bool:
+    """Whether ``data``, a lock file's first bytes, is what a lock file of jaxdelay holds (empty, or a record)."""
+    return len(data) <= _MAX_LOCK_RECORD and _LOCK_RECORD.fullmatch(data) is not None
+
+
+def foreign_files(out) -> list[str]:
+    """What the directory ``out`` holds besides what a sweep that stopped before writing its manifest leaves there:
+    lock files holding no more than a record (``_take``), a temporary manifest (``results.temporary_path``) and
+    an empty ``chunks/``. Names in ``out``, sorted, a folder's with a trailing ``/``; ``[]`` if ``out`` is not
+    a directory."""
+    found = []
+    try:
+        entries = sorted(os.scandir(out), key=lambda entry: entry.name)
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    for entry in entries:
+        if not _left_by_a_stopped_sweep(entry):
+            found.append(entry.name + "/" if entry.is_dir(follow_symlinks=False) else entry.name)
+    return found
+
+
+def _left_by_a_stopped_sweep(entry: os.DirEntry) -> bool:
+    """Whether ``entry`` of a sweep directory is what a sweep that stopped before writing its manifest may leave
+    (``foreign_files``)."""
+    name, folder = entry.name, entry.is_dir(follow_symlinks=False)
+    if _LOCK_NAME.fullmatch(name) and entry.is_file(follow_symlinks=False):
+        with open(entry.path, "rb") as f:
+            return _is_lock_record(f.read(_MAX_LOCK_RECORD + 1))
+    if re.fullmatch(rf"\.{re.escape(MANIFEST)}\.[0-9a-f]+\.tmp", name):
+        return not folder
+    return name == _CHUNK_DIR and folder and not any(os.scandir(entry.path))
 
 
 def _holders(path: Path, out: Path) -> str:
@@ -237,6 +304,8 @@ class SweepDirectory:
         spec, chunk_size: the sweep and its chunking.
         keep: the sorted draw indices whose trajectories are kept.
         resume: continue the sweep in ``out`` (else ``out`` must not hold one).
+        overwrite: remove the sweep in ``out`` first, and only what it wrote (single-process runs; not with
+            ``resume``).
         chunks: this process's chunk indices.
         process_index, process_count: this process's place in a multi-process run.
     """
@@ -251,9 +320,13 @@ class SweepDirectory:
         chunks: range,
         process_index: int = 0,
         process_count: int = 1,
+        overwrite: bool = False,
     ):
+        if overwrite and (resume or process_count > 1):
+            raise ValueError("overwrite cannot be combined with resume or with a multi-process run")
         self.out = Path(out)
         self.spec, self.chunk_size, self.keep, self.resume = spec, chunk_size, keep, resume
+        self.overwrite = overwrite
         self.chunks, self.process_index, self.process_count = chunks, process_index, process_count
         self.fingerprint = spec.fingerprint()
         self._held = contextlib.ExitStack()
@@ -274,8 +347,12 @@ class SweepDirectory:
             self.out.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ValueError(f"cannot use out = {str(self.out)!r}: {err.strerror or err}") from None
+        if self.process_index == 0 and not os.path.lexists(self.out / MANIFEST):
+            self._refuse_foreign()  # before the lock file is created: a refused directory is left as it was
         with self._held:
             self._held.enter_context(lock_directory(self.out, self.process_index, self.process_count))
+            if self.overwrite and os.path.lexists(self.out / MANIFEST):
+                self._remove_sweep()
             self._open_manifest()
             try:
                 (self.out / _CHUNK_DIR).mkdir(exist_ok=True)
@@ -301,19 +378,12 @@ class SweepDirectory:
         if os.path.lexists(path):
             if not self.resume:
                 raise ValueError(
-                    f"{self.out} already holds a sweep ({path}); pass resume=True (--resume) or choose another out"
+                    f"{self.out} already holds a sweep ({path}); pass resume=True (--resume) to continue it, "
+                    "overwrite=True (--overwrite) to start it afresh, or choose another out"
                 )
             self._check_manifest(path)
             return
-        foreign = [name for name in ("results.npz",) if os.path.lexists(self.out / name)]
-        foreign += sorted(p.name for p in self.out.glob("shard_*.npz"))
-        if (self.out / _CHUNK_DIR).is_dir() and any((self.out / _CHUNK_DIR).iterdir()):
-            foreign.append(f"{_CHUNK_DIR}/")
-        if foreign:
-            raise ValueError(
-                f"{self.out} holds {', '.join(foreign)} but no {MANIFEST}: data this sweep did not write, which it "
-                "will not overwrite; choose another out, or move them away"
-            )
+        self._refuse_foreign()  # again, under the lock: what another process may have written meanwhile
         # Written whole under a temporary name, then linked into place: processes 1.. read the manifest as soon as
         # its name exists, so it must never exist half written (created first, a reader found it empty); and a
         # link, unlike a rename, fails if the name exists. The lock already makes a clash impossible, so where
@@ -333,6 +403,64 @@ class SweepDirectory:
                 os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
+
+    def _refuse_foreign(self) -> None:
+        foreign = foreign_files(self.out)
+        if foreign:
+            listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            raise ValueError(
+                f"{self.out} holds {listed} but no {MANIFEST}: files this sweep did not write, which it will not "
+                "overwrite; choose another out (a new or empty directory), or move them away"
+            )
+
+    def _remove_sweep(self) -> None:
+        """Remove the sweep in ``out`` (``overwrite``): refused, naming them, if ``out`` holds anything it did not
+        write; the manifest last."""
+        path = self.out / MANIFEST
+        try:
+            existing = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(f"cannot read {path}, so what its sweep wrote is not known; move it away: {err}") from err
+        if not isinstance(existing, dict) or existing.get("format") != _MANIFEST_FORMAT:
+            raise ValueError(f"{path} is not a jaxdelay sweep manifest; it will not be overwritten")
+        try:
+            old = SweepSpec.from_dict(existing.get("spec"))
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"{path} holds a spec this jaxdelay cannot read, so the figures its sweep drew are not known; move "
+                f"it away: {err}"
+            ) from None
+        figures = {file for file, _, _ in figure_files(old.variant_names, old.grid_axes)}
+        ours = {MANIFEST, "results.npz", *figures}
+
+        def written(name: str, folder: str = "") -> bool:
+            match = re.fullmatch(r"\.(.+)\.[0-9a-f]+\.tmp", name)
+            name = match.group(1) if match else name
+            if folder:
+                return re.fullmatch(r"chunk_\d{6}\.npz", name) is not None
+            return name in ours or re.fullmatch(r"shard_\d{3}\.npz", name) is not None
+
+        remove, foreign = [], []
+        for entry in sorted(os.scandir(self.out), key=lambda entry: entry.name):
+            if entry.name == _CHUNK_DIR and entry.is_dir(follow_symlinks=False):
+                for chunk in sorted(os.scandir(entry.path), key=lambda chunk: chunk.name):
+                    ok = chunk.is_file(follow_symlinks=False) and written(chunk.name, _CHUNK_DIR)
+                    (remove if ok else foreign).append(chunk.path)
+            elif entry.is_file(follow_symlinks=False) and written(entry.name):
+                if entry.name != MANIFEST:
+                    remove.append(entry.path)
+            elif not _left_by_a_stopped_sweep(entry):
+                foreign.append(entry.path)
+        if foreign:
+            named = [os.path.relpath(f, self.out) for f in foreign]
+            listed = ", ".join(named[:5]) + (f" and {len(named) - 5} more" if len(named) > 5 else "")
+            raise ValueError(
+                f"{self.out} holds {listed}, which its sweep did not write; --overwrite (overwrite=True) removes "
+                "only what a sweep wrote, so nothing was removed: move them away, or choose another out"
+            )
+        for file in remove:
+            os.unlink(file)
+        os.unlink(path)
 
     def _check_manifest(self, path: Path) -> None:
         try:
@@ -455,7 +583,10 @@ _ADVICE = {
 
 def _mismatch(out: Path, key: str, theirs, ours) -> str:
     if key == "fingerprint":
-        return f"{out} holds a sweep of a different spec; resume needs the same spec (or another out)"
+        return (
+            f"{out} holds a sweep of a different spec; resume needs the same spec, or start it afresh with "
+            "overwrite=True (--overwrite), or choose another out"
+        )
     if key in _ADVICE:
         return f"{out} was run with {key} = {theirs}, not {ours}; {_ADVICE[key]}"
     if key == "source_hash":

@@ -1,6 +1,13 @@
 """Summaries of a sweep's per-draw columns: outcome rates with Wilson intervals and quantiles, per grid cell,
 and the aggregations its figures show (a value on two grid axes, outcome counts per group).
 
+A quantile of a metric is over a population of draws the summary chooses (``_QUANTILES``: the settling
+quantiles over the converged draws, the others over all), and within it only over the draws where the metric
+is a measurement by the columns' declaration (``jaxdelay.study.columns``): defined and not censored. So no
+sentinel enters a quantile: a settling step that never happened by the horizon (-1) is a bound, not a value
+(the converged draws are exactly those whose settling is not censored, and the outcome rates beside the
+quantiles count the others), and ``decay_rate`` is over the draws with ``decay_defined``.
+
 Plain numpy; nothing here draws (``jaxdelay.plots`` does) and nothing is ever NaN: a quantity without data is
 ``None`` (in rows) or NaN only in the arrays handed to a plot as "missing".
 """
@@ -13,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.study.columns import censored, defined
 from jaxdelay.study.stats import quantile, wilson_interval
 
 __all__ = [
@@ -29,14 +37,19 @@ __all__ = [
     "summarize",
 ]
 
-_QUANTILE_KEYS = (
-    "settle_median",
-    "settle_p90",
-    "peak_ratio_median",
-    "peak_ratio_p90",
-    "decay_rate_median",
-    "excess_settle_median",
+#: The quantiles of a summary row: ``(key, column, q, over the converged draws only)``, each over the draws
+#: where its column is a measurement (module docstring). Without the column the key is None, or absent for
+#: the rate columns (``_RATE_COLUMNS``), which a sweep of an older version did not write.
+_QUANTILES = (
+    ("settle_median", "settle_step", 0.5, True),
+    ("settle_p90", "settle_step", 0.9, True),
+    ("peak_ratio_median", "peak_ratio", 0.5, False),
+    ("peak_ratio_p90", "peak_ratio", 0.9, False),
+    ("decay_rate_median", "decay_rate", 0.5, False),
+    ("excess_settle_median", "excess_settle", 0.5, True),
 )
+_RATE_COLUMNS = ("decay_rate", "excess_settle")
+_QUANTILE_KEYS = tuple(key for key, *_ in _QUANTILES)
 #: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
 SUMMARY_KEYS = frozenset(
     ("cell", "n", *_QUANTILE_KEYS, *(f"{o}_{s}" for o in OUTCOMES for s in ("count", "rate", "low", "high")))
@@ -55,18 +68,21 @@ def summarize(columns: dict, grid_axes, confidence: float = 0.95) -> Summary:
     and ``None`` rates).
     """
     n = int(columns["outcome"].shape[0])
-    rows = [_row(columns, grid_axes, np.arange(n), None, confidence)]
+    names = {name for _, name, _, _ in _QUANTILES if name in columns}
+    measured = {name: defined(columns, name) & ~censored(columns, name) for name in names}
+    rows = [_row(columns, measured, grid_axes, np.arange(n), None, confidence)]
     if grid_axes:
         shape = _shape(grid_axes)
         cell = columns["cell"]
         order = np.argsort(cell, kind="stable")
         bounds = np.searchsorted(cell[order], np.arange(int(np.prod(shape)) + 1))
         for c in range(int(np.prod(shape))):
-            rows.append(_row(columns, grid_axes, order[bounds[c] : bounds[c + 1]], c, confidence))
+            rows.append(_row(columns, measured, grid_axes, order[bounds[c] : bounds[c + 1]], c, confidence))
     return Summary(rows=rows, grid_axes=list(grid_axes), confidence=float(confidence))
 
 
-def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: float) -> dict:
+def _row(columns, measured: dict, grid_axes, idx: np.ndarray, cell: int | None, confidence: float) -> dict:
+    """The summary row of the draws ``idx`` (``measured``: where each quantile's column is a measurement)."""
     row: dict = {"cell": cell}
     if grid_axes:
         position = np.unravel_index(cell, _shape(grid_axes)) if cell is not None else None
@@ -83,19 +99,12 @@ def _row(columns, grid_axes, idx: np.ndarray, cell: int | None, confidence: floa
         row[f"{name}_low"] = float(low[o])
         row[f"{name}_high"] = float(high[o])
     converged = outcome == OUTCOMES.index("converged")
-    settle = columns["settle_step"][idx][converged]
-    row["settle_median"] = quantile(settle, 0.5)
-    row["settle_p90"] = quantile(settle, 0.9)
-    ratio = columns["peak_ratio"][idx] if "peak_ratio" in columns else np.zeros(0)
-    row["peak_ratio_median"] = quantile(ratio, 0.5)
-    row["peak_ratio_p90"] = quantile(ratio, 0.9)
-    # The rate columns (issue 14), where the sweep has them: the decay rate over the draws that have one,
-    # the excess over the oracle's settling over the converged draws (as the settling quantiles).
-    if "decay_rate" in columns:
-        rate = columns["decay_rate"][idx][columns["decay_defined"][idx]]
-        row["decay_rate_median"] = quantile(rate, 0.5)
-    if "excess_settle" in columns:
-        row["excess_settle_median"] = quantile(columns["excess_settle"][idx][converged], 0.5)
+    for key, name, q, converged_only in _QUANTILES:
+        if name in columns:
+            keep = measured[name][idx] & converged if converged_only else measured[name][idx]
+            row[key] = quantile(columns[name][idx][keep], q)
+        elif name not in _RATE_COLUMNS:
+            row[key] = None
     if "growing" in columns:  # not_settled split: growing (or not shown to decay) and decaying draws
         k = int(np.count_nonzero(columns["growing"][idx]))
         low, high = wilson_interval(k, n, confidence)

@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 import jax
 import numpy as np
 
+from jaxdelay import _validate
 from jaxdelay._version import __version__
 from jaxdelay.loop.batching import BLOCK
 from jaxdelay.study.devices import check_positive_int, local_devices
@@ -60,6 +61,7 @@ def run_sweep(
     chunk_size: int | None = None,
     devices: int | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     keep_trajectories=None,
     process_index: int | None = None,
@@ -79,6 +81,9 @@ def run_sweep(
         resume: continue the sweep already in ``out`` (same spec, chunk size, kept draws and numerics:
             ``jaxdelay.study.store.RESUME_KEYS``), computing only the chunks that are missing or fail
             verification. Without a sweep in ``out`` it starts one.
+        overwrite: start afresh in an ``out`` that holds a sweep, removing first what that sweep wrote (its
+            manifest, chunks, results, shards and figures) and nothing else: an ``out`` that also holds other
+            files is refused, naming them, with nothing removed. Not with ``resume``, nor in a multi-process run.
         progress: show a progress bar (draws, draws/s, time left) on stderr.
         keep_trajectories: draw indices whose full trajectories to keep (``Results.trajectories``); default
             none, or on a resume the sweep's own. They are computed and written chunk by chunk, and with
@@ -94,8 +99,8 @@ def run_sweep(
 
     Raises:
         ValueError: bad arguments, a sweep this machine cannot hold, a directory that is in use or holds
-            data this sweep did not write, or a resume that does not match what ``out`` holds; before any
-            compute and before anything is written.
+            data this sweep (or, with ``overwrite``, the sweep it replaces) did not write, or a resume that does
+            not match what ``out`` holds; before any compute and before anything is written.
         OSError: a failure to write (a full disk): the chunks written before it are kept, for a resume.
     """
     from tqdm.auto import tqdm
@@ -104,6 +109,10 @@ def run_sweep(
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
     process_index = jax.process_index() if process_index is None else process_index
     process_count = jax.process_count() if process_count is None else check_positive_int("process_count", process_count)
+    if overwrite and resume:
+        raise ValueError("overwrite and resume cannot be combined: one starts the sweep afresh, the other continues it")
+    if overwrite and process_count > 1:
+        raise ValueError("overwrite is for a single-process sweep: remove the sweep's files before a multi-process run")
     devices_ = local_devices(devices)
     defaults = manifest_defaults(out) if out is not None and resume else {}
     if chunk_size is None:
@@ -113,9 +122,13 @@ def run_sweep(
         raise ValueError(f"process_index must be in [0, {process_count - 1}], got {process_index}")
     if keep_trajectories is None:
         keep_trajectories = defaults.get("keep_trajectories", ())
-    keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
+    bad = f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]"
+    try:
+        keep = np.unique(np.asarray(keep_trajectories, dtype=np.int64))
+    except (OverflowError, TypeError, ValueError):  # an index beyond int64, or not a whole number at all
+        raise ValueError(f"{bad}, got {_validate.shown(keep_trajectories)}") from None
     if keep.size and (keep[0] < 0 or keep[-1] >= spec.n_draws):
-        raise ValueError(f"keep_trajectories must be draw indices in [0, {spec.n_draws - 1}]")
+        raise ValueError(bad)
     if keep.size and spec.parsed_variants:
         raise ValueError(
             "keep_trajectories is not available for a spec with [[variants]] (not implemented): keep them from a "
@@ -130,14 +143,14 @@ def run_sweep(
     draws_here = min(mine.stop * chunk_size, spec.n_draws) - mine.start * chunk_size
     rows = draws_here * n_variants
     kept_chunks = keep[(keep >= mine.start * chunk_size) & (keep < mine.stop * chunk_size)] // chunk_size
-    most_kept = int(np.unique(kept_chunks, return_counts=True)[1].max(initial=0))
-    check_resources(spec, engine, rows, len(mine), most_kept, kept_chunks.size, out, max_memory)
+    kept_per_chunk = np.unique(kept_chunks, return_counts=True)[1].tolist()  # of the chunks that keep any
+    check_resources(spec, engine, rows, len(mine), kept_per_chunk, out, max_memory)
 
     with contextlib.ExitStack() as held:
         directory = None
         if out is not None:
             directory = held.enter_context(
-                SweepDirectory(out, spec, chunk_size, keep, resume, mine, process_index, process_count)
+                SweepDirectory(out, spec, chunk_size, keep, resume, mine, process_index, process_count, overwrite)
             )
         start = time.perf_counter()
         columns = _ColumnStore(_chunk_draws(mine[0], chunk_size, spec.n_draws)[0], draws_here, n_variants)

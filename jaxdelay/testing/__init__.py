@@ -4,7 +4,16 @@ The strategies need ``hypothesis`` (the ``test`` extra); the trace does not. Loo
 over a spec's region is ``jaxdelay.falsify``.
 """
 
-from jaxdelay.testing.strategies import Draw, batches, draws, in_assumptions, plants, regulator_configs, stack
+from jaxdelay.testing.strategies import (
+    Draw,
+    batches,
+    draws,
+    in_assumptions,
+    plants,
+    regulator_configs,
+    stack,
+    sweep_specs,
+)
 from jaxdelay.testing.trace import KernelTrace, kernel_trace
 
 __all__ = [
@@ -17,4 +26,5 @@ __all__ = [
     "plants",
     "regulator_configs",
     "stack",
+    "sweep_specs",
 ]

@@ -15,6 +15,11 @@ when a strategy is built, and its absence is an ``ImportError`` saying so.
   ``d <= p``), beyond it (``"beyond"``, ``d > p``) or either; ``batches(size, ...)`` stacks ``size`` of them
   into one batch for a single kernel call (``stack``).
 * ``in_assumptions``: whether a draw meets Assumptions 1-3 (in steps).
+* ``sweep_specs(...)``: a valid ``SweepSpec`` anywhere in the schema: every plant form, ``p`` or ``tau_p``,
+  every distribution kind, every controller with the regulator options it has and ``d_hat`` in each form,
+  ``theta0`` absent, a vector or ``{ nominal = ... }``, the stresses (``noise_draw`` too), ``[metrics]``,
+  ``[sensitivity]``, a ``[grid]`` in any axis order and ``[[variants]]`` (for the writer's round trip
+  ``SweepSpec.to_toml``, and a user's own spec-level properties).
 """
 
 from __future__ import annotations
@@ -27,9 +32,12 @@ import numpy as np
 
 from jaxdelay.model import paper
 from jaxdelay.model.config import RegulatorConfig
-from jaxdelay.model.plant import DiscretePlant, zoh
+from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, zoh
+from jaxdelay.options import CONTROLLER_OPTIONS, CONTROLLERS, PROJECTIONS, RLS_FORMS, Options
+from jaxdelay.study.schema import QUANTITIES
+from jaxdelay.study.spec import SweepSpec
 
-__all__ = ["Draw", "batches", "draws", "in_assumptions", "plants", "regulator_configs", "stack"]
+__all__ = ["Draw", "batches", "draws", "in_assumptions", "plants", "regulator_configs", "stack", "sweep_specs"]
 
 
 def _hypothesis():
@@ -339,3 +347,209 @@ def in_assumptions(plant: DiscretePlant, config: RegulatorConfig):
         & (np.asarray(plant.gamma1) + np.asarray(plant.gamma2) >= np.asarray(config.gamma_min))
     )
     return bool(ok) if ok.ndim == 0 else ok
+
+
+#: Where ``sweep_specs`` draws each quantity's values (inside its support; ``tau`` in units of T).
+_SPEC_RANGES = {
+    "a": (-1.0, 1.0),
+    "b": (0.5, 20.0),
+    "tau": (0.0, 4.0),
+    "d": (0, 4),
+    "delay_fraction": (0.0, 0.99),
+    "phi": (0.5, 1.5),
+    "gamma1": (0.0, 2.0),
+    "gamma2": (0.0, 2.0),
+    "x0": (-5.0, 5.0),
+    "phi_min": (1e-3, 1.0),
+    "gamma_min": (1e-4, 0.5),
+    "P0": (0.1, 100.0),
+    "k0": (0, 3),
+    "noise_std": (0.0, 0.1),
+    "u_max": (0.5, 20.0),
+    "drift": (-0.5, 0.5),
+    "delay_change_step": (0, 60),
+    "d_after": (0, 4),
+}
+
+
+#: Names ``sweep_specs`` gives its variants: identifiers, one of them not ASCII (the writer's escapes).
+_VARIANT_NAMES = ("base", "other", "v_2", "\u00fcn\u00efc\u00f6de")
+
+
+def _largest(setting) -> float:
+    """The largest value a quantity's setting can take: a number, a distribution or a grid axis's list."""
+    if isinstance(setting, list):
+        return max(setting)
+    if isinstance(setting, dict):
+        return max(next(iter(setting.values())))
+    return setting
+
+
+def _smallest(setting) -> float:
+    if isinstance(setting, list):
+        return min(setting)
+    if isinstance(setting, dict):
+        return min(next(iter(setting.values())))
+    return setting
+
+
+def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, variants: bool = True):
+    """A hypothesis strategy of valid ``SweepSpec`` s, anywhere in the schema (``jaxdelay.study.spec``).
+
+    Each spec has one plant form (``a, b, tau``; ``a, b, d`` with or without ``delay_fraction``; ``phi,
+    gamma1, gamma2, d``), ``regulator.p`` or ``tau_p``, quantities fixed or drawn from every distribution kind
+    (floats of every digit count), some regulator settings given and others defaulted, a controller with any
+    of the options it has (``projection``, ``rls``, ``project_theta0``, ``forgetting``, ``hysteresis``) and,
+    for ``fixed_delay_rls``, ``d_hat`` absent, ``"p"``, ``"d"`` or a whole number; ``theta0`` absent, a
+    vector (a fixed p) or ``{ nominal = ... }``; any of the stresses (``noise_draw`` with noise), ``[metrics]``
+    (``lyapunov`` too), ``[sensitivity]``, up to two grid axes in either order, and ``[[variants]]`` (with
+    ``variants``) overriding controller, options, ``d_hat``, ``p`` and stress values.
+
+    Args:
+        max_draws: the most draws (``n_draws``, or grid cells times replicates).
+        max_steps: the longest horizon.
+        max_p: the largest delay bound a given ``p`` takes (one from ``tau_p`` follows the delays).
+        variants: whether specs may have ``[[variants]]``.
+    """
+    hypothesis, st = _hypothesis()
+
+    def real(lo, hi):
+        return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+    def fixed(name, lo, hi):
+        return st.integers(lo, hi) if QUANTITIES[name].integer else real(lo, hi)
+
+    def setting(draw, name, lo, hi):
+        """A fixed value of ``name`` in ``[lo, hi]`` or a distribution inside it."""
+        values = fixed(name, lo, hi)
+        kinds = ["integers", "choice"] if QUANTITIES[name].integer else ["uniform", "log_uniform", "choice"]
+        kind = draw(st.sampled_from(["fixed", *kinds]))
+        if kind == "fixed":
+            return draw(values)
+        if kind == "choice":
+            return {"choice": draw(st.lists(values, min_size=1, max_size=3))}
+        if kind == "log_uniform":
+            lo = max(lo, hi * 1e-3)
+            values = real(lo, hi)
+        ends = sorted(draw(st.tuples(values, values)))
+        hypothesis.assume(kind == "integers" or ends[0] < ends[1])
+        return {kind: ends}
+
+    option_values = {
+        "projection": st.sampled_from(PROJECTIONS),
+        "rls": st.sampled_from(RLS_FORMS),
+        "project_theta0": st.booleans(),
+        "forgetting": real(1e-3, 1.0),
+        "hysteresis": real(0.0, 5.0),
+    }
+
+    @st.composite
+    def build(draw):
+        T = draw(real(0.01, 0.5))
+        ranges = {**_SPEC_RANGES, "tau": (0.0, 4.0 * T), "delay_change_step": (0, max_steps + 5)}
+        form = draw(st.sampled_from(["tau", "d", "d_fraction", "discrete"]))
+        names = {
+            "tau": ["a", "b", "tau"],
+            "d": ["a", "b", "d"],
+            "d_fraction": ["a", "b", "d", "delay_fraction"],
+            "discrete": ["phi", "gamma1", "gamma2", "d"],
+        }[form]
+        names += [n for n in ("phi_min", "gamma_min", "P0", "k0") if draw(st.booleans())]
+        stresses = [n for n in ("noise_std", "u_max") if draw(st.booleans())]
+        if form != "discrete" and draw(st.booleans()):
+            stresses.append("drift")
+        if draw(st.booleans()):
+            stresses += ["delay_change_step", "d_after"]
+        bound = draw(st.sampled_from(["p", "tau_p"]))
+        names += ["x0", *stresses, *(["p"] if bound == "p" else [])]
+        q = {n: setting(draw, n, *ranges[n]) if n != "p" else setting(draw, n, 0, max_p) for n in names}
+
+        # Up to two grid axes, in any order, each a list of fixed values (as many cells as max_draws allows).
+        axes = draw(st.permutations(names))[: draw(st.integers(0, 2))]
+        cells = 1
+        for name in axes:
+            lo, hi = (0, max_p) if name == "p" else ranges[name]
+            q[name] = draw(st.lists(fixed(name, lo, hi), min_size=1, max_size=max(1, min(3, max_draws // cells))))
+            cells *= len(q[name])
+        hypothesis.assume(cells <= max_draws)
+
+        regulator = {}
+        if bound == "tau_p":  # no delay beyond it
+            if form == "tau":
+                largest = _largest(q["tau"])
+            elif form == "discrete":
+                largest = (_largest(q["d"]) + 0.5) * T
+            else:
+                largest = (_largest(q["d"]) + _largest(q.get("delay_fraction", 0.0))) * T
+            regulator["tau_p"] = largest + draw(real(0.0, 2.0 * T))
+            smallest_p = int(delay_bound_steps(regulator["tau_p"], T))
+        else:
+            smallest_p = _smallest(q["p"])
+        fixed_p = bound == "tau_p" or isinstance(q["p"], int)
+
+        controller = draw(st.sampled_from(CONTROLLERS))
+        options = {n: draw(option_values[n]) for n in CONTROLLER_OPTIONS[controller] if draw(st.booleans())}
+        regulator.update(options)
+        theta0 = draw(st.sampled_from(["absent", "nominal", "vector"] if fixed_p else ["absent", "nominal"]))
+        if theta0 == "nominal":
+            regulator["theta0"] = {"nominal": {"a": draw(real(-1.0, 1.0)), "b": draw(real(0.1, 20.0))}}
+        elif theta0 == "vector":
+            p = smallest_p if bound == "tau_p" else q["p"]
+            regulator["theta0"] = draw(st.lists(real(-1.0, 2.0), min_size=p + 3, max_size=p + 3))
+
+        mapping = {"seed": draw(st.integers(0, 2**53)), "n_steps": draw(st.integers(1, max_steps)), "T": T}
+        if controller != "paper" or draw(st.booleans()):
+            mapping["controller"] = controller
+        if controller == "fixed_delay_rls":
+            d_hat = draw(st.sampled_from(["absent", "p", "d", "whole"]))
+            if d_hat != "absent":
+                mapping["d_hat"] = draw(st.integers(0, smallest_p)) if d_hat == "whole" else d_hat
+        tables = {"plant": {}, "regulator": regulator, "stress": {}, "": mapping}
+        for name, value in q.items():
+            if name not in axes:
+                tables[QUANTITIES[name].section][name] = value
+        mapping.update(plant=tables["plant"], regulator=regulator)
+        if stresses:
+            mapping["stress"] = tables["stress"]
+            if "noise_std" in stresses and draw(st.booleans()):
+                mapping["stress"]["noise_draw"] = draw(st.integers(0, 2**32 - 1))
+        if draw(st.booleans()):
+            metrics = {
+                "settle_tol": draw(real(1e-9, 0.5)),
+                "divergence_bound": draw(real(1.0, 1e15)),
+                "lyapunov": draw(st.booleans()),
+            }
+            mapping["metrics"] = {k: v for k, v in metrics.items() if draw(st.booleans())}
+        if draw(st.booleans()):
+            mapping["sensitivity"] = {"peak_ratio_above": draw(real(1e-3, 1e6))}
+        if axes:
+            replicates = draw(st.integers(1, max(1, max_draws // cells)))
+            mapping["grid"] = {"replicates": replicates, **{n: q[n] for n in axes}}
+        else:
+            mapping["n_draws"] = draw(st.integers(1, max_draws))
+        if variants and draw(st.booleans()):
+            spec_options = Options(**options)
+            entries = []
+            for name in draw(st.lists(st.sampled_from(_VARIANT_NAMES), min_size=1, unique=True)):
+                entry = {"name": name}
+                if draw(st.booleans()):
+                    entry["controller"] = draw(st.sampled_from(CONTROLLERS))
+                own = entry.get("controller", controller)
+                for option in spec_options.changed():  # the spec's options its controller does not have
+                    if option not in CONTROLLER_OPTIONS[own]:
+                        entry[option] = getattr(Options(), option)
+                entry.update({n: draw(option_values[n]) for n in CONTROLLER_OPTIONS[own] if draw(st.booleans())})
+                if theta0 != "vector" and draw(st.booleans()):
+                    entry["p"] = draw(st.one_of(st.just("d"), st.integers(0, max_p)))
+                if own == "fixed_delay_rls":
+                    d_hat = draw(st.sampled_from([None, "p", "d", 0]))
+                    if d_hat is not None or "p" in entry or own != controller:
+                        entry["d_hat"] = d_hat or "p"
+                for stress in stresses:
+                    if stress not in axes and draw(st.booleans()):
+                        entry[stress] = setting(draw, stress, *ranges[stress])
+                entries.append(entry)
+            mapping["variants"] = entries
+        return SweepSpec.from_dict(mapping)
+
+    return build()
