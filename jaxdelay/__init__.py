@@ -5,10 +5,10 @@ to zero ("Discrete-time Adaptive Regulation of Systems with Uncertain Upper-boun
 Substitution Approach"). Equation numbers in this package are the paper's.
 
 The package is laid out by layer, each importing only the ones below it (tests/test_layout.py checks):
-``options`` (the choices, plain data) < ``model`` (the plant and the paper's equations) < ``loop`` (one
-closed-loop kernel, controllers, stresses, in-scan metrics) < ``study`` (specs, the sweep engine, the chunk
-store, results and summaries) < ``falsify``, ``testing``, ``plots`` < ``cli``. ``reference`` (the plain-numpy
-oracle) imports nothing of jaxdelay.
+``options`` and ``protocol`` (the choices and the controller protocol, plain data) < ``model`` (the plant and
+the paper's equations) < ``loop`` (one closed-loop kernel, controllers, stresses, in-scan metrics) < ``study``
+(specs, the sweep engine, the chunk store, results and summaries) < ``falsify``, ``testing``, ``plots`` <
+``cli``. ``reference`` (the plain-numpy oracle) imports nothing of jaxdelay.
 
 Importing jaxdelay switches JAX to 64-bit floats process-wide (``jax_enable_x64``): the regulator
 divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draws reach 1e100 before
@@ -33,6 +33,15 @@ from jaxdelay.model import paper  # noqa: E402
 from jaxdelay.model.config import NominalTheta0, RegulatorConfig  # noqa: E402
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, discretize  # noqa: E402
 from jaxdelay.options import Options, Scenario  # noqa: E402
+from jaxdelay.protocol import (  # noqa: E402
+    Controller,
+    ControllerOptions,
+    Known,
+    Report,
+    Truth,
+    register_controller,
+    resolve_controller,
+)
 from jaxdelay.study.columns import COLUMNS, Column, censored_values  # noqa: E402
 from jaxdelay.study.compare import Comparison  # noqa: E402
 from jaxdelay.study.devices import enable_compilation_cache, use_cpu_devices  # noqa: E402
@@ -49,10 +58,14 @@ __all__ = [
     "OUTCOMES",
     "Column",
     "Comparison",
+    "Controller",
+    "ControllerOptions",
     "DiscretePlant",
+    "Known",
     "NominalTheta0",
     "Options",
     "RegulatorConfig",
+    "Report",
     "Results",
     "Scenario",
     "SobolResult",
@@ -60,6 +73,7 @@ __all__ = [
     "Summary",
     "SweepSpec",
     "Trajectory",
+    "Truth",
     "WorstCaseResult",
     "censored_values",
     "default_spec",
@@ -70,6 +84,8 @@ __all__ = [
     "merge",
     "paper",
     "reference",
+    "register_controller",
+    "resolve_controller",
     "results_warnings",
     "run_sweep",
     "simulate",

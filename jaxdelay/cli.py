@@ -939,6 +939,9 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None, err: TextI
     would otherwise end it with a traceback or a signal instead of exit code 130.
     """
     program = argv is None
+    if program and "" not in sys.path and os.getcwd() not in sys.path:
+        # A spec's controller = "module:attribute" finds a module in the current directory, as python -m does.
+        sys.path.insert(0, os.getcwd())
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]

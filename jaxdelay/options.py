@@ -21,6 +21,7 @@ import math
 import numbers
 
 from jaxdelay import _validate
+from jaxdelay.protocol import ControllerOptions, builtin_names, resolve_controller
 
 __all__ = [
     "CONTROLLERS",
@@ -43,9 +44,11 @@ PROJECTIONS = ("paper", "metric")
 #: The form of (18): ``"covariance"`` as written; ``"ud"`` carries Bierman's factors ``P = U diag(d) U'``
 #: (``jaxdelay.model.rls_ud``), equal in exact arithmetic and positive definite by construction.
 RLS_FORMS = ("covariance", "ud")
-#: What closes the loop (``jaxdelay.loop.controllers``); the first is the default.
-CONTROLLERS = ("paper", "oracle", "fixed_delay_rls", "multi_model")
-#: Which of ``Options``' fields each controller has; another field at a non-default value is an error.
+#: The built-in controllers (``jaxdelay.loop.controllers``); the first is the default. Any other controller a
+#: spec names goes through the same protocol (``jaxdelay.protocol``).
+CONTROLLERS = builtin_names()
+#: Which of ``Options``' fields each built-in controller reads (its ``Controller.regulator_options``); another
+#: field at a non-default value is an error.
 CONTROLLER_OPTIONS = {
     "paper": ("projection", "rls", "project_theta0"),
     "oracle": (),
@@ -123,12 +126,15 @@ class Scenario:
     """Everything static about a closed-loop run: the controller, its options, the stresses, the metrics.
 
     Attributes:
-        controller: one of ``CONTROLLERS``.
+        controller: a built-in's name (``CONTROLLERS``) or any name ``jaxdelay.protocol.resolve_controller``
+            resolves.
         options: the regulator's ``Options``; a field the controller does not have
             (``CONTROLLER_OPTIONS``) must stay at its default.
         noise, saturation, drift, delay_change: which stresses are compiled in (``STRESSES``).
         lyapunov: whether the paper's regulator carries ``P_k^-1`` and evaluates V (24) for the Lyapunov
             metrics; without it ``V`` is 0 and the Lyapunov columns read "undefined" (-1 / 0).
+        controller_options: the controller's own options (a ``[controller]`` table), ``(key, value)`` pairs;
+            stored sorted and checked (``jaxdelay.protocol.Controller.bind``).
     """
 
     controller: str = CONTROLLERS[0]
@@ -138,13 +144,16 @@ class Scenario:
     drift: bool = False
     delay_change: bool = False
     lyapunov: bool = True
+    controller_options: tuple = ()
 
     def __post_init__(self):
-        _validate.choice("controller", self.controller, CONTROLLERS)
+        if not isinstance(self.controller, str):
+            raise ValueError(f"controller must be a name (a string), got {self.controller!r}")
+        controller = resolve_controller(self.controller)
         if not isinstance(self.options, Options):
             raise ValueError(f"options must be an Options, got {type(self.options).__name__}")
         for name in self.options.changed():
-            if name not in CONTROLLER_OPTIONS[self.controller]:
+            if name not in controller.regulator_options:
                 has = [c for c in CONTROLLERS if name in CONTROLLER_OPTIONS[c]]
                 raise ValueError(
                     f"regulator.{name} = {getattr(self.options, name)!r} has no meaning with controller = "
@@ -154,6 +163,20 @@ class Scenario:
         for name in (*STRESSES, "lyapunov"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        given = dict(self.controller_options)
+        # Stored as the checked values, sorted: one Scenario (one compiled kernel) per distinct setting.
+        bound = controller.bind(given, self.options)
+        object.__setattr__(self, "controller_options", tuple((k, bound[k]) for k in sorted(given)))
+
+    @property
+    def control(self):
+        """The ``jaxdelay.protocol.Controller`` that ``controller`` names."""
+        return resolve_controller(self.controller)
+
+    @property
+    def bound_options(self) -> ControllerOptions:
+        """The controller's options as it runs with them (``Controller.bind``)."""
+        return self.control.bind(dict(self.controller_options), self.options)
 
     @property
     def stresses(self) -> tuple[str, ...]:
@@ -163,12 +186,18 @@ class Scenario:
     @property
     def uses_rls(self) -> bool:
         """Whether the controller runs (18), so that ``options.rls`` chooses something."""
-        return "rls" in CONTROLLER_OPTIONS[self.controller]
+        return "rls" in self.control.regulator_options
 
     @property
     def needs_stress_params(self) -> bool:
-        """Whether the kernel reads per-draw ``StressParams`` (a stress, or ``fixed_delay_rls``'s ``d_hat``)."""
-        return bool(self.stresses) or self.controller == "fixed_delay_rls"
+        """Whether the kernel reads per-draw ``StressParams`` (a stress, or what the controller is told: ``T``,
+        ``d_hat``)."""
+        return bool(self.stresses) or bool(self.control.told)
+
+    @property
+    def records_lyapunov(self) -> bool:
+        """Whether the loop records V (the controller has one, ``Controller.lyapunov``, and ``lyapunov`` is on)."""
+        return self.lyapunov and self.control.lyapunov is not None
 
     def replace(self, **changes) -> Scenario:
         """A copy with fields replaced, checked anew."""

@@ -23,6 +23,7 @@ LAYERS = {
     "_validate": 0,
     "_xla": 0,
     "options": 0,
+    "protocol": 0,
     "model": 1,
     "loop": 2,
     "study": 3,

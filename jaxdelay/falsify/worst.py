@@ -690,6 +690,11 @@ def _check_objective(spec, objective) -> None:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     spec.refuse_variants("the worst-case search")
+    if not spec.scenario.control.differentiable:
+        raise ValueError(
+            f"controller {spec.scenario.controller!r} declares differentiable=False: the worst-case search ascends "
+            "gradients through the loop; run falsify on it instead"
+        )
     if spec.scenario.noise:
         raise ValueError(
             "stress.noise_std: worst_case searches deterministic loops; with measurement noise a plant's objective "

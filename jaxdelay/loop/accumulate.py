@@ -277,23 +277,26 @@ def finish(
         "outcome": outcome.astype(jnp.int8),
         "n_projection": acc.n_projection,
     }
-    if scenario.controller == "paper" and scenario.lyapunov:
+    if scenario.records_lyapunov:
         out["n_lyapunov_increase"] = jnp.where(defined, acc.n_lyapunov_increase, -1)
         out["max_lyapunov_increase"] = jnp.where(defined, acc.max_lyapunov_increase, 0.0)
-    else:  # V (24) is the paper's estimator's, and was not evaluated
+    else:  # the controller has no V (24) (the paper's estimator has), or it was not evaluated
         out["n_lyapunov_increase"] = jnp.zeros(x0.shape, jnp.int64) - 1
         out["max_lyapunov_increase"] = jnp.zeros_like(x0)
-    out["final_theta_error"] = jnp.where(defined, theta_error(params.theta_true, acc.theta_hat), -1.0)
+    estimates = scenario.control.estimate  # a controller that reports no estimate of theta (6) has no error
+    out["final_theta_error"] = jnp.where(defined & estimates, theta_error(params.theta_true, acc.theta_hat), -1.0)
     out["representable"] = defined
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
     if acc.rate is not None:
         oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
-        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params, oracle))
+        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params, oracle, estimates))
     return {name: _finite(value) for name, value in out.items()}
 
 
-def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, oracle_settle) -> dict[str, jax.Array]:
+def _finish_rates(
+    acc: Accumulator, settle_step, outcome, n_steps: int, params, oracle_settle, estimates: bool
+) -> dict[str, jax.Array]:
     """The rate and cost columns (module docstring)."""
     r = acc.rate
     m = r.steps.astype(r.s_y.dtype)
@@ -308,7 +311,9 @@ def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, 
         "decay_defined": defined,
         "growing": (outcome == NOT_SETTLED) & ~(defined & (decay_rate > 0)),
         "control_effort": r.effort,
-        "psi_argmax": jnp.argmax(psi, axis=0).astype(jnp.int64),
+        "psi_argmax": jnp.argmax(psi, axis=0).astype(jnp.int64)
+        if estimates
+        else jnp.full(psi.shape[1:], -1, jnp.int64),
         "oracle_settle_step": oracle_settle,
         "excess_settle": censored - jnp.where(oracle_settle >= 0, oracle_settle, n_steps),
     }

@@ -1,20 +1,11 @@
-"""The controllers that close the loop around the plant (5), each a pure init / step pair the kernel scans.
+"""The built-in controllers that close the loop around the plant (5), through the public protocol.
 
-A controller is a ``Controller(name, init, step)``:
-
-* ``init(params, start, stress, scenario, memory) -> state``: its state before step 0 (a pytree of arrays);
-  ``memory`` is a static length that holds every past input it may need (``>= d_max + 2`` and ``>= n``).
-* ``step(params, stress, scenario, state, x_seen, k) -> (state, u, ControlInfo)``: at step ``k`` it sees
-  ``x_seen`` (the true ``x_k`` plus any measurement noise) and commands ``u_k``. It keeps its own record
-  of what it commanded; an actuator that saturates does not tell it (``jaxdelay.loop.stresses``).
-
-``params`` is ``DrawParams``, ``start`` ``Start``, ``stress`` ``StressParams`` (``None`` when the scenario
-needs none: ``Scenario.needs_stress_params``) and ``scenario`` the static ``jaxdelay.options.Scenario``,
-whose ``options`` choose the projection L and the form of (18). Every function is written for one draw and
-runs batch-last like ``jaxdelay.model.regulator`` (index leading axes only, sum with ``ordered_dot``; no
-``jnp.linalg``). To add a controller, add its name and the options it has to ``jaxdelay.options``, write the
-two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, the sweep engine and
-``simulate`` pick it up by name.
+Each is a ``jaxdelay.protocol.Controller`` (its module docstring is the protocol): ``init(known, options)`` and
+``step(known, options, state, x, k, u_past)``, told only what ``Known`` holds (the oracle also ``known.truth``).
+They are written batch-last like ``jaxdelay.model.regulator`` (index leading axes only, sum with
+``ordered_dot``; no ``jnp.linalg``) and declare ``batch_last=True``, so the kernel calls them on whole blocks of
+draws; a user's controller is written for one draw and mapped by the kernel. Their options are the
+``[regulator]`` keys of ``jaxdelay.options.Options`` each declares (``jaxdelay.options.CONTROLLER_OPTIONS``).
 
 ``paper``
     The paper's regulator ((8), (17)-(18) with L, (13), (9), (15)), ``regulator_step``.
@@ -50,30 +41,31 @@ two functions and add a ``Controller`` to ``CONTROLLERS`` here: the spec key, th
     switching in the sense of Narendra & Balakrishnan (IEEE TAC 1997) and Morse's supervisory control; it
     starts with the model that assumes the bound, ``d_hat = p``. The (18) is the covariance form.
 
-``ControlInfo`` feeds the metrics: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state
-``z_k`` for the others; ``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true
-theta; ``fixed_delay_rls`` places its 3 estimates at ``phi``, ``psi_{d_hat}``, ``psi_{d_hat+1}``), so
-``final_theta_error`` compares like with like; ``V`` (24) is defined for ``paper`` only: the others emit
-0 and their Lyapunov metrics are -1 / 0 (``jaxdelay.loop.accumulate``).
+Their ``Report``: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state ``z_k`` for the others;
+``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true theta; ``fixed_delay_rls``
+places its 3 estimates at ``phi``, ``psi_{d_hat}``, ``psi_{d_hat+1}``), so ``final_theta_error`` compares like
+with like. V (24) is the paper's regulator's alone (its ``lyapunov``): the others' Lyapunov metrics are -1 / 0
+(``jaxdelay.loop.accumulate``).
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxdelay.loop.batching import gather
-from jaxdelay.loop.state import ControlInfo, FixedDelayState, MultiModelState, OracleState, RegulatorState
+from jaxdelay.loop.state import FixedDelayState, MultiModelState, RegulatorState
 from jaxdelay.model import regulator as reg
 from jaxdelay.model import rls_ud
 from jaxdelay.model.metric_projection import no_working_set, project_metric
+from jaxdelay.options import CONTROLLER_OPTIONS
+from jaxdelay.protocol import Controller, Report
 
 __all__ = [
-    "CONTROLLERS",
-    "Controller",
+    "FIXED_DELAY_RLS",
+    "MULTI_MODEL",
+    "ORACLE",
+    "PAPER",
     "covariance",
     "predict",
     "regulator_init",
@@ -81,27 +73,19 @@ __all__ = [
 ]
 
 
-class Controller(NamedTuple):
-    """A controller: its name (a ``jaxdelay.options.CONTROLLERS`` entry), ``init`` and ``step`` (module docstring)."""
-
-    name: str
-    init: Callable
-    step: Callable
-
-
 # --- the projection L and the form of (18), by jaxdelay.options name ----------------------------------
 
 
-def _project_paper(theta, P, params, working):
+def _project_paper(theta, P, known, working):
     del P  # the paper's L looks at theta only (and jit drops an unused P_k, as for rls="ud")
-    return (*reg.project(theta, params.phi_min, params.gamma_min, params.mask), working)
+    return (*reg.project(theta, known.phi_min, known.gamma_min, known.mask), working)
 
 
-def _project_metric(theta, P, params, working):
-    return project_metric(theta, P, params.phi_min, params.gamma_min, params.mask, working)
+def _project_metric(theta, P, known, working):
+    return project_metric(theta, P, known.phi_min, known.gamma_min, known.mask, working)
 
 
-#: ``Options.projection`` -> ``(theta, P_k, params, working) -> (L[theta], whether L changed theta, working)``;
+#: ``Options.projection`` -> ``(theta, P_k, known, working) -> (L[theta], whether L changed theta, working)``;
 #: ``working`` is what the projection carries from step to step (the metric projection's warm start), None for
 #: the paper's L.
 _PROJECTIONS = {"paper": _project_paper, "metric": _project_metric}
@@ -147,29 +131,29 @@ def _theta0_in_step(options) -> bool:
     return options.projection == "metric" and options.project_theta0
 
 
-def regulator_init(params, start, scenario) -> RegulatorState:
+def regulator_init(known, options) -> RegulatorState:
     """The paper's regulator before step 0: theta_hat_0 = L[theta0] (the initial estimate obeys L too, in P0's
     metric for projection="metric"), or theta0 itself with ``options.project_theta0 = False`` ((17) read
     literally: L for k > k0 only).
 
     With the metric projection, theta0 is projected by step 0 (``_theta0_in_step``); until then the state holds
     theta0 and beta is zero (beta of an unprojected theta0 may not be finite, and step 0 reads beta only in
-    (8), whose eta_0 it replaces by eta_hat_0: with ``zeta_{-1} = 0`` both are ``x_0``)."""
-    options = scenario.options
-    theta_hat = start.theta0
+    (8), whose eta_0 it replaces by eta_hat_0: with ``zeta_{-1} = 0`` both are ``x_0``). It carries
+    ``P_k^-1`` only where V (24) is recorded (``known.P0_inv`` given)."""
+    theta_hat = known.theta0
     working = no_working_set(theta_hat) if options.projection == "metric" else None
     if _theta0_in_step(options):
         beta = jnp.zeros_like(theta_hat[1:])
     else:
         if options.project_theta0:
-            theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, start.P0, params, working)
+            theta_hat, _, working = _PROJECTIONS[options.projection](theta_hat, known.P0, known, working)
         beta = reg.betas(theta_hat)
     return RegulatorState(
         theta_hat=theta_hat,
         beta=beta,
-        P=start.factors0 if options.rls == "ud" else start.P0,
-        P_inv=start.P0_inv if scenario.lyapunov else None,
-        zeta=jnp.zeros_like(start.theta0),
+        P=known.P0_factors if options.rls == "ud" else known.P0,
+        P_inv=known.P0_inv,
+        zeta=jnp.zeros_like(known.theta0),
         working=working,
     )
 
@@ -185,19 +169,19 @@ def _once(value, one):
     return value / one
 
 
-def regulator_step(params, state: RegulatorState, x, k, scenario):
+def regulator_step(known, options, state: RegulatorState, x, k, u_past=None):
     """Steps 1-4 of the loop at step k: adapt (17)-(18) with eta (8), then beta (13), eta_hat (9) and u (15).
 
-    Returns ``(state_k, u_k, eta_k, eta_hat_k, V_k, projected)``; V_k of (24) is NaN where the plant is not
-    representable, and 0 without Lyapunov metrics (``scenario.lyapunov``)."""
-    options = scenario.options
+    The paper's ``Controller.step``: ``(state_k, u_k, Report)``. Its ``zeta`` holds its own p + 2 past inputs
+    (``u_past`` is not read)."""
+    del u_past
     eta = reg.state_substitution(x, state.beta, state.zeta)  # (8), with beta_hat_{k-1}
     theta_rls, P_rls = _RLS_UPDATES[options.rls](state.theta_hat, state.P, state.zeta, eta)
     # L of (17) acts after (18): the metric projection measures distance in P_k^-1, as (27) does.
     theta_projected, projected, working = _PROJECTIONS[options.projection](
-        theta_rls, covariance(P_rls, options.rls), params, state.working
+        theta_rls, covariance(P_rls, options.rls), known, state.working
     )
-    adapt = k > params.k0  # (17)-(18): estimates are held for k <= k0
+    adapt = k > known.k0  # (17)-(18): estimates are held for k <= k0
     held, held_working = state.theta_hat, state.working
     if in_step := _theta0_in_step(options):
         # theta_hat_0 = L[theta0]: at step 0 L has just projected theta0 (theta_rls is theta0, P_k is P0).
@@ -207,35 +191,28 @@ def regulator_step(params, state: RegulatorState, x, k, scenario):
     theta_hat = jnp.where(adapt, theta_projected, held)
     P = _where(adapt, P_rls, state.P)
     working = _where(adapt, working, held_working)
-    if scenario.lyapunov:
+    P_inv = state.P_inv
+    if P_inv is not None:
         # (18) inverted: P_k^-1 = P_{k-1}^-1 + zeta zeta' when adapting (adding 0 leaves it exactly as it was).
         zeta_adapt = jnp.where(adapt, state.zeta, 0.0)
-        P_inv = state.P_inv + reg.outer(zeta_adapt, zeta_adapt)
-        # V from P_k^-1 just written, so the old P_{k-1}^-1 has one reader and is updated in place (reading
-        # the old one for V made the scan copy it every step: measured 1.13-1.28x at p = 5-20).
-        V = _once(reg.lyapunov(params.theta_true, theta_hat, P_inv), params.mask[0])
-        V = jnp.where(params.representable, V, jnp.nan)
-    else:
-        P_inv, V = None, jnp.zeros_like(x)
+        P_inv = P_inv + reg.outer(zeta_adapt, zeta_adapt)
     beta = reg.betas(theta_hat)
     eta_hat = reg.state_substitution(x, beta, state.zeta)  # (9), with beta_hat_k
     u = reg.control(theta_hat, beta, eta_hat)
-    zeta = reg.regressor(x, u, state.zeta, params.mask)
+    zeta = reg.regressor(x, u, state.zeta, known.mask)
     if in_step:
         eta = jnp.where(first, eta_hat, eta)  # eta_0 of (8) with beta_hat_0 of L[theta0], as eta_hat_0 is
     new_state = RegulatorState(theta_hat=theta_hat, beta=beta, P=P, P_inv=P_inv, zeta=zeta, working=working)
-    return new_state, u, eta, eta_hat, V, projected & adapt
+    return new_state, u, Report(theta_hat=theta_hat, projected=projected & adapt, eta=eta, eta_hat=eta_hat)
 
 
-def _paper_init(params, start, stress, scenario, memory):
-    del stress, memory  # the regulator's zeta holds its own p + 2 past inputs
-    return regulator_init(params, start, scenario)
-
-
-def _paper_step(params, stress, scenario, state, x_seen, k):
-    del stress
-    state, u, eta, eta_hat, V, projected = regulator_step(params, state, x_seen, k, scenario)
-    return state, u, ControlInfo(eta=eta, eta_hat=eta_hat, theta_hat=state.theta_hat, V=V, projected=projected)
+def regulator_lyapunov(known, truth, state: RegulatorState):
+    """V_k of (24) after step k, from the true theta, theta_hat_k and ``P_k^-1``; NaN where the plant is not
+    representable (``d > p``: there is no true theta of (6))."""
+    # V from P_k^-1 just written, so the old P_{k-1}^-1 has one reader and is updated in place (reading the old
+    # one for V made the scan copy it every step: measured 1.13-1.28x at p = 5-20).
+    V = _once(reg.lyapunov(truth.theta_true, state.theta_hat, state.P_inv), known.mask[0])
+    return jnp.where(truth.representable, V, jnp.nan)
 
 
 # --- the predictor shared by oracle and fixed_delay_rls ------------------------------------------------
@@ -274,61 +251,57 @@ def _theta_coordinates(phi, gamma1, gamma2, d, mask):
 # --- oracle --------------------------------------------------------------------------------------------
 
 
-def _oracle_init(params, start, stress, scenario, memory):
-    del stress, scenario
-    x0 = jnp.asarray(start.x0, start.theta0.dtype)
-    return OracleState(u_past=jnp.zeros((memory, *x0.shape), x0.dtype))
+def _oracle_init(known, options):
+    del known, options
+    return ()  # it keeps nothing: the true plant and its past commands are all it reads
 
 
-def _oracle_step(params, stress, scenario, state, x_seen, k):
-    del stress, scenario, k
-    z = predict(params.phi, params.gamma1, params.gamma2, params.d, x_seen, state.u_past)
-    u = -params.phi * z / (params.phi * params.gamma1 + params.gamma2)  # (15) with the true beta_0 (20)
-    zero = jnp.zeros_like(z)
-    info = ControlInfo(eta=z, eta_hat=z, theta_hat=params.theta_true, V=zero, projected=zero != 0)
-    return OracleState(u_past=_shift(u, state.u_past)), u, info
+def _oracle_step(known, options, state, x, k, u_past):
+    del options, k
+    t = known.truth
+    z = predict(t.phi, t.gamma1, t.gamma2, t.d, x, u_past)
+    u = -t.phi * z / (t.phi * t.gamma1 + t.gamma2)  # (15) with the true beta_0 (20)
+    return state, u, Report(theta_hat=t.theta_true, projected=jnp.zeros_like(z) != 0, eta=z, eta_hat=z)
 
 
 # --- fixed_delay_rls -----------------------------------------------------------------------------------
 
 
-def _fixed_init(params, start, stress, scenario, memory):
-    x0 = jnp.asarray(start.x0, start.theta0.dtype)
-    theta0 = start.theta0
-    guess = jnp.stack([theta0[0], gather(theta0, stress.d_hat + 1), gather(theta0, stress.d_hat + 2)])
+def _fixed_init(known, options):
+    zero = jnp.zeros_like(known.phi_min)  # one per draw of the block
+    theta0 = known.theta0
+    guess = jnp.stack([theta0[0], gather(theta0, known.d_hat + 1), gather(theta0, known.d_hat + 2)])
     theta = guess
-    if scenario.options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
-        theta = jnp.concatenate([jnp.maximum(guess[0], params.phi_min)[None], guess[1:]])  # no scatter: jaxdelay._xla
+    if options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
+        theta = jnp.concatenate([jnp.maximum(guess[0], known.phi_min)[None], guess[1:]])  # no scatter: jaxdelay._xla
     # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
-    batch_axes = (1,) * x0.ndim
-    if scenario.options.rls == "ud":
-        P = (jnp.eye(3).reshape(3, 3, *batch_axes) + jnp.zeros_like(x0), start.P0[0, 0] * jnp.ones((3, *x0.shape)))
+    batch_axes = (1,) * zero.ndim
+    if options.rls == "ud":
+        P = (jnp.eye(3).reshape(3, 3, *batch_axes) + zero, known.P0[0, 0] * jnp.ones((3, *zero.shape)))
     else:
-        P = start.P0[0, 0] * jnp.eye(3).reshape(3, 3, *batch_axes)
-    return FixedDelayState(
-        theta=theta, P=P, regressor=jnp.zeros_like(guess), u_past=jnp.zeros((memory, *x0.shape), x0.dtype)
-    )
+        P = known.P0[0, 0] * jnp.eye(3).reshape(3, 3, *batch_axes)
+    return FixedDelayState(theta=theta, P=P, regressor=jnp.zeros_like(guess))
 
 
-def _estimate(params, scenario, theta, P, regressor, x_seen, k):
+def _estimate(known, rls: str, theta, P, regressor, x_seen, k):
     """One step of the 3-parameter estimator of ``fixed_delay_rls``: (17) without L and (18) on the a priori
     prediction error, ``phi_hat`` guarded at ``phi_min``, held for ``k <= k0``.
 
     Returns ``(theta_k, P_k, error, phi guard acted)``."""
     error = x_seen - reg.ordered_dot(theta, regressor)  # prediction error of the 3-parameter model
-    theta_rls, P_rls = _RLS_UPDATES[scenario.options.rls](theta, P, regressor, error)  # (17) w/o L, (18)
-    adapt = k > params.k0
-    phi_hat = jnp.maximum(theta_rls[0], params.phi_min)
+    theta_rls, P_rls = _RLS_UPDATES[rls](theta, P, regressor, error)  # (17) w/o L, (18) in form rls
+    adapt = k > known.k0
+    phi_hat = jnp.maximum(theta_rls[0], known.phi_min)
     guarded_phi = phi_hat != theta_rls[0]
     theta_new = jnp.where(adapt, jnp.concatenate([phi_hat[None], theta_rls[1:]]), theta)
     return theta_new, _where(adapt, P_rls, P), error, adapt & guarded_phi
 
 
-def _certainty_equivalent(params, theta, d_hat, x_seen, u_past):
+def _certainty_equivalent(known, theta, d_hat, x_seen, u_past):
     """The oracle's law with estimates ``theta = [phi, gamma1, gamma2]`` and delay ``d_hat``: ``(u, z, guard
     on the denominator acted)``."""
     phi_hat, g1_hat, g2_hat = theta[0], theta[1], theta[2]
-    floor = jnp.minimum(params.phi_min, 1.0) * params.gamma_min
+    floor = jnp.minimum(known.phi_min, 1.0) * known.gamma_min
     denominator = phi_hat * g1_hat + g2_hat
     z = predict(phi_hat, g1_hat, g2_hat, d_hat, x_seen, u_past)
     return -phi_hat * z / jnp.maximum(denominator, floor), z, denominator < floor
@@ -339,19 +312,17 @@ def _regressor(x_seen, history, d_hat):
     return jnp.stack([x_seen, gather(history, d_hat), gather(history, d_hat + 1)])
 
 
-def _fixed_step(params, stress, scenario, state, x_seen, k):
-    theta, P, _, guarded_phi = _estimate(params, scenario, state.theta, state.P, state.regressor, x_seen, k)
-    u, z, guarded_den = _certainty_equivalent(params, theta, stress.d_hat, x_seen, state.u_past)
-    history = _shift(u, state.u_past)
-    info = ControlInfo(
+def _fixed_step(known, options, state, x_seen, k, u_past):
+    theta, P, _, guarded_phi = _estimate(known, options.rls, state.theta, state.P, state.regressor, x_seen, k)
+    u, z, guarded_den = _certainty_equivalent(known, theta, known.d_hat, x_seen, u_past)
+    history = _shift(u, u_past)
+    report = Report(
+        theta_hat=_theta_coordinates(theta[0], theta[1], theta[2], known.d_hat, known.mask),
+        projected=guarded_phi | guarded_den,
         eta=z,
         eta_hat=z,
-        theta_hat=_theta_coordinates(theta[0], theta[1], theta[2], stress.d_hat, params.mask),
-        V=jnp.zeros_like(z),
-        projected=guarded_phi | guarded_den,
     )
-    state = FixedDelayState(theta=theta, P=P, regressor=_regressor(x_seen, history, stress.d_hat), u_past=history)
-    return state, u, info
+    return FixedDelayState(theta=theta, P=P, regressor=_regressor(x_seen, history, known.d_hat)), u, report
 
 
 # --- multi_model ---------------------------------------------------------------------------------------
@@ -362,64 +333,64 @@ def _delays(x, n_models):
     return jnp.broadcast_to(jnp.arange(n_models).reshape(-1, *([1] * jnp.ndim(x))), (n_models, *jnp.shape(x)))
 
 
-def _multi_init(params, start, stress, scenario, memory):
-    del stress
-    x0 = jnp.asarray(start.x0, start.theta0.dtype)
-    theta0 = start.theta0
+def _multi_init(known, options):
+    zero = jnp.zeros_like(known.phi_min)  # one per draw of the block
+    theta0 = known.theta0
     n_models = theta0.shape[0] - 2  # d_hat = 0 .. p_max
-    d = _delays(x0, n_models)
+    d = _delays(zero, n_models)
     psi = jnp.stack([theta0[1:-1], theta0[2:]], axis=1)  # model j starts from psi_j, psi_{j+1} of theta0
     phi = jnp.broadcast_to(theta0[0], d.shape)
-    if scenario.options.project_theta0:
-        phi = jnp.maximum(phi, params.phi_min)
+    if options.project_theta0:
+        phi = jnp.maximum(phi, known.phi_min)
     theta = jnp.concatenate([phi[:, None], psi], axis=1)  # (M, 3, ...)
-    batch_axes = (1,) * x0.ndim
-    P = jnp.broadcast_to(start.P0[0, 0] * jnp.eye(3).reshape(1, 3, 3, *batch_axes), (n_models, 3, 3, *x0.shape))
-    p = jnp.sum(params.mask, axis=0).astype(d.dtype) - 3  # the draw's own bound
+    batch_axes = (1,) * zero.ndim
+    P = jnp.broadcast_to(known.P0[0, 0] * jnp.eye(3).reshape(1, 3, 3, *batch_axes), (n_models, 3, 3, *zero.shape))
+    p = jnp.sum(known.mask, axis=0).astype(d.dtype) - 3  # the draw's own bound
     return MultiModelState(
         theta=theta,
         P=P,
         regressor=jnp.zeros_like(theta),
-        index=jnp.zeros((n_models, *x0.shape), x0.dtype),
+        index=jnp.zeros((n_models, *zero.shape), zero.dtype),
         active=p,  # start with the model that assumes the bound, d_hat = p
-        u_past=jnp.zeros((memory, *x0.shape), x0.dtype),
     )
 
 
-def _multi_step(params, stress, scenario, state, x_seen, k):
-    del stress
+def _multi_step(known, options, state, x_seen, k, u_past):
     n_models = state.theta.shape[0]
     delays = _delays(x_seen, n_models)
-    bank = jax.vmap(lambda th, P, r: _estimate(params, scenario, th, P, r, x_seen, k))
+    # The bank runs (18) in the covariance form (it has no rls option).
+    bank = jax.vmap(lambda th, P, r: _estimate(known, "covariance", th, P, r, x_seen, k))
     theta, P, error, guarded_phi = bank(state.theta, state.P, state.regressor)
-    p = jnp.sum(params.mask, axis=0).astype(delays.dtype) - 3
-    index = scenario.options.forgetting * state.index + error * error
+    p = jnp.sum(known.mask, axis=0).astype(delays.dtype) - 3
+    index = options.forgetting * state.index + error * error
     ranked = jnp.where(delays <= p, index, jnp.inf)  # only the models d_hat = 0 .. p of this draw
     best = jnp.argmin(ranked, axis=0)
     current = gather(ranked, state.active)
-    active = jnp.where((1.0 + scenario.options.hysteresis) * gather(ranked, best) < current, best, state.active)
+    active = jnp.where((1.0 + options.hysteresis) * gather(ranked, best) < current, best, state.active)
     chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
-    u, z, guarded_den = _certainty_equivalent(params, chosen, active, x_seen, state.u_past)
-    history = _shift(u, state.u_past)
+    u, z, guarded_den = _certainty_equivalent(known, chosen, active, x_seen, u_past)
+    history = _shift(u, u_past)
     regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
-    info = ControlInfo(
+    report = Report(
+        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, known.mask),
+        projected=gather(guarded_phi, active) | guarded_den,
         eta=z,
         eta_hat=z,
-        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, params.mask),
-        V=jnp.zeros_like(z),
-        projected=gather(guarded_phi, active) | guarded_den,
     )
-    state = MultiModelState(theta=theta, P=P, regressor=regressor, index=index, active=active, u_past=history)
-    return state, u, info
+    return MultiModelState(theta=theta, P=P, regressor=regressor, index=index, active=active), u, report
 
 
-#: Every controller by name, in ``jaxdelay.options.CONTROLLERS`` order (tests/test_layout.py checks they agree).
-CONTROLLERS = {
-    c.name: c
-    for c in (
-        Controller("paper", _paper_init, _paper_step),
-        Controller("oracle", _oracle_init, _oracle_step),
-        Controller("fixed_delay_rls", _fixed_init, _fixed_step),
-        Controller("multi_model", _multi_init, _multi_step),
+def _builtin(name: str, init, step, **declared) -> Controller:
+    return Controller(
+        name, init, step, regulator_options=CONTROLLER_OPTIONS[name], batch_last=True, estimate=True, **declared
     )
-}
+
+
+#: The paper's regulator: (8), (17)-(18) with L, (13), (9), (15), and V (24) for the Lyapunov metrics.
+PAPER = _builtin("paper", regulator_init, regulator_step, past_inputs=False, lyapunov=regulator_lyapunov)
+#: The known-plant lower bound (module docstring).
+ORACLE = _builtin("oracle", _oracle_init, _oracle_step, oracle=True)
+#: Certainty equivalence with an assumed delay d_hat.
+FIXED_DELAY_RLS = _builtin("fixed_delay_rls", _fixed_init, _fixed_step, told=("d_hat",))
+#: Switching among p + 1 known-delay estimators.
+MULTI_MODEL = _builtin("multi_model", _multi_init, _multi_step)

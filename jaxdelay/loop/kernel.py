@@ -1,10 +1,11 @@
 """The closed loop as one pure ``jax.lax.scan`` kernel: one step of controller, stresses and plant, rolled out.
 
-One step k (``step``): the controller (``jaxdelay.loop.controllers``) sees ``x_k`` (plus noise), commands
-``u_k``; the actuator applies it (clipped, with saturation); the plant (5) moves to ``x_{k+1}`` with its
-step-k parameters (drift, a delay change). ``rollout`` scans it and returns every step's ``StepInfo``;
-``rollout_metrics`` folds each step into the per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps
-no trajectory. Both are written for one draw and run on batches through ``jaxdelay.loop.batching``.
+One step k (``step``): the controller (any ``jaxdelay.protocol.Controller``, the built-ins of
+``jaxdelay.loop.controllers`` among them) sees ``x_k`` (plus noise) and its past commands, commands ``u_k``;
+the actuator applies it (clipped, with saturation); the plant (5) moves to ``x_{k+1}`` with its step-k
+parameters (drift, a delay change). ``rollout`` scans it and returns every step's ``StepInfo``;
+``rollout_metrics`` folds each step into the per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps no
+trajectory. Both are written for one draw and run on batches through ``jaxdelay.loop.batching``.
 
 Everything static is one ``jaxdelay.options.Scenario`` (controller, projection, form of (18), stresses,
 Lyapunov metrics), plus the shapes: ``n = p_max + 3``, the plant's input-history length and the horizon.
@@ -20,14 +21,15 @@ import jax.numpy as jnp
 
 from jaxdelay.loop import accumulate, stresses
 from jaxdelay.loop.batching import batched, block_size, gather
-from jaxdelay.loop.controllers import CONTROLLERS
 from jaxdelay.loop.state import DrawParams, LoopState, PlantState, Start, StepInfo, StressParams
 from jaxdelay.options import Scenario
+from jaxdelay.protocol import Controller, Known, Report, Truth
 
 __all__ = [
     "batch_metrics",
     "batch_rollout",
     "initial_state",
+    "known",
     "plant_step",
     "rollout",
     "rollout_batch",
@@ -36,16 +38,88 @@ __all__ = [
 ]
 
 
+def known(params: DrawParams, stress: StressParams | None, scenario: Scenario, start: Start | None = None) -> Known:
+    """What the scenario's controller is told about a draw (``jaxdelay.protocol.Known``): never the true plant,
+    except an oracle's ``truth``. The initial values (``theta0``, ``P0`` and its inverse and factors) come with
+    ``start``, for ``init``; ``step`` is told the rest."""
+    controller = scenario.control
+    return Known(
+        mask=params.mask,
+        phi_min=params.phi_min,
+        gamma_min=params.gamma_min,
+        k0=params.k0,
+        theta0=None if start is None else start.theta0,
+        P0=None if start is None else start.P0,
+        P0_inv=start.P0_inv if start is not None and scenario.records_lyapunov else None,
+        P0_factors=() if start is None else start.factors0,
+        T=stress.T if "T" in controller.told else None,
+        d_hat=stress.d_hat if "d_hat" in controller.told else None,
+        truth=_truth(params) if controller.oracle else None,
+    )
+
+
+def _per_draw(function, ndim: int):
+    """``function`` mapped over ``ndim`` trailing batch axes of every argument and result (a controller written
+    for one draw, on the kernel's batch-last blocks)."""
+    for _ in range(ndim):
+        function = jax.vmap(function, in_axes=-1, out_axes=-1)
+    return function
+
+
+def _init(controller: Controller, known_: Known, options, ndim: int):
+    if controller.batch_last:
+        return controller.init(known_, options)
+    return _per_draw(lambda kn: controller.init(kn, options), ndim)(known_)
+
+
+def _step(controller: Controller, known_: Known, options, state, x, k, u_past):
+    if controller.batch_last:
+        return controller.step(known_, options, state, x, k, u_past)
+
+    def one(kn, st, xi, past):
+        new, u, report = controller.step(kn, options, st, xi, k, past)
+        u = jnp.asarray(u)
+        if u.shape != () or not jnp.issubdtype(u.dtype, jnp.floating):
+            raise ValueError(
+                f"controller {controller.name!r}: step must return u_k as a float scalar, got {u.shape} {u.dtype}"
+            )
+        return new, u.astype(xi.dtype), report
+
+    return _per_draw(one, jnp.ndim(x))(known_, state, x, u_past)
+
+
+def _filled(controller: Controller, report, x, theta_true):
+    """The step's ``Report`` with its None fields filled in (``jaxdelay.protocol``): eta and eta_hat with x,
+    projected with False, and an absent estimate with the true theta (its metrics then read "undefined")."""
+    if not isinstance(report, Report):
+        raise ValueError(f"controller {controller.name!r}: step must return (state, u, jaxdelay.Report)")
+    if controller.estimate != (report.theta_hat is not None):
+        raise ValueError(
+            f"controller {controller.name!r}: estimate={controller.estimate} but its Report.theta_hat is "
+            f"{'None' if report.theta_hat is None else 'given'}"
+        )
+    return Report(
+        theta_hat=theta_true if report.theta_hat is None else report.theta_hat,
+        projected=jnp.zeros(jnp.shape(x), bool) if report.projected is None else report.projected,
+        eta=x if report.eta is None else report.eta,
+        eta_hat=x if report.eta_hat is None else report.eta_hat,
+    )
+
+
 def initial_state(
     params: DrawParams, start: Start, stress: StressParams | None, scenario: Scenario, history_length: int
 ) -> LoopState:
     """The state before step 0: the controller's initial state, a plant at ``x0`` with zero input history."""
     x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
-    memory = max(history_length, params.mask.shape[0])
-    controller = CONTROLLERS[scenario.controller].init(params, start, stress, scenario, memory)
+    controller = scenario.control
+    state = _init(controller, known(params, stress, scenario, start), scenario.bound_options, x0.ndim)
     plant = PlantState(x=x0, u_history=jnp.zeros((history_length, *x0.shape), dtype=x0.dtype))
+    commanded = None
+    if controller.past_inputs:
+        memory = max(history_length, params.mask.shape[0])  # every past input it may need: >= d_max + 2, >= n
+        commanded = jnp.zeros((memory, *x0.shape), dtype=x0.dtype)
     # k is the same for every draw of a batch: one scalar, not one per draw.
-    return LoopState(k=jnp.zeros((), dtype=jnp.int64), controller=controller, plant=plant)
+    return LoopState(k=jnp.zeros((), dtype=jnp.int64), controller=state, plant=plant, commanded=commanded)
 
 
 def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
@@ -63,13 +137,28 @@ def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, st
     ``w`` is this step's standard normal (read only with noise); the clip flag is None without saturation."""
     x = state.plant.x
     x_seen = stresses.measured(x, stress, w, scenario)
-    controller, commanded, ci = CONTROLLERS[scenario.controller].step(
-        params, stress, scenario, state.controller, x_seen, state.k
+    controller = scenario.control
+    told = known(params, stress, scenario)
+    new, commanded, report = _step(
+        controller, told, scenario.bound_options, state.controller, x_seen, state.k, state.commanded
     )
+    report = _filled(controller, report, x_seen, params.theta_true)
+    if scenario.records_lyapunov:
+        lyapunov = controller.lyapunov if controller.batch_last else _per_draw(controller.lyapunov, jnp.ndim(x))
+        V = lyapunov(told, _truth(params), new)
+    else:
+        V = jnp.zeros_like(x)
     u, clipped = stresses.actuated(commanded, stress, scenario)
     plant = plant_step(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
-    info = StepInfo(x=x, u=u, eta=ci.eta, eta_hat=ci.eta_hat, theta_hat=ci.theta_hat, V=ci.V, projected=ci.projected)
-    return LoopState(k=state.k + 1, controller=controller, plant=plant), info, clipped
+    info = StepInfo(
+        x=x, u=u, eta=report.eta, eta_hat=report.eta_hat, theta_hat=report.theta_hat, V=V, projected=report.projected
+    )
+    past = None if state.commanded is None else jnp.concatenate([commanded[None], state.commanded[:-1]])
+    return LoopState(k=state.k + 1, controller=new, plant=plant, commanded=past), info, clipped
+
+
+def _truth(params: DrawParams) -> Truth:
+    return Truth(params.phi, params.gamma1, params.gamma2, params.d, params.theta_true, params.representable)
 
 
 def _noise(stress, scenario: Scenario, n_steps: int):

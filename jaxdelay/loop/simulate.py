@@ -23,7 +23,8 @@ from jaxdelay.loop.state import StepInfo
 from jaxdelay.loop.stresses import stress_params
 from jaxdelay.model.config import RegulatorConfig
 from jaxdelay.model.plant import DiscretePlant
-from jaxdelay.options import CONTROLLERS, Scenario
+from jaxdelay.options import Scenario
+from jaxdelay.protocol import Controller, register_controller, resolve_controller
 
 __all__ = ["FIELDS", "Trajectory", "simulate"]
 
@@ -55,7 +56,7 @@ class Trajectory(StepInfo):
 
 
 def _stress_values(
-    n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous, delay_change_step, d_after
+    n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous, delay_change_step, d_after, T
 ):
     """Checked per-draw stress values and which stresses are on: ``(values, flags)``."""
     values, flags = {}, {}
@@ -88,13 +89,19 @@ def _stress_values(
         values.update({name: _validate.as_float_array(name, v) for name, v in zip(names, continuous, strict=True)})
         values["drift"] = _validate.as_float_array("drift", drift)
         flags["drift"] = True
-    if controller == "fixed_delay_rls":
+    if "d_hat" in controller.told:
         dh = p if d_hat is None else _validate.non_negative_int("d_hat", d_hat)
         if np.any(dh > p):
             raise ValueError(f"d_hat must be in [0, p] (the model must fit theta's p + 3 entries), got {d_hat!r}")
         values["d_hat"] = dh
     elif d_hat is not None:
-        raise ValueError("d_hat applies to controller='fixed_delay_rls' only")
+        raise ValueError(
+            f"d_hat applies to a controller told an assumed delay (fixed_delay_rls), not {controller.name!r}"
+        )
+    if T is not None:
+        values["T"] = _validate.positive("T", T)
+    elif "T" in controller.told:
+        raise ValueError(f"controller {controller.name!r} is told the sampling period: pass T (seconds, > 0)")
     return values, flags
 
 
@@ -153,8 +160,10 @@ def simulate(
     x0,
     n_steps: int,
     *,
-    controller: str = "paper",
+    controller="paper",
+    controller_options=None,
     d_hat=None,
+    T=None,
     noise_std=0.0,
     noise_seed: int = 0,
     u_max=np.inf,
@@ -173,9 +182,13 @@ def simulate(
         config: regulator settings; its ``projection`` and ``rls`` choose the kernel.
         x0: initial state, finite.
         n_steps: horizon, a whole number ``>= 1``.
-        controller: one of ``jaxdelay.options.CONTROLLERS`` (``jaxdelay.loop.controllers``): ``"paper"``,
-            ``"oracle"`` or ``"fixed_delay_rls"``.
-        d_hat: the delay ``fixed_delay_rls`` assumes, whole, in ``[0, p]`` (default each draw's ``p``).
+        controller: a ``jaxdelay.Controller`` or a name ``jaxdelay.resolve_controller`` resolves: a built-in
+            (``"paper"``, ``"oracle"``, ``"fixed_delay_rls"``, ``"multi_model"``), a registered name or
+            ``"module:attribute"``. A ``Controller`` object is registered under its name.
+        controller_options: the controller's own options (a mapping; its defaults otherwise).
+        d_hat: the delay a controller told ``d_hat`` assumes (``fixed_delay_rls``), whole, in ``[0, p]``
+            (default each draw's ``p``).
+        T: the sampling period in seconds, for a controller told ``T`` (required then).
         noise_std: measurement noise ``>= 0``; draw ``j``'s stream is ``fold_in(key(noise_seed), j)``.
         u_max: actuator limit ``> 0`` (``inf``: none).
         drift: ``da/dt`` of the plant (4); needs ``continuous = (a, b, tau, T)``, the plant that ``plant``
@@ -199,7 +212,9 @@ def simulate(
         ValueError: any input out of range, or a controller / option pair without a meaning (projection
             for the oracle), before anything is computed.
     """
-    _validate.choice("controller", controller, CONTROLLERS)
+    if isinstance(controller, Controller):
+        register_controller(controller)
+    control = resolve_controller(controller)
     chosen = _fields(fields)
     steps = _validate.non_negative_int("n_steps", n_steps)
     if steps.ndim != 0 or int(steps) < 1:
@@ -212,7 +227,7 @@ def simulate(
     n_draws = params.phi.shape[0]
     values, flags = _stress_values(
         n_draws,
-        controller,
+        control,
         d_hat,
         np.broadcast_to(config.p, (n_draws,)),
         noise_std,
@@ -222,8 +237,14 @@ def simulate(
         continuous,
         delay_change_step,
         d_after,
+        T,
     )
-    scenario = Scenario(controller=controller, options=config.options, **flags)
+    scenario = Scenario(
+        controller=control.name if isinstance(controller, Controller) else controller,
+        controller_options=tuple(dict(controller_options or {}).items()),
+        options=config.options,
+        **flags,
+    )
     if "V" not in chosen:
         scenario = dataclasses.replace(scenario, lyapunov=False)
     stress = stress_params(n_draws, **values) if scenario.needs_stress_params else None

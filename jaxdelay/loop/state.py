@@ -13,12 +13,10 @@ from typing import NamedTuple
 import jax
 
 __all__ = [
-    "ControlInfo",
     "DrawParams",
     "FixedDelayState",
     "LoopState",
     "MultiModelState",
-    "OracleState",
     "PlantState",
     "RegulatorState",
     "Start",
@@ -79,19 +77,12 @@ class RegulatorState(NamedTuple):
     working: object  # shape=(n+1,), bool: the metric projection's working set, its warm start; None for paper's L
 
 
-class OracleState(NamedTuple):
-    """What the known-plant oracle carries."""
-
-    u_past: jax.Array  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded
-
-
 class FixedDelayState(NamedTuple):
     """What ``fixed_delay_rls`` carries."""
 
     theta: jax.Array  # shape=(3,): [phi_hat, gamma1_hat, gamma2_hat]_{k-1}, phi_hat guarded
     P: object  # P_{k-1} of (18) for the 3-parameter model, shape (3, 3); for rls="ud" its factors
     regressor: jax.Array  # shape=(3,): [x_{k-1}, u_{k-1-d_hat}, u_{k-2-d_hat}] (0 before step 1)
-    u_past: jax.Array  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded
 
 
 class MultiModelState(NamedTuple):
@@ -102,7 +93,6 @@ class MultiModelState(NamedTuple):
     regressor: jax.Array  # shape=(M, 3): [x_{k-1}, u_{k-1-j}, u_{k-2-j}] of model j
     index: jax.Array  # shape=(M,): J_j, the exponentially weighted squared prediction error
     active: jax.Array  # shape=(), int: the model whose law is applied
-    u_past: jax.Array  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded
 
 
 class PlantState(NamedTuple):
@@ -116,18 +106,9 @@ class LoopState(NamedTuple):
     """The scan carry."""
 
     k: jax.Array  # shape=(), int: the step about to run (one scalar for a whole batch)
-    controller: object  # the controller's state: RegulatorState, OracleState, FixedDelayState
+    controller: object  # the controller's state (its init's pytree: RegulatorState, FixedDelayState, ...)
     plant: PlantState
-
-
-class ControlInfo(NamedTuple):
-    """What a controller reports at step k besides ``u_k``: the ``StepInfo`` fields it decides."""
-
-    eta: jax.Array  # shape=(): eta_k of (8) (the predicted state z_k for the other controllers)
-    eta_hat: jax.Array  # shape=(): eta_hat_k of (9) (z_k)
-    theta_hat: jax.Array  # shape=(n,): an estimate in the coordinates of (6)
-    V: jax.Array  # shape=(): V (24) for the paper's regulator, 0 otherwise
-    projected: jax.Array  # shape=(), bool: a safeguard (L, or a guard) changed the estimate at step k
+    commanded: object = None  # shape=(memory,): [u_{k-1}, u_{k-2}, ...] as commanded; None if the controller reads none
 
 
 class StepInfo(NamedTuple):

@@ -20,6 +20,7 @@ from jaxdelay import _validate
 from jaxdelay.model.config import NominalTheta0, check_nominal
 from jaxdelay.model.plant import delay_bound_steps
 from jaxdelay.options import CONTROLLERS, NUMBER_OPTIONS, Options, Scenario, number_option
+from jaxdelay.protocol import resolve_controller
 from jaxdelay.study.schema import (
     CONTINUOUS,
     DISCRETE,
@@ -336,12 +337,51 @@ def initial_estimate(theta0, T: float) -> tuple[float, ...] | NominalTheta0 | No
     return None if theta0 is None else tuple(theta0)
 
 
+def controller_reference(key: str, value) -> tuple[str, dict]:
+    """``(name, its options)`` from a spec's ``controller``: a name (``jaxdelay.protocol.resolve_controller``:
+    a built-in, a registered name, ``"module:attribute"`` or an entry point) or a table with ``name`` and the
+    controller's own options. Resolved here, so a name that names nothing fails before anything runs."""
+    if value is None:
+        return CONTROLLERS[0], {}
+    if isinstance(value, Mapping):
+        options = dict(value)
+        name = options.pop("name", None)
+        if not isinstance(name, str):
+            raise ValueError(f'{key} as a table needs name = "..." (the controller), got {value!r}')
+    elif isinstance(value, str):
+        name, options = value, {}
+    else:
+        raise ValueError(
+            f'{key} must be a name ("paper", "module:attribute", ...) or a table with a name, got {value!r}'
+        )
+    try:
+        resolve_controller(name)
+    except ValueError as err:
+        raise ValueError(f"{key}: {err}") from None
+    return name, options
+
+
+def controller_value(name: str, options: tuple):
+    """The canonical form of a controller and its options: None for the default, its name, or a table."""
+    if not options:
+        return None if name == CONTROLLERS[0] else name
+    return {"name": name, **dict(options)}
+
+
+def _told_d_hat(name: str) -> bool:
+    return "d_hat" in resolve_controller(name).told
+
+
 def _controller(controller, d_hat, draws: Draws, form: str):
-    """Check ``controller``, ``d_hat`` and the [stress] combinations; ``(controller, canonical d_hat)``."""
-    controller = _validate.choice("controller", CONTROLLERS[0] if controller is None else controller, CONTROLLERS)
-    if controller != "fixed_delay_rls":
+    """Check ``controller``, ``d_hat`` and the [stress] combinations; ``(controller, its options, canonical
+    d_hat)``."""
+    controller, own = controller_reference("controller", controller)
+    if not _told_d_hat(controller):
         if d_hat is not None:
-            raise ValueError(f"d_hat applies to controller = 'fixed_delay_rls' only, got controller = {controller!r}")
+            raise ValueError(
+                f"d_hat applies to a controller told an assumed delay (fixed_delay_rls), got controller = "
+                f"{controller!r}"
+            )
     elif d_hat is None or d_hat == "p":
         d_hat = "p"
     elif d_hat != "d":  # "d": each draw's true delay (the known-delay adaptive regulator)
@@ -359,7 +399,7 @@ def _controller(controller, d_hat, draws: Draws, form: str):
         )
     if "drift" in draws and form != "continuous":
         raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
-    return controller, d_hat
+    return controller, own, d_hat
 
 
 def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
@@ -473,9 +513,11 @@ class Variant(NamedTuple):
 
 def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
     """A variant's canonical ``d_hat``: ``"p"``, ``"d"`` or a whole number <= the smallest p it runs with."""
-    if controller != "fixed_delay_rls":
+    if not _told_d_hat(controller):
         if d_hat is not None:
-            raise ValueError(f"{key}.d_hat applies to controller = 'fixed_delay_rls' only, got {controller!r}")
+            raise ValueError(
+                f"{key}.d_hat applies to a controller told an assumed delay (fixed_delay_rls), got {controller!r}"
+            )
         return None
     if d_hat is None or d_hat in ("p", "d"):
         return d_hat or "p"
@@ -561,12 +603,16 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0, T: flo
                 f"{key}.p: a variant cannot change p with a fixed regulator.theta0 vector (it has p + 3 entries); "
                 f"give it a {key}.theta0 of its own"
             )
-        controller = _validate.choice(f"{key}.controller", entry.get("controller", base.controller), CONTROLLERS)
+        if "controller" in entry:  # a controller of its own, with its own options (none: its defaults)
+            controller, own = controller_reference(f"{key}.controller", entry["controller"])
+            own = tuple(own.items())
+        else:
+            controller, own = base.controller, base.controller_options
         try:
             # A variant may set an option back to its default (projection = "paper" for an oracle variant
             # of a spec with the metric projection); its canonical table holds what differs from the spec's.
             options = dataclasses.replace(base.options, **_options_given(entry))
-            scenario = base.replace(controller=controller, options=options)
+            scenario = base.replace(controller=controller, options=options, controller_options=own)
         except ValueError as err:
             raise ValueError(f"{key}: {err}") from err
         changes = {
@@ -584,7 +630,7 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0, T: flo
                 k: v
                 for k, v in {
                     "name": name,
-                    "controller": controller,
+                    "controller": controller_value(controller, scenario.controller_options) or controller,
                     "d_hat": d_hat,
                     "p": p,
                     **changes,
@@ -635,7 +681,7 @@ def parse_spec(
     tau_p = _delay_bound(draws, regulator_, form, T_)  # first: with tau_p it sets p, which d_hat is checked against
     if draws.largest("p") > MAX_P:
         raise ValueError(_p_too_large(draws.where("p") if tau_p is None else "regulator.tau_p", draws.largest("p")))
-    controller_, d_hat_ = _controller(controller, d_hat, draws, form)
+    controller_, own_, d_hat_ = _controller(controller, d_hat, draws, form)
     noise_draw = _noise_draw(stress_, draws)
     if "x0" not in draws:
         raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
@@ -649,6 +695,7 @@ def parse_spec(
     metrics_out = _metrics(metrics_)
     scenario = Scenario(
         controller=controller_,
+        controller_options=tuple(own_.items()),
         options=options,
         noise="noise_std" in draws,
         saturation="u_max" in draws,
@@ -685,7 +732,7 @@ def parse_spec(
         canonical["grid"] = {"replicates": replicates, **{n: axis.params for n, axis in draws.axes.items()}}
     # Present only when not the defaults, so that older specs keep their fingerprints.
     canonical.update(
-        controller=None if controller_ == CONTROLLERS[0] else controller_,
+        controller=controller_value(controller_, scenario.controller_options),
         d_hat=d_hat_,
         stress={**section("stress"), **({} if noise_draw is None else {"noise_draw": noise_draw})} or None,
         variants=None,

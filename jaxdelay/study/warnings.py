@@ -188,7 +188,9 @@ def study_warnings(spec) -> list[StudyWarning]:
         scale = _theta0_scale(spec)
         if scale is not None:
             warnings.append(scale)
-    projects = sorted({s.options.project_theta0 for s in scenarios if s.controller != "oracle"}, reverse=True)
+    # The controllers that start from theta0 through L or its guard are those with project_theta0.
+    starts = [s for s in scenarios if "project_theta0" in s.control.regulator_options]
+    projects = sorted({s.options.project_theta0 for s in starts}, reverse=True)
     for project in projects:
         phi = _theta0_phi(spec, project)
         if phi is not None:

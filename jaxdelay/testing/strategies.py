@@ -33,7 +33,8 @@ import numpy as np
 from jaxdelay.model import paper
 from jaxdelay.model.config import RegulatorConfig
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, zoh
-from jaxdelay.options import CONTROLLER_OPTIONS, CONTROLLERS, PROJECTIONS, RLS_FORMS, Options
+from jaxdelay.options import CONTROLLERS, PROJECTIONS, RLS_FORMS, Options
+from jaxdelay.protocol import resolve_controller
 from jaxdelay.study.schema import QUANTITIES
 from jaxdelay.study.spec import SweepSpec
 
@@ -393,7 +394,9 @@ def _smallest(setting) -> float:
     return setting
 
 
-def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, variants: bool = True):
+def sweep_specs(
+    *, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, variants: bool = True, controllers=CONTROLLERS
+):
     """A hypothesis strategy of valid ``SweepSpec`` s, anywhere in the schema (``jaxdelay.study.spec``).
 
     Each spec has one plant form (``a, b, tau``; ``a, b, d`` with or without ``delay_fraction``; ``phi,
@@ -410,8 +413,13 @@ def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, va
         max_steps: the longest horizon.
         max_p: the largest delay bound a given ``p`` takes (one from ``tau_p`` follows the delays).
         variants: whether specs may have ``[[variants]]``.
+        controllers: the controllers the specs (and their variants) name: built-in names by default; your own
+            as names ``jaxdelay.resolve_controller`` resolves (a registered name, ``"module:attribute"``), each
+            run at its default options with the ``[regulator]`` options it declares drawn.
     """
     hypothesis, st = _hypothesis()
+    controllers = tuple(controllers)
+    declared = {c: resolve_controller(c) for c in controllers}  # a name that names nothing fails here
 
     def real(lo, hi):
         return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
@@ -487,8 +495,9 @@ def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, va
             smallest_p = _smallest(q["p"])
         fixed_p = bound == "tau_p" or isinstance(q["p"], int)
 
-        controller = draw(st.sampled_from(CONTROLLERS))
-        options = {n: draw(option_values[n]) for n in CONTROLLER_OPTIONS[controller] if draw(st.booleans())}
+        controller = draw(st.sampled_from(controllers))
+        has = declared[controller].regulator_options
+        options = {n: draw(option_values[n]) for n in has if draw(st.booleans())}
         regulator.update(options)
         theta0 = draw(st.sampled_from(["absent", "nominal", "vector"] if fixed_p else ["absent", "nominal"]))
         if theta0 == "nominal":
@@ -500,7 +509,7 @@ def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, va
         mapping = {"seed": draw(st.integers(0, 2**53)), "n_steps": draw(st.integers(1, max_steps)), "T": T}
         if controller != "paper" or draw(st.booleans()):
             mapping["controller"] = controller
-        if controller == "fixed_delay_rls":
+        if "d_hat" in declared[controller].told:
             d_hat = draw(st.sampled_from(["absent", "p", "d", "whole"]))
             if d_hat != "absent":
                 mapping["d_hat"] = draw(st.integers(0, smallest_p)) if d_hat == "whole" else d_hat
@@ -533,15 +542,16 @@ def sweep_specs(*, max_draws: int = 64, max_steps: int = 500, max_p: int = 6, va
             for name in draw(st.lists(st.sampled_from(_VARIANT_NAMES), min_size=1, unique=True)):
                 entry = {"name": name}
                 if draw(st.booleans()):
-                    entry["controller"] = draw(st.sampled_from(CONTROLLERS))
+                    entry["controller"] = draw(st.sampled_from(controllers))
                 own = entry.get("controller", controller)
+                has = declared[own].regulator_options
                 for option in spec_options.changed():  # the spec's options its controller does not have
-                    if option not in CONTROLLER_OPTIONS[own]:
+                    if option not in has:
                         entry[option] = getattr(Options(), option)
-                entry.update({n: draw(option_values[n]) for n in CONTROLLER_OPTIONS[own] if draw(st.booleans())})
+                entry.update({n: draw(option_values[n]) for n in has if draw(st.booleans())})
                 if theta0 != "vector" and draw(st.booleans()):
                     entry["p"] = draw(st.one_of(st.just("d"), st.integers(0, max_p)))
-                if own == "fixed_delay_rls":
+                if "d_hat" in declared[own].told:
                     d_hat = draw(st.sampled_from([None, "p", "d", 0]))
                     if d_hat is not None or "p" in entry or own != controller:
                         entry["d_hat"] = d_hat or "p"
