@@ -4,6 +4,8 @@ Commands:
     paper   re-run the paper's Section 4 example (Figs. 2-7): table of metrics and six PNG figures.
     sweep   run a Monte-Carlo study from a TOML spec (or the embedded default); save, plot, resume.
     show    print the summary of saved results; redraw their figures.
+    report  write a sweep directory's report: report.html (self-contained) and report.md.
+    export  write a sweep's per-draw columns as CSV or Parquet, with their meaning and units.
     merge   join the shards of a multi-process sweep.
     falsify look for draws of a spec that break a requirement, and shrink the first one found.
     worst   search a spec's box for its worst plants by gradient ascent through the kernel.
@@ -418,6 +420,11 @@ def _add_sweep(subparsers) -> None:
         help="group the outcome-rate figure by this column, binned if it has many values, e.g. x0 or a "
         "(default: p - d, or the first grid axis)",
     )
+    cmd.add_argument(
+        "--report",
+        action="store_true",
+        help="also write DIR/report.html (self-contained) and DIR/report.md, as jaxdelay report DIR does",
+    )
     cmd.set_defaults(run=_run_sweep)
 
 
@@ -550,7 +557,13 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
     _report(results, say)
     say(f"wrote {args.out / 'results.npz'}")
     _write_sweep_figures(results, args.out, say, args.by)
-    _result(args, out, f"{_converged(results)}; wrote {args.out / 'results.npz'} and its figures")
+    if args.report:
+        from jaxdelay.report import write_report
+
+        written = write_report(args.out)
+        say(f"wrote {written[0]}\nwrote {written[1]} (and {len(written) - 2} figures beside it)")
+    also = " and its report" if args.report else ""
+    _result(args, out, f"{_converged(results)}; wrote {args.out / 'results.npz'}, its figures{also}")
     return 0
 
 
@@ -563,7 +576,9 @@ def _add_show(subparsers) -> None:
     cmd.add_argument(
         "--figures",
         action="store_true",
-        help="redraw the figures sweep draws from these results, into the results' directory (nothing is recomputed)",
+        help="redraw the figures sweep draws from these results, into the results' directory (nothing is "
+        "recomputed); for a study without a grid also the settling-time CDF, failure rate and settling time against "
+        "each sampled parameter, and failure maps over pairs of them",
     )
     cmd.add_argument(
         "--by",
@@ -587,6 +602,10 @@ def _run_show(args, out: TextIO, err: TextIO) -> int:
         if args.by is not None:
             _check_by(results, args.by)
         _write_sweep_figures(results, path.parent, say, args.by)
+        from jaxdelay.report import write_study_figures
+
+        for written in write_study_figures(results, path.parent):  # a study without a grid: its distributions
+            say(f"wrote {written}")
     return 0
 
 
@@ -646,6 +665,70 @@ def _run_compare(args, out: TextIO, err: TextIO) -> int:
     print(f"wrote {path}", file=out)
     fig, _ = plots.plot_comparison(comparison)
     print(f"wrote {plots.save(fig, args.dir / f'compare_{args.metric}.png')}", file=out)
+    return 0
+
+
+# --- jaxdelay report / export --------------------------------------------------------------------------
+
+
+def _add_report(subparsers) -> None:
+    cmd = subparsers.add_parser(
+        "report",
+        help="write a sweep directory's report: DIR/report.html (self-contained) and DIR/report.md",
+        description="From DIR/results.npz (and DIR/sobol.json, DIR/worst.json where present), write one "
+        "self-contained HTML file, DIR/report.html (figures embedded, nothing fetched), and its Markdown twin "
+        "DIR/report.md with its figures as DIR/report_*.png: the study and its warnings, the outcome table with "
+        "Wilson intervals, settling-time quantiles in seconds with the censored draws stated, the figures, the "
+        "comparison of every pair of variants, the Sobol' or worst-case results, the spec as run (TOML) and the "
+        "versions and machine. Nothing is recomputed.",
+    )
+    cmd.add_argument("dir", type=Path, help="a sweep's output directory (with results.npz)")
+    cmd.set_defaults(run=_run_report)
+
+
+def _run_report(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay.report import write_report
+
+    written = write_report(args.dir)
+    for path in written:
+        print(f"wrote {path}", file=out)
+    return 0
+
+
+def _add_export(subparsers) -> None:
+    from jaxdelay.study.export import EXTRA, FORMATS
+
+    cmd = subparsers.add_parser(
+        "export",
+        help="write a sweep's per-draw columns as CSV or Parquet, with each column's meaning and units",
+        description="Write every per-draw column of DIR/results.npz (plus outcome_name, and variant_name with "
+        "variants) as CSV, with the columns' meaning, units and dtypes and the spec in the sidecar FILE.json, or as "
+        f"Parquet, with them in the file's schema metadata (needs pyarrow: pip install 'jaxdelay[{EXTRA}]').",
+    )
+    cmd.add_argument("dir", type=Path, help="a sweep's output directory (with results.npz)")
+    cmd.add_argument("--format", choices=tuple(FORMATS), default="csv", help="the file format")
+    cmd.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the file to write (default: DIR/results.csv or .parquet)",
+    )
+    cmd.set_defaults(run=_run_export)
+
+
+def _run_export(args, out: TextIO, err: TextIO) -> int:
+    from jaxdelay.report import sweep_directory_results
+    from jaxdelay.study.export import FORMATS, export, require_pyarrow
+
+    if args.format == "parquet":
+        require_pyarrow()  # a missing extra is refused (exit 2, naming it) before anything is read
+    results = sweep_directory_results(args.dir)
+    path = args.out if args.out is not None else args.dir / ("results" + FORMATS[args.format])
+    if path.is_dir():
+        raise ValueError(f"--out {str(path)!r} is a directory; name the file to write")
+    for written in export(results, path, args.format):
+        print(f"wrote {written}", file=out)
     return 0
 
 
@@ -889,7 +972,18 @@ def _run_sobol(args, out: TextIO, err: TextIO) -> int:
 
 # --- the parser and main -------------------------------------------------------------------------------
 
-_COMMANDS = (_add_paper, _add_sweep, _add_show, _add_merge, _add_compare, _add_falsify, _add_worst, _add_sobol)
+_COMMANDS = (
+    _add_paper,
+    _add_sweep,
+    _add_show,
+    _add_merge,
+    _add_compare,
+    _add_report,
+    _add_export,
+    _add_falsify,
+    _add_worst,
+    _add_sobol,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,6 +29,7 @@ LAYERS = {
     "falsify": 4,
     "testing": 4,
     "plots": 4,
+    "report": 5,
     "cli": 5,
     "__main__": 5,
     "__init__": 5,

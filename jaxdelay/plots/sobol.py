@@ -18,14 +18,27 @@ _COLORS = {"S1": "#1b9e77", "ST": "#7570b3"}
 _LABELS = {"S1": "first order $S_1$", "ST": "total $S_T$"}
 
 
-def plot_sobol(result, *, title: str | None = None):
+def plot_sobol(result, *, title: str | None = None, ax=None):
     """Bars of S1 and ST per factor, one panel per output with indices (constant outputs are named in the
-    title, having none); returns ``(fig, axes)``."""
+    title, having none); returns ``(fig, axes)``.
+
+    ``ax``: draw into these matplotlib axes instead of a new figure: one ``Axes`` per output with indices (a
+    sequence, or one ``Axes`` when there is one output); the title then goes on the first of them rather than
+    on the figure. Each panel's legend stays in its own axes.
+    """
     outputs = list(result.indices)
-    fig = Figure(
-        figsize=(max(6.0, 1.1 * len(result.names) + 2.5), 3.2 * max(1, len(outputs)) + 0.6), layout="constrained"
-    )
-    axes = np.atleast_1d(fig.subplots(max(1, len(outputs)), 1, squeeze=False)[:, 0])
+    if ax is None:
+        fig = Figure(
+            figsize=(max(6.0, 1.1 * len(result.names) + 2.5), 3.2 * max(1, len(outputs)) + 0.6), layout="constrained"
+        )
+        axes = np.atleast_1d(fig.subplots(max(1, len(outputs)), 1, squeeze=False)[:, 0])
+    else:
+        axes = np.atleast_1d(np.asarray(ax, dtype=object))
+        if axes.size != max(1, len(outputs)):
+            raise ValueError(
+                f"ax must be {max(1, len(outputs))} axes, one per output with indices {outputs}, got {axes.size}"
+            )
+        fig = axes[0].figure
     x = np.arange(len(result.names))
     width = 0.38
     for ax, out in zip(axes, outputs, strict=False):
@@ -56,5 +69,8 @@ def plot_sobol(result, *, title: str | None = None):
     )
     if result.constant:
         head += "\nconstant (no indices): " + ", ".join(f"{k} = {v:g}" for k, v in result.constant.items())
-    fig.suptitle(head, fontsize=10)
+    if ax is None:
+        fig.suptitle(head, fontsize=10)
+    else:
+        axes[0].set_title(head + "\n" + axes[0].get_title(), fontsize=8)
     return fig, axes

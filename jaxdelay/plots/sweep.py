@@ -243,6 +243,7 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
         shown.mask = masked.mask
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
 
+    own = ax is None
     fig, ax = _figure(ax, _SWEEP_FIGSIZE)
     # The missing cells are transparent in the image and show this hatched background.
     ax.add_patch(Rectangle((-0.5, -0.5), nx, ny, zorder=0, **_MISSING_STYLE))
@@ -325,8 +326,10 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
                     label=f"d = p, the bound: {where} have d > p (delay beyond the bound)",
                 )
             )
-    if handles:
+    if handles and own:
         fig.legend(handles=handles, loc="outside lower center", fontsize=8, frameon=False, handlelength=2.5)
+    elif handles:  # axes of the caller's figure: the legend stays inside them
+        ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.85, handlelength=2.5)
 
     cbar = fig.colorbar(image, ax=ax, pad=0.02)
     T = results.spec.get("T")
@@ -381,6 +384,7 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
             ("not_settled, growing", growing / np.maximum(n, 1), _GROWING_COLOR, "///"),
         ]
 
+    own = ax is None
     fig, ax = _figure(ax, _RATES_FIGSIZE)
     handles = []
     if by == "p - d" and np.any(groups < 0):
@@ -430,7 +434,10 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
     ax.set_xlabel(_axis_label(by, results))
     ax.set_ylabel("fraction of draws")
     ax.set_title(f"Outcome of the draws by {by} ({int(n.sum())} draws)", fontsize=10)
-    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    if own:
+        fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    else:  # axes of the caller's figure: the legend stays inside them
+        ax.legend(handles=handles, loc="lower left", ncol=2, fontsize=7, framealpha=0.85)
     if title:
         fig.suptitle(title, fontsize=10)
     return fig, np.array([ax])

@@ -416,6 +416,17 @@ class Results:
         frame["outcome_name"] = pd.Categorical.from_codes(self.columns["outcome"], categories=list(OUTCOMES))
         return frame
 
+    def to_xarray(self, confidence: float = 0.95):
+        """The per-cell summaries as an ``xarray.Dataset``: the grid's axes and the variant as dimensions, each
+        summary value a variable with its meaning and units in its attrs (``jaxdelay.study.export.to_xarray``).
+
+        xarray is not a jaxdelay dependency (``pip install 'jaxdelay[export]'``); ``ImportError`` if it is not
+        installed.
+        """
+        from jaxdelay.study.export import to_xarray
+
+        return to_xarray(self, confidence)
+
     @property
     def variant_names(self) -> tuple[str, ...]:
         """The names of the spec's ``[[variants]]`` (the ``variant`` column indexes them); empty without."""

@@ -10,6 +10,8 @@ Layout (``out`` given to ``run_sweep``)::
     out/shard_001.npz           one process's draws, in a multi-process run (``merge`` joins them)
     out/sweep.001.lock          process 1's own lock in a multi-process run
     out/*.png                   the figures ``jaxdelay sweep`` draws from the results (``figure_files``)
+    out/report.html, report.md  ``jaxdelay report`` (and ``report_*.png``), ``jaxdelay export``'s results.csv /
+                                .parquet, ``jaxdelay show --figures``'s study figures (``REPORT_FILES``)
 
 What is promised, and how (tests/test_faults.py tries each):
 
@@ -62,6 +64,7 @@ from jaxdelay.study.spec import SweepSpec
 __all__ = [
     "LOCK",
     "MANIFEST",
+    "REPORT_FILES",
     "RESUME_KEYS",
     "SweepDirectory",
     "array_hashes",
@@ -100,6 +103,17 @@ RESUME_KEYS = (
     "source_hash",
     "xla_flags",
     "jaxdelay_xla_defaults",
+)
+
+
+#: What the commands that read a finished sweep write into its directory, so that an overwrite removes them
+#: with it: ``jaxdelay report`` (``report.html``, ``report.md``, ``report_*.png``), ``jaxdelay export``'s default
+#: files, ``jaxdelay compare``'s and ``jaxdelay sobol``'s (with ``--out`` the sweep's directory), and the figures
+#: ``jaxdelay show --figures`` adds for a study without a grid.
+REPORT_FILES = re.compile(
+    r"report\.(html|md)|report_[\w.-]+\.png|results\.(csv|csv\.json|parquet)"
+    r"|compare_\w+\.(json|png)|sobol\.(json|png)"
+    r"|(settle_cdf|failure_by_\w+|settle_by_\w+|failure_map_\w+)\.png"
 )
 
 
@@ -438,7 +452,11 @@ class SweepDirectory:
             name = match.group(1) if match else name
             if folder:
                 return re.fullmatch(r"chunk_\d{6}\.npz", name) is not None
-            return name in ours or re.fullmatch(r"shard_\d{3}\.npz", name) is not None
+            return (
+                name in ours
+                or re.fullmatch(r"shard_\d{3}\.npz", name) is not None
+                or REPORT_FILES.fullmatch(name) is not None
+            )
 
         remove, foreign = [], []
         for entry in sorted(os.scandir(self.out), key=lambda entry: entry.name):

@@ -10,6 +10,8 @@ directory for the whole sweep), so an interrupted sweep continues with ``resume=
 from __future__ import annotations
 
 import contextlib
+import os
+import platform
 import sys
 import time
 from datetime import UTC, datetime
@@ -265,4 +267,11 @@ def _metadata(spec: SweepSpec, engine: Engine, chunk_size: int, process_count: i
         "process_count": process_count,
         "wall_time_s": round(wall_time, 3),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        # The machine that ran it (no host name): what a report says the numbers and timings come from.
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+        },
     }
