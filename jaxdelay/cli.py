@@ -562,8 +562,8 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
 
         written = write_report(args.out)
         say(f"wrote {written[0]}\nwrote {written[1]} (and {len(written) - 2} figures beside it)")
-    also = " and its report" if args.report else ""
-    _result(args, out, f"{_converged(results)}; wrote {args.out / 'results.npz'}, its figures{also}")
+    also = f", its figures and {args.out / 'report.html'}" if args.report else " and its figures"
+    _result(args, out, f"{_converged(results)}; wrote {args.out / 'results.npz'}{also}")
     return 0
 
 

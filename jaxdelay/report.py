@@ -63,7 +63,7 @@ __all__ = [
 
 HTML, MARKDOWN = "report.html", "report.md"
 #: Parameters whose pairs get a failure map (the first ones of ``sampled_parameters``).
-_MAP_PARAMETERS = 4
+_MAP_PARAMETERS = 3
 _DPI = 100
 
 
@@ -110,8 +110,9 @@ def _png(fig) -> bytes:
 
 def study_figures(results: Results) -> list[Figure]:
     """The figures of a study without a grid (none on a grid, whose heatmaps serve): the settling-time CDF of
-    every variant, the failure rate and the settling time against each sampled parameter
-    (``profiles.sampled_parameters``), and a failure map over each pair of the first four."""
+    every variant (``settle_cdf.png``), the failure rate and the settling time against each sampled parameter
+    (``profiles.sampled_parameters``; ``parameter_NAME.png``, two panels), and a failure map over each pair of
+    the first three (``failure_map_X_Y.png``)."""
     if results.grid_axes or len(results) == 0:
         return []
     figures = [
@@ -126,17 +127,11 @@ def study_figures(results: Results) -> list[Figure]:
     for name in parameters:
         figures.append(
             Figure(
-                f"failure_by_{name}.png",
-                f"Failure rate (not converged) by {name}, binned, with Wilson intervals.",
-                lambda name=name: plots.plot_failure_by(results, name)[0],
-            )
-        )
-        figures.append(
-            Figure(
-                f"settle_by_{name}.png",
-                f"Settling time by {name}, binned: median and 90th percentile over all draws of a bin; a quantile "
-                "beyond the horizon is marked at it.",
-                lambda name=name: plots.plot_settling_by(results, name)[0],
+                f"parameter_{name}.png",
+                f"By {name}, binned: the failure rate (not converged) with Wilson intervals (left); the settling time, "
+                "median and 90th percentile over all draws of a bin, a quantile beyond the horizon marked at it "
+                "(right).",
+                lambda name=name: _parameter_figure(results, name),
             )
         )
     for x, y in itertools.combinations(parameters[:_MAP_PARAMETERS], 2):
@@ -148,6 +143,17 @@ def study_figures(results: Results) -> list[Figure]:
             )
         )
     return figures
+
+
+def _parameter_figure(results: Results, name: str):
+    """The failure rate and the settling time against ``name``, side by side in one figure."""
+    from matplotlib.figure import Figure as MatplotlibFigure
+
+    fig = MatplotlibFigure(figsize=(11.0, 4.2), layout="constrained")
+    left, right = fig.subplots(1, 2)
+    plots.plot_failure_by(results, name, ax=left)
+    plots.plot_settling_by(results, name, ax=right)
+    return fig
 
 
 def _sweep_figures(results: Results) -> list[Figure]:

@@ -96,8 +96,8 @@ def test_sweep_report_writes_html_and_markdown_with_their_figures(swept):
     files = re.findall(r'data-file="([^"]+)"', page)
     assert "settle_cdf.png" in files
     for parameter in ("a", "b", "tau", "x0"):
-        assert f"failure_by_{parameter}.png" in files and f"settle_by_{parameter}.png" in files
-    assert "failure_map_a_b.png" in files
+        assert f"parameter_{parameter}.png" in files
+    assert {"failure_map_a_b.png", "failure_map_a_tau.png", "failure_map_b_tau.png"} < set(files)
     # The spec as run, as TOML that reads back as the spec.
     block = re.search(r'<pre id="code-1" class="toml"><code>(.*?)</code></pre>', page, re.S).group(1)
     assert jd.SweepSpec.from_toml_text(html.unescape(block)).to_dict() == results.spec

@@ -132,11 +132,18 @@ def _decade_ticks(ax, max_ticks: int = 7) -> None:
     ax.yaxis.set_minor_locator(NullLocator())
 
 
-def _two_panels(title: str | None) -> tuple[Figure, np.ndarray]:
-    fig = Figure(figsize=_FIGSIZE, layout="constrained")
-    axes = np.asarray(fig.subplots(2, 1, height_ratios=(3, 2)))
-    if title:
-        fig.suptitle(title, fontsize=10)
+def _two_panels(title: str | None, ax=None) -> tuple[Figure, np.ndarray]:
+    """A new figure of two panels, or the caller's two axes ``ax`` (then the title goes on the first)."""
+    if ax is None:
+        fig = Figure(figsize=_FIGSIZE, layout="constrained")
+        axes = np.asarray(fig.subplots(2, 1, height_ratios=(3, 2)))
+        if title:
+            fig.suptitle(title, fontsize=10)
+    else:
+        axes = np.atleast_1d(np.asarray(ax, dtype=object))
+        if axes.size != 2:
+            raise ValueError(f"ax must be two axes (the linear and the log panel), got {axes.size}")
+        fig = axes[0].figure
     for ax in axes:
         ax.grid(True, which="major", alpha=0.3)
         ax.set_xlabel("step $k$")
@@ -163,12 +170,18 @@ def _resolve_window(n_show, n: int, values) -> int:
     return min(n_show, n)
 
 
-def _per_delay(values, ds, *, symbol: str, name: str, title, n_show) -> tuple[Figure, np.ndarray]:
+def _titled(top, title, ax) -> None:
+    """In the caller's axes the figure title goes above the first panel's own (the figure is theirs)."""
+    if ax is not None and title:
+        top.set_title(f"{title}\n{top.get_title()}", fontsize=8)
+
+
+def _per_delay(values, ds, *, symbol: str, name: str, title, n_show, ax=None) -> tuple[Figure, np.ndarray]:
     ds = [int(d) for d in np.atleast_1d(np.asarray(ds))]
     arr = _check_traces(name, values, len(ds))
     n = arr.shape[-1]
     shown = _resolve_window(n_show, n, arr)
-    fig, (top, bottom) = _two_panels(title)
+    fig, (top, bottom) = _two_panels(title, ax)
     steps = np.arange(n)
     colors = [f"C{i % 10}" for i in range(len(ds))]
     for trace, d, color in zip(arr, ds, colors, strict=True):
@@ -183,10 +196,11 @@ def _per_delay(values, ds, *, symbol: str, name: str, title, n_show) -> tuple[Fi
     _decade_ticks(bottom)
     bottom.set_ylabel(f"$|{symbol}|$")
     bottom.set_title(f"$|{symbol}|$, all {n} steps (log)", fontsize=9)
+    _titled(top, title, ax)
     return fig, np.array([top, bottom])
 
 
-def plot_states(x, ds: Sequence[int], *, title: str | None = None, n_show: int | None = None):
+def plot_states(x, ds: Sequence[int], *, title: str | None = None, n_show: int | None = None, ax=None):
     """The state ``x_k`` against step for several delays, one line per ``d`` (the paper's Figs. 4 and 7).
 
     Args:
@@ -194,28 +208,30 @@ def plot_states(x, ds: Sequence[int], *, title: str | None = None, n_show: int |
         ds: the delay of each row, for the legend ``d = ..``.
         title: figure title (e.g. from ``settings_title``).
         n_show: steps in the linear panel; ``None`` picks ``transient_window(x)``.
+        ax: two matplotlib axes of one's own figure (linear, log) to draw into; default a new figure.
 
     Returns:
         ``(fig, axes)`` with ``axes = [linear transient, log magnitude]``.
     """
-    return _per_delay(x, ds, symbol="x_k", name="x", title=title, n_show=n_show)
+    return _per_delay(x, ds, symbol="x_k", name="x", title=title, n_show=n_show, ax=ax)
 
 
-def plot_inputs(u, ds: Sequence[int], *, title: str | None = None, n_show: int | None = None):
+def plot_inputs(u, ds: Sequence[int], *, title: str | None = None, n_show: int | None = None, ax=None):
     """The control input ``u_k`` (15) against step for several delays (the paper's Figs. 3 and 6).
 
     Arguments and return value as ``plot_states``.
     """
-    return _per_delay(u, ds, symbol="u_k", name="u", title=title, n_show=n_show)
+    return _per_delay(u, ds, symbol="u_k", name="u", title=title, n_show=n_show, ax=ax)
 
 
-def plot_eta(eta, eta_hat, *, title: str | None = None, n_show: int | None = None):
+def plot_eta(eta, eta_hat, *, title: str | None = None, n_show: int | None = None, ax=None):
     r"""``eta_k`` (8) and its estimate ``eta_hat_k`` (9) against step for one run (the paper's Figs. 2, 5).
 
     Args:
         eta, eta_hat: shape ``(n_steps,)``, e.g. ``Trajectory.eta[i]`` and ``Trajectory.eta_hat[i]``.
         title: figure title.
         n_show: steps in the linear panel; ``None`` picks ``transient_window`` of both traces.
+        ax: two matplotlib axes of one's own figure (linear, log) to draw into; default a new figure.
 
     Returns:
         ``(fig, axes)`` with ``axes = [linear transient, log magnitude]``.
@@ -226,7 +242,7 @@ def plot_eta(eta, eta_hat, *, title: str | None = None, n_show: int | None = Non
         raise ValueError(f"eta and eta_hat must be 1-D of one non-empty length, got {eta.shape} and {eta_hat.shape}")
     n = eta.shape[0]
     shown = _resolve_window(n_show, n, np.stack([eta, eta_hat]))
-    fig, (top, bottom) = _two_panels(title)
+    fig, (top, bottom) = _two_panels(title, ax)
     steps = np.arange(n)
     traces = (
         (eta, r"$\eta_k$ (8)", dict(color="C0", lw=1.6)),
@@ -244,6 +260,7 @@ def plot_eta(eta, eta_hat, *, title: str | None = None, n_show: int | None = Non
     _decade_ticks(bottom)
     bottom.set_ylabel(r"$|\eta_k|$, $|\hat\eta_k|$")
     bottom.set_title(f"magnitudes, all {n} steps (log)", fontsize=9)
+    _titled(top, title, ax)
     return fig, np.array([top, bottom])
 
 

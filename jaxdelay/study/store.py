@@ -113,7 +113,7 @@ RESUME_KEYS = (
 REPORT_FILES = re.compile(
     r"report\.(html|md)|report_[\w.-]+\.png|results\.(csv|csv\.json|parquet)"
     r"|compare_\w+\.(json|png)|sobol\.(json|png)"
-    r"|(settle_cdf|failure_by_\w+|settle_by_\w+|failure_map_\w+)\.png"
+    r"|(settle_cdf|parameter_\w+|failure_map_\w+)\.png"
 )
 
 
