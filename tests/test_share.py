@@ -402,3 +402,39 @@ def test_to_xarray_without_xarray_says_what_to_install(monkeypatch):
     results = jd.Results({"outcome": np.zeros(2, np.int8), "settle_step": np.ones(2, np.int64)})
     with pytest.raises(ImportError, match=r"needs xarray.*jaxdelay\[export\]"):
         results.to_xarray()
+
+
+def test_a_grid_study_reports_its_cells_heatmaps_and_per_cell_comparisons(tmp_path):
+    # Two variants on a 2 x 2 (p, d) grid, 3 draws per cell.
+    cell = np.repeat(np.arange(4), 3)
+    outcome = np.array([0, 0, 1, 0, 0, 0, 2, 2, 2, 0, 1, 1], np.int8)
+    n = cell.size
+    results = jd.Results(
+        {
+            "draw": np.tile(np.arange(n), 2),
+            "variant": np.repeat([0, 1], n),
+            "cell": np.tile(cell, 2),
+            "p": np.tile(np.array([1, 1, 2, 2])[cell], 2),
+            "d": np.tile(np.array([0, 1, 0, 1])[cell], 2),
+            "outcome": np.concatenate([outcome, np.zeros(n, np.int8)]),
+            "settle_step": np.concatenate([np.where(outcome == 0, 5, -1), np.full(n, 4)]),
+        },
+        spec={"T": 0.1, "n_steps": 20, "variants": [{"name": "base"}, {"name": "new"}]},
+        grid_axes=[("p", [1, 2]), ("d", [0, 1])],
+    )
+    results.save(tmp_path / "results.npz")
+    write_report(tmp_path)
+    page = (tmp_path / "report.html").read_text()
+    assert '<table id="cells" data-rows="8">' in page  # 2 variants x 4 cells
+    assert '<table id="compare" data-rows="5">' in page  # 1 pair x (all draws + 4 cells)
+    files = re.findall(r'data-file="([^"]+)"', page)
+    assert files == [
+        "settle_heatmap_base.png",
+        "failure_heatmap_base.png",
+        "outcome_rates_base.png",
+        "settle_heatmap_new.png",
+        "failure_heatmap_new.png",
+        "outcome_rates_new.png",
+    ], "on a grid the heatmaps serve; no study figures"
+    # Cell (p = 2, d = 0) of 'base': every draw diverged.
+    assert "<tr><td>base</td><td>2</td><td>0</td><td>3</td><td>0.0%</td><td>[0.0, 56.1]</td><td>-</td></tr>" in page
