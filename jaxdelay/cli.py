@@ -550,6 +550,8 @@ def _run_sweep(args, out: TextIO, err: TextIO) -> int:
     )
     if results.metadata["process_count"] > 1:
         line = f"wrote this process's shard to {args.out}; when every process is done: jaxdelay merge {args.out}"
+        if args.report:
+            line += f", then jaxdelay report {args.out}"
         say(line)
         _result(args, out, line)
         return 0

@@ -202,14 +202,16 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
             the draws of all values of the others are pooled into each (y, x) cell (the summary is taken
             over the pooled draws, not averaged over cells), and the title says so.
         title: figure title (suptitle).
-        ax: draw into these matplotlib axes (a figure of one's own); default a new figure.
+        ax: draw into these matplotlib axes (a figure of one's own); default a new figure. The legend is then
+            drawn inside these axes rather than below the figure, which is the caller's.
         annotate: write each cell's value in it; ``None`` = when neither axis has more than 15 values.
 
     Cells without a value (no converged draw for a settling step, no draws for a rate) are hatched grey,
-    not coloured as 0, and explained in the legend below. A settling quantile taken over the converged draws
-    of a cell where some draws did not converge is censored (biased low); those cells are outlined (patches
-    of ``axes[0]`` with gid ``"censored"``) and the legend says so. When the axes are ``p`` and ``d`` a line runs
-    along the cell edges between ``d <= p`` and ``d > p`` (the plant delay beyond the regulator's bound).
+    not coloured as 0, and explained in the legend (below the figure, or inside ``ax`` when given). A settling
+    quantile taken over the converged draws of a cell where some draws did not converge is censored (biased
+    low); those cells are outlined (patches of ``axes[0]`` with gid ``"censored"``) and the legend says so. When
+    the axes are ``p`` and ``d`` a line runs along the cell edges between ``d <= p`` and ``d > p`` (the plant
+    delay beyond the regulator's bound).
 
     Returns:
         ``(fig, axes)`` with ``axes = [heatmap, colourbar]``. The heatmap is ``axes[0].images[0]``, whose
@@ -354,7 +356,8 @@ def plot_outcome_rates(results, *, by=None, title=None, ax=None):
             axis name, or any numeric column (binned into at most 8 quantile bins when it has more than
             12 values). Default: ``"p - d"`` if available, else the first grid axis.
         title: figure title (suptitle).
-        ax: draw into these matplotlib axes (a figure of one's own); default a new figure.
+        ax: draw into these matplotlib axes (a figure of one's own); default a new figure. The legend is then
+            drawn inside these axes rather than below the figure, which is the caller's.
 
     Counts come from the per-draw columns. With a ``growing`` column (a sweep's results) the not-settled share
     is two segments, ``"not_settled, decaying"`` and ``"not_settled, growing"`` (hatched). The converged share
