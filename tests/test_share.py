@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import tempfile
 
+import matplotlib.image
 import numpy as np
 import pytest
 
@@ -21,6 +22,7 @@ from jaxdelay import cli
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.report import study_figures, write_report
 from jaxdelay.study import export, profiles
+from jaxdelay.study.warnings import results_warnings, study_warnings
 
 SPEC = """
 seed = 3
@@ -92,6 +94,15 @@ def test_sweep_report_writes_html_and_markdown_with_their_figures(swept):
     assert len(figures) == len(sources)
     for name in figures:
         assert (out / name).read_bytes().startswith(PNG), name
+        height, width, _ = matplotlib.image.imread(out / name).shape  # decodes
+        assert height > 100 and width > 100, name
+    # The warnings, each once, as the command line prints them before and after computing.
+    expected = study_warnings(jd.SweepSpec.from_dict(results.spec)) + results_warnings(results)
+    assert expected, "the tiny study's p = 5 start is far from its plants' scale: theta0_scale"
+    assert page.count('<li class="warning">') == len(expected)
+    for warning in expected:
+        assert f'<li class="warning">{html.escape(warning.message)}</li>' in page
+        assert html.escape(" ".join(warning.message.split())).replace("|", "\\|") in md
     # The figures of a study without a grid are there, for every sampled parameter.
     files = re.findall(r'data-file="([^"]+)"', page)
     assert "settle_cdf.png" in files
