@@ -564,7 +564,7 @@ def _html_table(table: Table) -> str:
 
 
 def _md_cell(text) -> str:
-    return html.escape(" ".join(str(text).split())).replace("|", "\\|")
+    return html.escape(" ".join(str(text).split()), quote=False).replace("|", "\\|")
 
 
 def _md_table(table: Table) -> str:

@@ -102,7 +102,7 @@ def test_sweep_report_writes_html_and_markdown_with_their_figures(swept):
     assert page.count('<li class="warning">') == len(expected)
     for warning in expected:
         assert f'<li class="warning">{html.escape(warning.message)}</li>' in page
-        assert html.escape(" ".join(warning.message.split())).replace("|", "\\|") in md
+        assert html.escape(" ".join(warning.message.split()), quote=False).replace("|", "\\|") in md
     # The figures of a study without a grid are there, for every sampled parameter.
     files = re.findall(r'data-file="([^"]+)"', page)
     assert "settle_cdf.png" in files
