@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import jaxdelay
-from jaxdelay import options
+from jaxdelay import options, protocol
 from jaxdelay.loop import controllers
 
 PACKAGE = Path(jaxdelay.__file__).parent
@@ -178,8 +178,14 @@ def test_no_private_name_is_used_outside_its_module():
 
 
 def test_the_controllers_the_settings_name_are_the_ones_the_kernel_has():
-    assert tuple(controllers.CONTROLLERS) == options.CONTROLLERS
+    """Every built-in name resolves to a Controller of that name in jaxdelay.loop.controllers, reading the
+    [regulator] keys the settings layer lets it have."""
     assert set(options.CONTROLLER_OPTIONS) == set(options.CONTROLLERS)
+    defined = {c.name: c for c in vars(controllers).values() if isinstance(c, protocol.Controller)}
+    assert set(defined) == set(options.CONTROLLERS)
+    for name in options.CONTROLLERS:
+        assert protocol.resolve_controller(name) is defined[name]
+        assert defined[name].regulator_options == options.CONTROLLER_OPTIONS[name]
 
 
 def test_the_public_api_keeps_every_name_it_had():

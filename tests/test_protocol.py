@@ -326,3 +326,10 @@ def test_the_example_runs_from_its_folder_with_the_command_line(tmp_path):
     compared = subprocess.run([*program, "compare", str(out)], capture_output=True, text=True, cwd=EXAMPLES)
     assert compared.returncode == 0, compared.stderr
     assert "deadbeat" in compared.stdout and "McNemar" in compared.stdout
+
+
+def test_sobol_runs_a_user_controller(deadbeat):
+    result = jd.sobol(_spec({"name": "deadbeat:DEADBEAT", "tau": 0.2}), n=16, devices=1)
+    assert result.names == ("a", "b", "tau", "x0")
+    for output in result.indices.values():
+        assert np.all(np.isfinite(output["ST"]))

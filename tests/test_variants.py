@@ -180,7 +180,7 @@ def test_a_summary_needs_the_variant(results):
     "text, match",
     [
         ('[[variants]]\nname = "a"\n[[variants]]\nname = "a"\n', "already the name"),
-        ('[[variants]]\nname = "a"\nd_hat = 1\n', "d_hat applies to controller = 'fixed_delay_rls' only"),
+        ('[[variants]]\nname = "a"\nd_hat = 1\n', r"d_hat applies to a controller told an assumed delay"),
         ('[[variants]]\nname = "a"\np = "x"\n', 'p must be "d"'),
         ('[[variants]]\nname = "a"\nfoo = 1\n', r"variants\[0\].foo is not a known key"),
         ('[[variants]]\nname = "a"\ncontroller = "oracle"\nprojection = "metric"\n', "no meaning with controller"),
