@@ -51,19 +51,29 @@ def test_the_declared_rules():
         "excess_settle": ("settle_step", None),
         "diverge_step": ("diverge_step", "n_steps"),
         "oracle_settle_step": ("oracle_settle_step", "n_steps"),
+        "decade1_step": ("decade1_step", "n_steps"),
+        "decade2_step": ("decade2_step", "n_steps"),
+        "decade3_step": ("decade3_step", "n_steps"),
+        "decade6_step": ("decade6_step", "n_steps"),
     }
     undefined = {n: c.undefined_where for n, c in cols.COLUMNS.items() if c.undefined_where}
     assert undefined == {
         "decay_rate": ("decay_defined", False),
+        "transient_rate": ("transient_defined", False),
         "final_theta_error": ("representable", False),
         "n_lyapunov_increase": ("n_lyapunov_increase", -1),
         "max_lyapunov_increase": ("n_lyapunov_increase", -1),
     }
     assert cols.comparable(cols.COLUMNS) == sorted(
         "settle_step settle_time excess_settle diverge_step decay_rate peak_abs_x peak_abs_u final_abs_x "
+        "decade1_step decade2_step decade3_step decade6_step transient_rate "
         "peak_ratio control_effort n_saturated n_lyapunov_increase max_lyapunov_increase final_theta_error".split()
     )
-    assert [n for n, c in cols.COLUMNS.items() if c.better == cols.HIGHER] == ["diverge_step", "decay_rate"]
+    assert [n for n, c in cols.COLUMNS.items() if c.better == cols.HIGHER] == [
+        "diverge_step",
+        "decay_rate",
+        "transient_rate",
+    ]
 
 
 def test_reading_a_column_by_hand():

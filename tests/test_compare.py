@@ -286,6 +286,6 @@ def test_the_docs_say_how_each_censored_or_undefined_metric_is_read():
     readme = (Path(__file__).parents[1] / "README.md").read_text()
     section = readme[readme.index("`jaxdelay compare DIR [--metric M]") : readme.index("**In your own report.**")]
     special = [n for n in comparable(COLUMNS) if COLUMNS[n].censored_where or COLUMNS[n].undefined_where]
-    assert len(special) == 8
+    assert len(special) == 13
     for name in special:
         assert f"``{name}``" in compare_module.__doc__ and f"`{name}`" in section, name

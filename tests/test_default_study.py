@@ -30,6 +30,11 @@ import pytest
 import jaxdelay as jd
 
 STORED = Path(__file__).parent / "data" / "default_study_columns.json"
+#: Columns added after the stored hashes were made, with no hash of their own (every older column keeps its
+#: hash, so adding them is checked to change no bit of the others): the decade crossings and the transient rate.
+UNHASHED = frozenset(
+    ("decade1_step", "decade2_step", "decade3_step", "decade6_step", "transient_rate", "transient_defined")
+)
 
 
 def column_hashes(columns: dict) -> dict[str, str]:
@@ -94,8 +99,9 @@ def test_the_default_study_is_bitwise_what_it_was():
     if entry is None:
         pytest.skip(why)
     results = jd.run_sweep(jd.default_spec(), progress=False)
-    hashes = column_hashes(results.columns)
+    hashes = {name: h for name, h in column_hashes(results.columns).items() if name not in UNHASHED}
     assert hashes.keys() == entry["columns"].keys()
+    assert UNHASHED <= results.columns.keys()
     changed = sorted(name for name in hashes if hashes[name] != entry["columns"][name])
     assert not changed, f"columns that changed bits ({cls} hashes): {changed}"
 
@@ -116,7 +122,11 @@ if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
         "jax": jax.__version__,
         "numpy": np.__version__,
         "made_at_commit": _commit(),
-        "columns": column_hashes(jd.run_sweep(jd.default_spec(), progress=False).columns),
+        "columns": {
+            name: h
+            for name, h in column_hashes(jd.run_sweep(jd.default_spec(), progress=False).columns).items()
+            if name not in UNHASHED
+        },
     }
     STORED.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
     print(f"wrote the {cls} entry of {STORED}")

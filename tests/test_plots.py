@@ -56,6 +56,9 @@ def make_results(grid=GRID, cell_outcomes=CELL_OUTCOMES, seed=0, pd_columns=True
         "decay_defined": decay_defined,
         "decay_rate": np.where(decay_defined, rng.uniform(-0.05, 0.3, n), 0.0),
         "excess_settle": np.where(outcome == CONV, rng.integers(-2, 60, n), 400).astype(np.int64),
+        # A transient rate for the converged draws only (the others did not fall six decades).
+        "transient_defined": outcome == CONV,
+        "transient_rate": np.where(outcome == CONV, rng.uniform(0.05, 5.0, n), 0.0),
     }
     if pd_columns:  # the p and d of each draw, as on the 3 x 4 GRID
         i_p, i_d = np.unravel_index(cell, (len(P_VALUES), len(D_VALUES)))
@@ -121,6 +124,7 @@ def test_decay_rate_and_excess_settle_maps_are_medians_of_their_draws(results):
     c = results.columns
     for value, column, use in (
         ("decay_rate_median", "decay_rate", c["decay_defined"]),
+        ("transient_rate_median", "transient_rate", c["transient_defined"]),
         ("excess_settle_median", "excess_settle", c["outcome"] == CONV),
     ):
         image = plots.plot_grid_heatmap(results, value)[1][0].images[0].get_array()

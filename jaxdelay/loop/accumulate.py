@@ -26,7 +26,12 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
 
 Rates and costs (``MetricSettings.rates``, on by default):
 
-* ``decay_rate``: minus the least-squares slope of ``log10 |x_k|`` against ``k``, in decades per step
+* ``decay_rate``: the **asymptotic** rate, that of the loop with its final estimate frozen: about ``-log10``
+  of that frozen loop's spectral radius (``jaxdelay.frozen_loop_margins``). The window below sees it only
+  after the transient, far below any practical level (at step 150 of the Section 4 runs, x0 = 2, |x| is
+  already 1e-11 to 1e-34 of |x0|), and where the window starts depends on the horizon. For the practical
+  transient read ``transient_rate`` and the decade crossings below. It is minus the least-squares slope of
+  ``log10 |x_k|`` against ``k``, in decades per step
   (positive: decaying), over the window of steps ``k >= ceil(RATE_WINDOW_START n_steps)`` (3/8 of the
   horizon: steps 150-399 of a 400-step run, past the transient of the paper's Section 4 runs) that ends
   before the first step with ``|x_k| <= RATE_FLOOR`` (1e-250, far above float64's subnormals, so the
@@ -36,6 +41,18 @@ Rates and costs (``MetricSettings.rates``, on by default):
   ``decay_rate`` is 0. The window, floor and minimum are choices of this package, not the paper's.
   Steps are counted from the window's start and ``log10 |x|`` from its first value, so the sums stay small
   and the slope is the closed form ``(S_ky - (m - 1)/2 S_y) / (m (m^2 - 1) / 12)`` over ``m`` steps.
+* ``decade1_step``, ``decade2_step``, ``decade3_step``, ``decade6_step``: the step from which ``|x|`` stays
+  for good at or below ``1e-1``, ``1e-2``, ``1e-3``, ``1e-6`` times ``|x0|`` (``DECADES``), by the rule of
+  ``settle_step`` (``jaxdelay.loop.metrics.settle_step`` with that tolerance: the last step ``k < K`` above
+  the level, plus one; -1 where that is the horizon or the draw diverged; for ``x0 = 0`` the level is
+  absolute). With ``settle_tol = 1e-3`` ``decade3_step`` is ``settle_step``.
+* ``transient_rate``: decades per step over the practical range, ``5 / max(decade6_step - decade1_step, 1)``:
+  the slope of ``log10 |x|`` between its falls for good below ``1e-1 |x0|`` and below ``1e-6 |x0|``. Crossings
+  are resolved to whole steps, so where all five decades fall in one step (``decade1_step ==
+  decade6_step``: ``|x|`` above ``1e-1 |x0|`` at one step, at or below ``1e-6 |x0|`` from the next on) the rate
+  reads 5, what one step can show. ``transient_defined`` is whether ``decade6_step >= 0`` and ``x0 != 0``
+  (the loop at rest has no transient); elsewhere ``transient_rate`` is 0, as ``decay_rate`` is where it
+  is undefined (no metric is NaN).
 * ``growing``: a ``not_settled`` draw whose decay rate is not positive (or undefined): a short horizon
   cannot pass a growing draw off as a slow one. A ``not_settled`` draw with ``growing`` false is decaying.
 * ``control_effort``: ``sum u_k^2`` over the steps ``k < K``.
@@ -67,12 +84,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxdelay.loop.metrics import OUTCOMES
+from jaxdelay.loop.metrics import DECADES, OUTCOMES
 from jaxdelay.loop.state import StepInfo
 from jaxdelay.model.regulator import ordered_sum
 
 __all__ = [
     "CONVERGED",
+    "DECADES",
     "DIVERGED",
     "LYAPUNOV_RISE_RTOL",
     "NON_FINITE",
@@ -100,6 +118,8 @@ LYAPUNOV_RISE_RTOL = 1e-9
 RATE_WINDOW_START = 3 / 8
 RATE_FLOOR = 1e-250
 RATE_MIN_STEPS = 10
+#: The levels of the decade crossings ``DECADES`` (module docstring), ``10^-n`` as float64 literals.
+_DECADE_LEVELS = tuple(10.0**-n for n in DECADES)
 
 CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = (
     OUTCOMES.index(name) for name in ("converged", "not_settled", "diverged", "non_finite")
@@ -142,6 +162,8 @@ class RateSums(NamedTuple):
     s_y: jax.Array  # shape=(), float: sum of (log10 |x_k| - y_first) over the window
     s_ky: jax.Array  # shape=(), float: sum of (k - start) (log10 |x_k| - y_first)
     effort: jax.Array  # shape=(), float: sum of u_k^2
+    levels: tuple = ()  # per DECADES: shape=(), float: 10^-n |x0| (10^-n for x0 = 0), constant
+    decade_last: tuple = ()  # per DECADES: shape=(), int: last k < K with |x_k| above its level, or -1
 
 
 def settle_threshold(x0, settings: MetricSettings):
@@ -157,7 +179,9 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
     rate = None
     if settings is not None and settings.rates:
         x0 = jnp.asarray(x0, zero_f.dtype)
-        rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f)
+        scale = jnp.where(x0 != 0, jnp.abs(x0), 1.0)  # metrics.settle_threshold: absolute for x0 = 0
+        levels = tuple(level * scale for level in _DECADE_LEVELS)
+        rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f, levels, tuple(zero_i - 1 for _ in DECADES))
     return Accumulator(
         alive=~false,
         diverge_step=zero_i - 1,
@@ -228,6 +252,10 @@ def _update_rates(r: RateSums, info: StepInfo, k, normal, abs_x, rate_start) -> 
         s_y=r.s_y + dy,
         s_ky=r.s_ky + r.steps * dy,
         effort=r.effort + jnp.where(normal, info.u * info.u, 0.0),
+        levels=r.levels,
+        decade_last=tuple(
+            jnp.where(normal & (abs_x > level), k, last) for level, last in zip(r.levels, r.decade_last, strict=True)
+        ),
     )
 
 
@@ -289,11 +317,13 @@ def finish(
         out["n_saturated"] = acc.n_saturated
     if acc.rate is not None:
         oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
-        out.update(_finish_rates(acc, settle_step, outcome, n_steps, params, oracle))
+        out.update(_finish_rates(acc, x0, settle_step, outcome, n_steps, params, oracle))
     return {name: _finite(value) for name, value in out.items()}
 
 
-def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, oracle_settle) -> dict[str, jax.Array]:
+def _finish_rates(
+    acc: Accumulator, x0, settle_step, outcome, n_steps: int, params, oracle_settle
+) -> dict[str, jax.Array]:
     """The rate and cost columns (module docstring)."""
     r = acc.rate
     m = r.steps.astype(r.s_y.dtype)
@@ -303,6 +333,15 @@ def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, 
     decay_rate = jnp.where(defined, -slope, 0.0)
     censored = jnp.where(settle_step >= 0, settle_step, n_steps)
     psi = jnp.where(params.mask[1:] > 0, acc.theta_hat[1:], -jnp.inf)
+    # The decade crossings, each by settle_step's rule (module docstring).
+    crossings = {
+        f"decade{n}_step": jnp.where(acc.alive & (last + 1 < n_steps), last + 1, -1)
+        for n, last in zip(DECADES, r.decade_last, strict=True)
+    }
+    first, final = crossings[f"decade{DECADES[0]}_step"], crossings[f"decade{DECADES[-1]}_step"]
+    transient_defined = (final >= 0) & (x0 != 0)
+    span = jnp.maximum(final - first, 1).astype(r.s_y.dtype)
+    transient_rate = jnp.where(transient_defined, (DECADES[-1] - DECADES[0]) / span, 0.0)
     return {
         "decay_rate": decay_rate,
         "decay_defined": defined,
@@ -311,6 +350,9 @@ def _finish_rates(acc: Accumulator, settle_step, outcome, n_steps: int, params, 
         "psi_argmax": jnp.argmax(psi, axis=0).astype(jnp.int64),
         "oracle_settle_step": oracle_settle,
         "excess_settle": censored - jnp.where(oracle_settle >= 0, oracle_settle, n_steps),
+        **crossings,
+        "transient_rate": transient_rate,
+        "transient_defined": transient_defined,
     }
 
 

@@ -18,13 +18,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["OUTCOMES", "final_abs", "peak_abs", "settle_step", "settle_threshold"]
+__all__ = ["DECADES", "OUTCOMES", "final_abs", "peak_abs", "settle_step", "settle_threshold"]
 
 #: A draw's outcome class; the ``outcome`` column of a sweep holds the index into this tuple.
 #: ``converged``: settled by the horizon (``settle_step >= 0``) and never diverged. ``not_settled``: finite
 #: and within the divergence bound throughout, but not settled by the horizon. ``diverged``: ``|x|`` passed
 #: the divergence bound. ``non_finite``: a NaN or infinity appeared in x, u or theta_hat first.
 OUTCOMES = ("converged", "not_settled", "diverged", "non_finite")
+#: The decade crossings of a sweep (``jaxdelay.loop.accumulate``): column ``decade{n}_step`` is
+#: ``settle_step(x, 10.0**-n)`` for each ``n`` here, and the transient rate is over the first and the last.
+DECADES = (1, 2, 3, 6)
 
 
 def _as_runs(name: str, x) -> np.ndarray:

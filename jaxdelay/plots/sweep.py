@@ -83,6 +83,13 @@ _HEATMAP = {
         r"decay rate, decades per step (median over draws with a rate: $-$slope of $\log_{10}|x_k|$)",
         "no draw with a decay rate",
     ),
+    "transient_rate_median": (
+        "linear",
+        "Median transient rate",
+        r"transient rate, decades per step (median over draws with one: 5 decades from $10^{-1}|x_0|$ to "
+        r"$10^{-6}|x_0|$)",
+        "no draw with a transient rate",
+    ),
     "excess_settle_median": (
         "linear",
         "Median settling step beyond the known-plant oracle's",
@@ -106,6 +113,10 @@ _STEP_COLUMNS = (
     "oracle_settle_step",
     "excess_settle",
     "diverge_step",
+    "decade1_step",
+    "decade2_step",
+    "decade3_step",
+    "decade6_step",
     "delay_change_step",
     "d_after",
     "psi_argmax",
@@ -194,7 +205,8 @@ def plot_grid_heatmap(results, value: str = "settle_median", *, x=None, y=None, 
             scale fixed to [0, 1]), ``"peak_ratio_median"``, ``"peak_ratio_p90"`` (log colour scale; a
             non-positive ratio, from ``x0 = 0``, takes the bottom colour). Settling steps are drawn on a log
             colour scale too, so that cells of tens and of hundreds of steps are told apart.
-            ``"decay_rate_median"`` (decades per step, over the draws with ``decay_defined``) and
+            ``"decay_rate_median"`` (decades per step, over the draws with ``decay_defined``),
+            ``"transient_rate_median"`` (decades per step, over the draws with ``transient_defined``) and
             ``"excess_settle_median"`` (settling step minus the oracle's, over the converged draws) need a
             sweep with the rate columns and use a linear scale over the values shown.
         x, y: grid axis names for the columns and rows; by default ``y`` is the first grid axis and ``x``

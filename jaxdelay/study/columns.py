@@ -11,9 +11,11 @@ sentinel is ever compared or summarised as if it were a value. Two kinds of entr
   against every measured value (each is below the horizon), and ties two censored draws, whose true order is
   unknown. ``excess_settle`` holds its censored value already (``settle_step`` censored at ``n_steps``, minus
   the oracle's, censored likewise), so it is read as it is; its censored draws are those where
-  ``settle_step`` is -1.
+  ``settle_step`` is -1. The decade crossings ``decade1_step`` .. ``decade6_step`` are censored as ``settle_step``
+  is, each where it is -1.
 * **undefined**: the quantity was not computed, or means nothing, on that draw: ``decay_rate`` where
-  ``decay_defined`` is false (there it reads 0), ``final_theta_error`` where the plant is not
+  ``decay_defined`` is false (there it reads 0), ``transient_rate`` where ``transient_defined`` is false (0
+  there too), ``final_theta_error`` where the plant is not
   ``representable`` (-1), the two Lyapunov columns where ``n_lyapunov_increase`` is -1 (``d > p``, a
   controller other than the paper's, ``[metrics] lyapunov = false``; ``max_lyapunov_increase`` then reads 0,
   indistinguishable from a true 0). Such entries are left out (``usable`` false).
@@ -34,6 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxdelay.loop.metrics import DECADES
 from jaxdelay.study.schema import QUANTITIES
 
 __all__ = [
@@ -163,10 +166,29 @@ COLUMNS: dict[str, Column] = _table(
     Column(
         "decay_rate",
         HIGHER,
-        "decades per step over the decay-rate window; 0 where not decay_defined",
+        "the asymptotic rate: decades per step over the decay-rate window, late in the horizon (about -log10 of "
+        "the spectral radius of the loop with the final estimate frozen); 0 where not decay_defined",
         undefined_where=("decay_defined", False),
     ),
     Column("decay_defined", NONE, "whether decay_rate is defined (a flag)"),
+    *(
+        Column(
+            f"decade{n}_step",
+            LOWER,
+            f"the first step from which |x| stays within 1e-{n} |x0| (settle_step's rule); -1: not by the horizon",
+            censored_where=(f"decade{n}_step", -1),
+            horizon="n_steps",
+        )
+        for n in DECADES
+    ),
+    Column(
+        "transient_rate",
+        HIGHER,
+        "the practical rate: 5 decades over the steps from decade1_step to decade6_step (at least one); 0 where "
+        "not transient_defined",
+        undefined_where=("transient_defined", False),
+    ),
+    Column("transient_defined", NONE, "whether transient_rate is defined: decade6_step >= 0, x0 != 0 (a flag)"),
     Column("growing", NONE, "not settled and not shown to decay (a flag)"),
     Column("psi_argmax", NONE, "the index j of the largest psi_hat_j (a position)"),
     Column("assumption_broken", NONE, "the draw leaves the paper's assumptions (a flag)"),

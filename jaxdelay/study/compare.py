@@ -8,8 +8,8 @@ is of per-draw differences, not of two separate rates:
   distribution-free interval of the sign test (``jaxdelay.study.stats.median_interval``, at least the
   requested confidence);
 * ``better``, ``same``, ``worse``: the shares of pairs where the variant is better, equal, worse, in the
-  metric's declared direction (``jaxdelay.study.columns.COLUMNS``: lower is better, except ``decay_rate``
-  and ``diverge_step``, where higher is);
+  metric's declared direction (``jaxdelay.study.columns.COLUMNS``: lower is better, except ``decay_rate``,
+  ``transient_rate`` and ``diverge_step``, where higher is);
 * failure (outcome other than ``converged``): ``fail``, ``fail_baseline`` (rates) and McNemar's exact
   test on the discordant pairs (``b``: only the variant fails, ``c``: only the baseline does).
 
@@ -21,14 +21,15 @@ such as ``n_projection`` is a ``ValueError`` that lists those that can). Every m
 declaration (``jaxdelay.study.columns.censored_values``), so no sentinel is compared as a value:
 
 * censored at the horizon: ``settle_step`` and ``diverge_step`` read -1 ("never by the horizon") as
-  ``n_steps``, ``settle_time`` as ``n_steps * T``; ``excess_settle`` holds it already (a draw that does not
-  settle counts as settling at ``n_steps``). A pair where only the baseline never settled is a pair the
+  ``n_steps``, and so do the decade crossings ``decade1_step``, ``decade2_step``, ``decade3_step`` and
+  ``decade6_step``; ``settle_time`` reads it as ``n_steps * T``; ``excess_settle`` holds it already (a draw
+  that does not settle counts as settling at ``n_steps``). A pair where only the baseline never settled is a pair the
   variant does better (its difference ``value - horizon``, a bound), one where only the variant never
   settled is worse, and one where neither settled is the same (difference 0);
 * undefined: a pair counts towards the median and the shares only where both rows are defined:
-  ``decay_rate`` where ``decay_defined``, ``final_theta_error`` where ``representable``,
-  ``n_lyapunov_increase`` and ``max_lyapunov_increase`` where ``n_lyapunov_increase`` is not -1 (V (24)
-  evaluated); ``n_compared`` of the ``n`` pairs count.
+  ``decay_rate`` where ``decay_defined``, ``transient_rate`` where ``transient_defined``,
+  ``final_theta_error`` where ``representable``, ``n_lyapunov_increase`` and ``max_lyapunov_increase``
+  where ``n_lyapunov_increase`` is not -1 (V (24) evaluated); ``n_compared`` of the ``n`` pairs count.
 
 Plain numpy; drawing is ``jaxdelay.plots.compare``.
 """

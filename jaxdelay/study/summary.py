@@ -6,7 +6,8 @@ quantiles over the converged draws, the others over all), and within it only ove
 is a measurement by the columns' declaration (``jaxdelay.study.columns``): defined and not censored. So no
 sentinel enters a quantile: a settling step that never happened by the horizon (-1) is a bound, not a value
 (the converged draws are exactly those whose settling is not censored, and the outcome rates beside the
-quantiles count the others), and ``decay_rate`` is over the draws with ``decay_defined``.
+quantiles count the others), ``decay_rate`` is over the draws with ``decay_defined`` and ``transient_rate`` over
+those with ``transient_defined``.
 
 Plain numpy; nothing here draws (``jaxdelay.plots`` does) and nothing is ever NaN: a quantity without data is
 ``None`` (in rows) or NaN only in the arrays handed to a plot as "missing".
@@ -46,9 +47,10 @@ _QUANTILES = (
     ("peak_ratio_median", "peak_ratio", 0.5, False),
     ("peak_ratio_p90", "peak_ratio", 0.9, False),
     ("decay_rate_median", "decay_rate", 0.5, False),
+    ("transient_rate_median", "transient_rate", 0.5, False),
     ("excess_settle_median", "excess_settle", 0.5, True),
 )
-_RATE_COLUMNS = ("decay_rate", "excess_settle")
+_RATE_COLUMNS = ("decay_rate", "transient_rate", "excess_settle")
 _QUANTILE_KEYS = tuple(key for key, *_ in _QUANTILES)
 #: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
 SUMMARY_KEYS = frozenset(
@@ -132,10 +134,12 @@ class Summary:
     ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
     step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
     no value to take a quantile of. Results with the rate columns add ``decay_rate_median`` (over the draws
-    with ``decay_defined``), ``excess_settle_median`` (over the converged draws) and the ``growing_*`` counts
-    of the not-settled draws that do not decay. Results with a ``sensitive`` column (a sweep with ``[sensitivity]``) add
-    ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``, ``sensitive_high`` (over all of the row's
-    draws) and ``sensitivity_checked_count`` (draws that were re-run).
+    with ``decay_defined``), ``transient_rate_median`` (over the draws with ``transient_defined``; absent
+    from results written before that column), ``excess_settle_median`` (over the converged draws) and the
+    ``growing_*`` counts of the not-settled draws that do not decay. Results with a ``sensitive`` column (a
+    sweep with ``[sensitivity]``) add ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``,
+    ``sensitive_high`` (over all of the row's draws) and ``sensitivity_checked_count`` (draws that were
+    re-run).
     """
 
     rows: list
@@ -241,6 +245,7 @@ CELL_VALUES = (
     "peak_ratio_median",
     "peak_ratio_p90",
     "decay_rate_median",
+    "transient_rate_median",
     "excess_settle_median",
 )
 
