@@ -27,6 +27,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxdelay import reference  # noqa: E402
 from jaxdelay._version import __version__ as __version__  # noqa: E402
 from jaxdelay.falsify.worst import WorstCaseResult, worst_case  # noqa: E402
+from jaxdelay.loop.margins import FrozenLoopMargins, frozen_loop_margins  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402
@@ -50,6 +51,7 @@ __all__ = [
     "Column",
     "Comparison",
     "DiscretePlant",
+    "FrozenLoopMargins",
     "NominalTheta0",
     "Options",
     "RegulatorConfig",
@@ -66,6 +68,7 @@ __all__ = [
     "delay_bound_steps",
     "discretize",
     "enable_compilation_cache",
+    "frozen_loop_margins",
     "load_results",
     "merge",
     "paper",

@@ -59,6 +59,7 @@ import numpy as np
 
 from jaxdelay import _validate
 from jaxdelay.loop import metrics
+from jaxdelay.loop.margins import frozen_loop_margins
 from jaxdelay.loop.simulate import simulate
 from jaxdelay.model import paper
 from jaxdelay.study.schema import MAX_DRAWS
@@ -271,6 +272,12 @@ def _add_paper(subparsers) -> None:
         default=1e-8,
         help="settling tolerance, relative: a run has settled at k once |x_j| <= tol * |x0| for all j >= k",
     )
+    cmd.add_argument(
+        "--margins",
+        action="store_true",
+        help="also print, per case, the margins of the loop with the final estimate frozen "
+        "(jaxdelay.frozen_loop_margins): spectral radius, gain margins on gamma1 and gamma2, delay margin",
+    )
     _add_run_options(cmd, out=Path("jaxdelay-out/paper"), every_core=False)
     cmd.set_defaults(run=_run_paper)
 
@@ -299,6 +306,28 @@ def _format_table(p: int, ds: list[int], traj, steps: int, tol: float) -> list[s
     return lines
 
 
+def _margins_table(p: int, ds: list[int], traj) -> list[str]:
+    """The margins of each case's loop with its last estimate frozen (``jaxdelay.frozen_loop_margins``)."""
+    m = frozen_loop_margins(
+        np.full(len(ds), paper.PHI),
+        np.full(len(ds), paper.GAMMA1),
+        np.full(len(ds), paper.GAMMA2),
+        np.asarray(ds),
+        np.asarray(traj.theta_hat)[:, -1],
+    )
+    lines = [
+        f"p = {p}: the loop with the final estimate frozen: spectral radius, the gain factors on gamma1 and gamma2 "
+        "at which it loses stability (below, above 1), the extra steps of delay it tolerates",
+        f"{'p':>3} {'d':>3} {'radius':>8} {'gain low':>9} {'gain high':>9} {'delay':>6}",
+    ]
+    for i, d in enumerate(ds):
+        lines.append(
+            f"{p:>3} {d:>3} {m.spectral_radius[i]:>8.4f} {m.gain_margin_lower[i]:>9.4g} "
+            f"{m.gain_margin_upper[i]:>9.4g} {int(m.delay_margin[i]):>6}"
+        )
+    return lines
+
+
 def _run_paper(args, out: TextIO, err: TextIO) -> int:
     from jaxdelay import plots  # matplotlib only for the commands that draw
 
@@ -315,6 +344,10 @@ def _run_paper(args, out: TextIO, err: TextIO) -> int:
         for line in _format_table(p, ds, traj, args.steps, args.tol):
             say(line)
         say()
+        if args.margins:
+            for line in _margins_table(p, ds, traj):
+                say(line)
+            say()
 
         fig_eta, fig_u, fig_x = _PAPER_FIGURES[p]
         window = plots.transient_window(traj.x)  # one window for the group's figures, set by x

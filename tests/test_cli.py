@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_faults import TINY
 
-from jaxdelay import cli, load_results, paper
+from jaxdelay import cli, frozen_loop_margins, load_results, paper, reference
 
 FIGURES = (
     "fig2_eta_p5_d5.png",
@@ -287,3 +287,33 @@ def test_show_figures_refuses_what_is_not_a_sweeps_results_on_one_line(tmp_path,
         (line,) = capsys.readouterr().err.splitlines()
         assert line.startswith("jaxdelay show: error: ") and says in line, line
     assert not list(tmp_path.glob("*.png"))
+
+
+MARGIN_ROW = re.compile(r"^\s*(\d+)\s+(\d+)\s+(\d\.\d{4})\s+(\S+)\s+(\S+)\s+(-?\d+)\s*$")
+
+
+def test_paper_margins_are_those_of_the_reference_runs_final_estimate(tmp_path):
+    """``--margins``: per case the frozen loop's margins, here recomputed from jaxdelay.reference's own run."""
+    out, err = io.StringIO(), io.StringIO()
+    assert cli.main(["paper", "--out", tmp_path, "--steps", str(STEPS), "--margins"], out=out, err=err) == 0
+    rows = [m.groups() for m in map(MARGIN_ROW.match, out.getvalue().splitlines()) if m]
+    assert [(int(p), int(d)) for p, d, *_ in rows] == list(paper.CASES)
+    for p, d, radius, low, high, delay in rows:
+        p, d = int(p), int(d)
+        run = reference.simulate(
+            paper.PHI,
+            paper.GAMMA1,
+            paper.GAMMA2,
+            d,
+            p,
+            paper.X0,
+            STEPS,
+            phi_min=paper.PHI_MIN,
+            gamma_min=paper.GAMMA_MIN,
+            P0=paper.P0,
+        )
+        want = frozen_loop_margins(paper.PHI, paper.GAMMA1, paper.GAMMA2, d, run["theta_hat"][-1])
+        assert float(radius) == pytest.approx(want.spectral_radius, abs=1e-4)
+        assert float(low) == pytest.approx(want.gain_margin_lower, rel=1e-3) and float(low) < 1 < float(high)
+        assert float(high) == pytest.approx(want.gain_margin_upper, rel=1e-3)
+        assert int(delay) == want.delay_margin
