@@ -4,7 +4,7 @@ One sweep (``jd.run_sweep``) on a grid p = 1..12 x d = 0..12: every cell gets it
 the paper's example (a ~ U[0, 1), b ~ U[5, 25), sub-sample delay fraction ~ U[0, 1), x0 ~ U[-5, 5), T = 0.1)
 and the paper's regulator settings. Per cell: median and 90th-percentile settling step of the converged
 draws (settled = |x_j| <= 1e-3 |x0| for every later j), failure rate (1 - converged rate) with its Wilson
-95% interval, median peak ratio max|x|/|x0|, median decay rate (decades per step, ``decay_rate``) and
+95% interval, median peak ratio max|x|/|x0|, median asymptotic decay rate (decades per step, ``decay_rate``) and
 median settling step beyond the known-plant oracle's (``excess_settle``). The cells d > p (delay beyond the
 bound) come with the grid and are reported separately.
 

@@ -1,6 +1,6 @@
-"""What the rate and cost columns (issue 14: decay_rate, growing, control_effort, psi_argmax, oracle and excess
-settle) cost per draw-step: the sweep's metrics kernel built with and without them (``MetricSettings.rates``),
-timed alternately in one process on the same draws, medians of the repeats.
+"""What the rate and cost columns (decay_rate, growing, control_effort, psi_argmax, oracle and excess settle,
+the decade crossings and transient_rate) cost per draw-step: the sweep's metrics kernel built with and without
+them (``MetricSettings.rates``), timed alternately in one process on the same draws, medians of the repeats.
 
     python benchmarks/metrics_cost.py                 # p 5 and 10, 4096 draws, 500 steps, 7 repeats
     python benchmarks/metrics_cost.py --quick         # p 5, 1024 draws, 200 steps, 3 repeats

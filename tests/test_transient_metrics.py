@@ -129,3 +129,45 @@ def test_the_section4_crossings_are_those_of_the_reference_run():
     x = reference.simulate(1.05, 1.0, 1.1, 3, 5, 2.0, 400, phi_min=0.5, gamma_min=0.01, P0=5.0)["x"]
     want = crossings(x, 2.0, 400, 1e12)
     assert {k: out[k] for k in want} == want
+
+
+SWEEP = """
+seed = 7
+n_draws = 24
+n_steps = 150
+T = 0.1
+x0 = { uniform = [-5.0, 5.0] }
+
+[plant]
+a = { uniform = [-1.0, 1.0] }
+b = { uniform = [0.5, 20.0] }
+tau = { uniform = [0.0, 0.45] }
+
+[regulator]
+p = 5
+
+[[variants]]
+name = "bound"
+[[variants]]
+name = "told_d"
+p = "d"
+"""
+
+
+def test_the_new_columns_go_through_a_sweep_its_file_its_summary_and_compare(tmp_path):
+    results = jd.run_sweep(jd.SweepSpec.from_toml_text(SWEEP), progress=False)
+    results.save(tmp_path / "results.npz")
+    loaded = jd.load_results(tmp_path / "results.npz")
+    c = loaded.columns
+    for name in ("decade1_step", "decade2_step", "decade3_step", "decade6_step", "transient_rate"):
+        np.testing.assert_array_equal(c[name], results.columns[name])
+    np.testing.assert_array_equal(c["decade3_step"], c["settle_step"])  # settle_tol 1e-3, the default
+    defined = c["transient_defined"]
+    assert defined.any() and not defined.all()
+    row = loaded.summary(variant="bound").rows[0]
+    bound = c["variant"] == 0
+    assert row["transient_rate_median"] == pytest.approx(float(np.median(c["transient_rate"][bound & defined])))
+    comparison = loaded.compare("transient_rate", baseline="bound")
+    pairs = int(np.sum(defined[bound] & defined[~bound]))  # the two variants' rows are in draw order
+    assert comparison.rows[0]["n_compared"] == pairs
+    assert loaded.compare("decade6_step", baseline="bound").rows[0]["n_compared"] == c["draw"][bound].size
