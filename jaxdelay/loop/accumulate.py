@@ -118,7 +118,7 @@ LYAPUNOV_RISE_RTOL = 1e-9
 RATE_WINDOW_START = 3 / 8
 RATE_FLOOR = 1e-250
 RATE_MIN_STEPS = 10
-#: The levels of the decade crossings ``DECADES`` (module docstring), ``10^-n`` as float64 literals.
+#: The levels of the decade crossings ``DECADES`` (module docstring): 1e-1, 1e-2, 1e-3, 1e-6.
 _DECADE_LEVELS = tuple(10.0**-n for n in DECADES)
 
 CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = (
