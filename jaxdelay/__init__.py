@@ -6,9 +6,9 @@ Substitution Approach"). Equation numbers in this package are the paper's.
 
 The package is laid out by layer, each importing only the ones below it (tests/test_layout.py checks):
 ``options`` (the choices, plain data) < ``model`` (the plant and the paper's equations) < ``loop`` (one
-closed-loop kernel, controllers, stresses, in-scan metrics) < ``study`` (specs, the sweep engine, the chunk
-store, results and summaries) < ``falsify``, ``testing``, ``plots`` < ``cli``. ``reference`` (the plain-numpy
-oracle) imports nothing of jaxdelay.
+closed-loop kernel, controllers, stresses, in-scan metrics, the frozen loop's margins) < ``study`` (specs,
+the sweep engine, the chunk store, results and summaries) < ``falsify``, ``testing``, ``plots`` < ``cli``.
+``reference`` (the plain-numpy oracle) imports nothing of jaxdelay.
 
 Importing jaxdelay switches JAX to 64-bit floats process-wide (``jax_enable_x64``): the regulator
 divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draws reach 1e100 before
