@@ -180,3 +180,44 @@ def test_bad_input_is_a_value_error_naming_the_field(kwargs, field):
     args.update(kwargs)
     with pytest.raises(ValueError, match=field):
         jd.frozen_loop_margins(**args, **extra)
+
+
+def test_margins_of_a_sweeps_kept_trajectories_are_those_of_the_reference_runs(tmp_path):
+    """README: a sweep keeps no final estimate; its kept trajectories do, and give each draw's margins."""
+    spec = jd.SweepSpec.from_toml_text(
+        """
+seed = 11
+n_draws = 6
+n_steps = 120
+T = 0.1
+x0 = { uniform = [-5.0, 5.0] }
+[plant]
+a = { uniform = [0.0, 1.0] }
+b = { uniform = [5.0, 25.0] }
+tau = { uniform = [0.0, 0.45] }
+[regulator]
+p = 4
+"""
+    )
+    results = jd.run_sweep(spec, tmp_path / "out", progress=False, keep_trajectories=[0, 3, 5])
+    c, kept = results.columns, results.trajectories
+    draws = kept["draw"]
+    got = jd.frozen_loop_margins(
+        c["phi"][draws], c["gamma1"][draws], c["gamma2"][draws], c["d"][draws], kept["theta_hat"][:, -1]
+    )
+    for i, draw in enumerate(draws):
+        run = reference.simulate(
+            c["phi"][draw],
+            c["gamma1"][draw],
+            c["gamma2"][draw],
+            int(c["d"][draw]),
+            4,
+            c["x0"][draw],
+            120,
+            phi_min=c["phi_min"][draw],
+            gamma_min=c["gamma_min"][draw],
+            P0=c["P0"][draw],
+        )
+        theta = run["theta_hat"][-1]
+        want = radius(state_matrix(c["phi"][draw], c["gamma1"][draw], c["gamma2"][draw], int(c["d"][draw]), theta))
+        np.testing.assert_allclose(got.spectral_radius[i], want, rtol=1e-6)
