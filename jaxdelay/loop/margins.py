@@ -100,8 +100,9 @@ def _radius(coefficients) -> float:
     return float(np.max(np.abs(roots))) if roots.size else 0.0
 
 
-def _gain_crossings(A, C) -> np.ndarray:
-    """Every real ``kappa > 0`` at which a pole of ``A + kappa C`` lies on the unit circle."""
+def _gain_candidates(A, C) -> np.ndarray:
+    """Every real ``kappa > 0`` at which ``A + kappa C`` can have a pole on the unit circle, sorted (unchecked:
+    ``_first_crossing`` checks them)."""
     n = max(A.size, C.size)
     a, c = np.pad(A, (0, n - A.size)), np.pad(C, (0, n - C.size))  # descending powers of z, degree n - 1
     # On |z| = 1, kappa = -a(z) / c(z) is real where a(z) c(1/z) - a(1/z) c(z) = 0; times z^(n-1) a polynomial.
@@ -118,10 +119,16 @@ def _gain_crossings(A, C) -> np.ndarray:
             continue
         kappa = -np.polyval(a, z) / denominator
         if kappa.real > 0 and abs(kappa.imag) <= 1e-6 * abs(kappa):
-            kappa = kappa.real
-            if abs(_radius(_combine(A, C, kappa, 0)) - 1.0) <= _ON_CIRCLE:
-                found.append(kappa)
+            found.append(kappa.real)
     return np.unique(np.asarray(found, np.float64))
+
+
+def _first_crossing(A, C, candidates):
+    """The first of ``candidates`` (in their order) at which the loop's largest pole is on the unit circle."""
+    for kappa in candidates:
+        if abs(_radius(_combine(A, C, kappa, 0)) - 1.0) <= _ON_CIRCLE:
+            return float(kappa)
+    return None
 
 
 def _one(phi, gamma1, gamma2, d, theta, max_extra_delay):
@@ -129,10 +136,10 @@ def _one(phi, gamma1, gamma2, d, theta, max_extra_delay):
     radius = _radius(_combine(A, C, 1.0, 0))
     if not radius < 1.0:
         return radius, False, np.nan, np.nan, -1
-    kappas = _gain_crossings(A, C)
-    above, below = kappas[kappas > 1.0], kappas[kappas < 1.0]
-    upper = float(above.min()) if above.size else np.inf
-    lower = float(below.max()) if below.size else 0.0
+    kappas = _gain_candidates(A, C)
+    upper = _first_crossing(A, C, kappas[kappas > 1.0])  # nearest above 1 first
+    lower = _first_crossing(A, C, kappas[kappas < 1.0][::-1])  # nearest below 1 first
+    upper, lower = np.inf if upper is None else upper, 0.0 if lower is None else lower
     margin = 0
     while margin < max_extra_delay and _radius(_combine(A, C, 1.0, margin + 1)) < 1.0:
         margin += 1
