@@ -6,9 +6,9 @@ Substitution Approach"). Equation numbers in this package are the paper's.
 
 The package is laid out by layer, each importing only the ones below it (tests/test_layout.py checks):
 ``options`` and ``protocol`` (the choices and the controller protocol, plain data) < ``model`` (the plant and
-the paper's equations) < ``loop`` (one closed-loop kernel, controllers, stresses, in-scan metrics) < ``study``
-(specs, the sweep engine, the chunk store, results and summaries) < ``falsify``, ``testing``, ``plots`` <
-``cli``. ``reference`` (the plain-numpy oracle) imports nothing of jaxdelay.
+the paper's equations) < ``loop`` (one closed-loop kernel, controllers, stresses, in-scan metrics, the frozen
+loop's margins) < ``study`` (specs, the sweep engine, the chunk store, results and summaries) < ``falsify``,
+``testing``, ``plots`` < ``cli``. ``reference`` (the plain-numpy oracle) imports nothing of jaxdelay.
 
 Importing jaxdelay switches JAX to 64-bit floats process-wide (``jax_enable_x64``): the regulator
 divides by ``beta_hat_0`` and ``phi_hat``, which can be tiny, and diverging draws reach 1e100 before
@@ -27,6 +27,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxdelay import reference  # noqa: E402
 from jaxdelay._version import __version__ as __version__  # noqa: E402
 from jaxdelay.falsify.worst import WorstCaseResult, worst_case  # noqa: E402
+from jaxdelay.loop.margins import FrozenLoopMargins, frozen_loop_margins  # noqa: E402
 from jaxdelay.loop.metrics import OUTCOMES  # noqa: E402
 from jaxdelay.loop.simulate import Trajectory, simulate  # noqa: E402
 from jaxdelay.model import paper  # noqa: E402
@@ -61,6 +62,7 @@ __all__ = [
     "Controller",
     "ControllerOptions",
     "DiscretePlant",
+    "FrozenLoopMargins",
     "Known",
     "NominalTheta0",
     "Options",
@@ -80,6 +82,7 @@ __all__ = [
     "delay_bound_steps",
     "discretize",
     "enable_compilation_cache",
+    "frozen_loop_margins",
     "load_results",
     "merge",
     "paper",
