@@ -195,7 +195,9 @@ def _ascent(objective: str, out: Mapping, x0):
     return log_final - jnp.log(jnp.maximum(jnp.abs(x0), _TINY))
 
 
-def reference_metrics(run: Mapping, x0: float, n_steps: int, settle_tol: float, divergence_bound: float) -> dict:
+def reference_metrics(
+    run: Mapping, x0: float, n_steps: int, settle_tol: float | None, divergence_bound: float, settle_abs=None
+) -> dict:
     """``peak_ratio``, ``final_abs_x``, ``settle_step`` and ``outcome`` of a ``jaxdelay.reference.simulate`` run,
     by the sweep's rules (README, "Per-draw columns"): the draw diverges at the first step whose ``x`` passes the
     bound or whose ``x``, ``u`` or ``theta_hat`` is not finite, and its metrics stop there (a finite ``x`` at that
@@ -211,7 +213,7 @@ def reference_metrics(run: Mapping, x0: float, n_steps: int, settle_tol: float, 
         settle = -1
     else:
         shown = np.abs(x)
-        settle = int(metrics.settle_step(x, settle_tol))
+        settle = int(metrics.settle_step(x, settle_tol, settle_abs))
         outcome = "converged" if settle >= 0 else "not_settled"
     peak = shown.max(initial=0.0)
     return {
@@ -544,7 +546,7 @@ def _setup(spec: SweepSpec, objective: str, columns: Mapping, box_log: tuple, ch
         n_steps=spec.n_steps,
         history_length=spec.history_length,
         # Neither the rate columns nor V (24) rank anything here; the re-runs report them.
-        settings=MetricSettings(spec.settle_tol, spec.divergence_bound, rates=False),
+        settings=MetricSettings(spec.settle_tol, spec.divergence_bound, rates=False, settle_abs=spec.settle_abs),
         scenario=spec.scenario.replace(lyapunov=False),
         forward=spec.options.projection == "metric",
         checkpoint=bool(checkpoint),
@@ -896,7 +898,9 @@ def _confirm(region: SweepSpec, objective: str, parameters: dict, searched: tupl
     ref = reference_value = None
     if _reference_runs(single.scenario):
         run = _reference_run(single, engine)
-        ref = reference_metrics(run, engine["x0"], n_steps, single.settle_tol, single.divergence_bound)
+        ref = reference_metrics(
+            run, engine["x0"], n_steps, single.settle_tol, single.divergence_bound, single.settle_abs
+        )
         reference_value = float(objective_scores(objective, {k: [v] for k, v in ref.items()}, n_steps)[0])
         other, confirmed_by = (reference_value, ref["outcome"]), ("engine", "reference")
     else:

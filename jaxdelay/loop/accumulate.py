@@ -129,9 +129,10 @@ CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = (
 class MetricSettings(NamedTuple):
     """Static metric settings of a sweep (closed over, not mapped)."""
 
-    settle_tol: float  # relative settling tolerance, see metrics.settle_threshold
+    settle_tol: float | None  # relative settling tolerance, see metrics.settle_threshold (None with settle_abs)
     divergence_bound: float  # absolute bound on |x|
     rates: bool = True  # the rate and cost columns (module docstring); off only to measure what they cost
+    settle_abs: float | None = None  # an absolute settling band |x| <= settle_abs, instead of settle_tol |x0|
 
 
 class Accumulator(NamedTuple):
@@ -167,7 +168,10 @@ class RateSums(NamedTuple):
 
 
 def settle_threshold(x0, settings: MetricSettings):
-    """``settle_tol |x0|``, or the absolute ``settle_tol`` for ``x0 = 0`` (``metrics.settle_threshold``)."""
+    """``settle_tol |x0|``, or the absolute ``settle_tol`` for ``x0 = 0``; with ``settle_abs``, that band
+    (``metrics.settle_threshold``)."""
+    if settings.settle_abs is not None:
+        return jnp.full(jnp.shape(x0), settings.settle_abs, jnp.result_type(x0, float))
     return jnp.where(x0 != 0, settings.settle_tol * jnp.abs(x0), settings.settle_tol)
 
 

@@ -58,12 +58,14 @@ def _check_tol(tol) -> float:
     return value
 
 
-def settle_threshold(x, tol) -> np.ndarray:
-    """The bound a run must stay within to count as settled: ``tol * |x_0|``, or ``tol`` if ``x_0 == 0``.
+def settle_threshold(x, tol, absolute=None) -> np.ndarray:
+    """The bound a run must stay within to count as settled: ``tol * |x_0|``, or ``tol`` if ``x_0 == 0``;
+    with ``absolute``, that band (``|x| <= absolute``, a spec's ``settle_abs``) whatever ``x_0`` is.
 
     Args:
         x: runs, last axis = step.
-        tol: relative tolerance, finite and ``>= 0``.
+        tol: relative tolerance, finite and ``>= 0`` (not read with ``absolute``).
+        absolute: an absolute band, finite and ``> 0``, or None.
 
     Returns:
         float64 array of shape ``x.shape[:-1]``:
@@ -75,14 +77,19 @@ def settle_threshold(x, tol) -> np.ndarray:
           settles.
     """
     arr = _as_runs("x", x)
-    tol = _check_tol(tol)
     x0 = arr[..., 0]
+    if absolute is not None:
+        band = _check_tol(absolute)
+        if band <= 0:
+            raise ValueError(f"absolute must be a finite number > 0, got {absolute!r}")
+        return np.where(np.isfinite(x0), band, np.nan)
+    tol = _check_tol(tol)
     with np.errstate(invalid="ignore"):
         threshold = np.where(x0 == 0.0, tol, tol * np.abs(x0))
     return np.where(np.isfinite(x0), threshold, np.nan)
 
 
-def settle_step(x, tol):
+def settle_step(x, tol, absolute=None):
     """The first step from which the run stays within ``tol`` of zero, relative to ``|x_0|``.
 
     ``settle_step(x, tol)`` is the smallest ``k`` such that ``|x_j| <= settle_threshold(x, tol)`` for
@@ -101,6 +108,7 @@ def settle_step(x, tol):
     Args:
         x: runs, last axis = step, shape ``(..., n)`` with ``n >= 1``.
         tol: relative tolerance, a finite float ``>= 0``.
+        absolute: an absolute band instead (``settle_threshold``), or None.
 
     Returns:
         int64, shape ``x.shape[:-1]`` (a numpy scalar for a single run).
@@ -111,7 +119,7 @@ def settle_step(x, tol):
     -1
     """
     arr = _as_runs("x", x)
-    threshold = settle_threshold(arr, tol)
+    threshold = settle_threshold(arr, tol, absolute)
     with np.errstate(invalid="ignore"):
         ok = _magnitude(arr) <= threshold[..., None]  # NaN threshold or inf magnitude -> False
     n = arr.shape[-1]

@@ -104,7 +104,8 @@ COLUMNS: dict[str, Column] = _table(
     Column(
         "settle_step",
         LOWER,
-        "the first step from which |x| stays within settle_tol |x0|; -1: not settled by the horizon",
+        "the first step from which |x| stays within the settling band (settle_tol |x0|, or settle_abs); -1: not "
+        "settled by the horizon",
         censored_where=("settle_step", -1),
         horizon="n_steps",
     ),

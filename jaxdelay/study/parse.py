@@ -420,14 +420,29 @@ def _metrics(metrics: Mapping) -> dict:
     lyapunov = metrics.get("lyapunov", True)
     if not isinstance(lyapunov, bool):
         raise ValueError(f"metrics.lyapunov must be true or false, got {lyapunov!r}")
+    bands = [k for k in ("settle_tol", "settle_pct", "settle_abs") if k in metrics]
+    if len(bands) > 1:
+        raise ValueError(f"metrics: give one settling band of settle_tol, settle_pct and settle_abs, got {bands}")
     metrics = {**METRIC_DEFAULTS, **metrics}
-    settle_tol = number("metrics.settle_tol", metrics["settle_tol"], "in (0, 1)")
-    if not 0.0 < settle_tol < 1.0:
-        raise ValueError(f"metrics.settle_tol must be in (0, 1), got {settle_tol!r}")
+    if "settle_abs" in metrics:  # an absolute band |x| <= settle_abs, the same for every draw
+        band = number("metrics.settle_abs", metrics["settle_abs"], "a finite number > 0 (an absolute band on |x|)")
+        if not 0.0 < band < math.inf:
+            raise ValueError(f"metrics.settle_abs must be a finite number > 0 (an absolute band on |x|), got {band!r}")
+        settle = {"settle_abs": band}
+    elif "settle_pct" in metrics:  # a percentage band of |x0|: settle_tol in percent, written back as settle_tol
+        pct = number("metrics.settle_pct", metrics["settle_pct"], "in (0, 100) (percent of |x0|)")
+        if not 0.0 < pct < 100.0:
+            raise ValueError(f"metrics.settle_pct must be in (0, 100) (percent of |x0|), got {pct!r}")
+        settle = {"settle_tol": pct / 100.0}
+    else:
+        settle_tol = number("metrics.settle_tol", metrics["settle_tol"], "in (0, 1)")
+        if not 0.0 < settle_tol < 1.0:
+            raise ValueError(f"metrics.settle_tol must be in (0, 1), got {settle_tol!r}")
+        settle = {"settle_tol": settle_tol}
     bound = number("metrics.divergence_bound", metrics["divergence_bound"], "> 0")
     if bound <= 0:
         raise ValueError(f"metrics.divergence_bound must be > 0, got {bound!r}")
-    return {"settle_tol": settle_tol, "divergence_bound": bound, **({} if lyapunov else {"lyapunov": False})}
+    return {**settle, "divergence_bound": bound, **({} if lyapunov else {"lyapunov": False})}
 
 
 def _options_given(regulator: Mapping) -> dict:

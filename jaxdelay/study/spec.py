@@ -38,7 +38,9 @@ Initial estimate
     ``p + 2`` psi entries (``jaxdelay.model.config.NominalTheta0``).
 
 Metrics
-    ``[metrics]``: ``settle_tol`` (in (0, 1), default 1e-3), ``divergence_bound`` (> 0, default 1e12) and
+    ``[metrics]``: one settling band, ``settle_tol`` (in (0, 1), default 1e-3: ``|x| <= settle_tol |x0|``),
+    ``settle_pct`` (in (0, 100): percent of ``|x0|``, read as ``settle_tol = settle_pct / 100``) or ``settle_abs``
+    (> 0: ``|x| <= settle_abs``); ``divergence_bound`` (> 0, default 1e12) and
     ``lyapunov`` (default true): false leaves P^-1 and V (24) out of the kernel (``Scenario.lyapunov``), so
     ``n_lyapunov_increase`` / ``max_lyapunov_increase`` read -1 / 0 and every other column is unchanged, bit
     for bit. The canonical form holds ``lyapunov`` only when false.
@@ -402,8 +404,14 @@ class SweepSpec:
         return None if self.sensitivity is None else self.sensitivity["peak_ratio_above"]
 
     @property
-    def settle_tol(self) -> float:
-        return self.metrics["settle_tol"]
+    def settle_tol(self) -> float | None:
+        """``metrics.settle_tol`` (a ``settle_pct`` is read as ``settle_pct / 100``); None with ``settle_abs``."""
+        return self.metrics.get("settle_tol")
+
+    @property
+    def settle_abs(self) -> float | None:
+        """``metrics.settle_abs``, the absolute settling band ``|x| <= settle_abs``, or None (relative)."""
+        return self.metrics.get("settle_abs")
 
     @property
     def divergence_bound(self) -> float:
