@@ -73,3 +73,13 @@ def test_a_percentage_band_is_the_relative_tolerance_in_percent():
 def test_a_bad_band_is_a_value_error_naming_it(band, message):
     with pytest.raises(ValueError, match=message):
         _spec(**band)
+
+
+def test_the_summary_gives_settling_in_seconds_with_the_spec_T():
+    spec = _spec(settle_pct=2.0).evolve({"T": 0.05, "n_draws": 12})
+    summary = jd.run_sweep(spec, progress=False, devices=1).summary()
+    row = summary.rows[0]
+    assert row["settle_median"] is not None
+    assert row["settle_time_median"] == pytest.approx(0.05 * row["settle_median"], rel=1e-12)
+    assert row["settle_time_p90"] == pytest.approx(0.05 * row["settle_p90"], rel=1e-12)
+    assert "settle med (s)" in str(summary)

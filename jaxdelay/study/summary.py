@@ -40,17 +40,21 @@ __all__ = [
 
 #: The quantiles of a summary row: ``(key, column, q, over the converged draws only)``, each over the draws
 #: where its column is a measurement (module docstring). Without the column the key is None, or absent for
-#: the rate columns (``_RATE_COLUMNS``), which a sweep of an older version did not write.
+#: the rate columns (``_OPTIONAL_COLUMNS``), which a sweep of an older version did not write.
 _QUANTILES = (
     ("settle_median", "settle_step", 0.5, True),
     ("settle_p90", "settle_step", 0.9, True),
+    ("settle_time_median", "settle_time", 0.5, True),
+    ("settle_time_p90", "settle_time", 0.9, True),
     ("peak_ratio_median", "peak_ratio", 0.5, False),
     ("peak_ratio_p90", "peak_ratio", 0.9, False),
     ("decay_rate_median", "decay_rate", 0.5, False),
     ("transient_rate_median", "transient_rate", 0.5, False),
     ("excess_settle_median", "excess_settle", 0.5, True),
 )
-_RATE_COLUMNS = ("decay_rate", "transient_rate", "excess_settle")
+#: Columns that results written by older versions (or without the rate columns) may lack: their keys are then
+#: absent from a row, not None.
+_OPTIONAL_COLUMNS = ("decay_rate", "transient_rate", "excess_settle", "settle_time")
 _QUANTILE_KEYS = tuple(key for key, *_ in _QUANTILES)
 #: Keys of a summary row; a grid axis may not take one of these names, or its value would overwrite it.
 SUMMARY_KEYS = frozenset(
@@ -105,7 +109,7 @@ def _row(columns, measured: dict, grid_axes, idx: np.ndarray, cell: int | None, 
         if name in columns:
             keep = measured[name][idx] & converged if converged_only else measured[name][idx]
             row[key] = quantile(columns[name][idx][keep], q)
-        elif name not in _RATE_COLUMNS:
+        elif name not in _OPTIONAL_COLUMNS:
             row[key] = None
     if "growing" in columns:  # not_settled split: growing (or not shown to decay) and decaying draws
         k = int(np.count_nonzero(columns["growing"][idx]))
@@ -126,20 +130,21 @@ def _row(columns, measured: dict, grid_axes, idx: np.ndarray, cell: int | None, 
 
 @dataclass(frozen=True)
 class Summary:
-    """A sweep's summary table. ``rows[0]`` is over all draws (``cell`` and grid values ``None``), then one row
-    per grid cell.
+    """A sweep's summary table. ``rows[0]`` is over all draws (``cell`` and grid values ``None``), then one row per
+    grid cell.
 
     Each row (a dict of Python scalars / ``None``, never NaN) has ``cell``, one key per grid axis with the
-    cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if
-    ``n == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling
-    step over the converged draws) and ``peak_ratio_median``, ``peak_ratio_p90``: ``None`` where there is
-    no value to take a quantile of. Results with the rate columns add ``decay_rate_median`` (over the draws
-    with ``decay_defined``), ``transient_rate_median`` (over the draws with ``transient_defined``; absent
-    from results written before that column), ``excess_settle_median`` (over the converged draws) and the
-    ``growing_*`` counts of the not-settled draws that do not decay. Results with a ``sensitive`` column (a
-    sweep with ``[sensitivity]``) add ``sensitive_count``, ``sensitive_rate``, ``sensitive_low``,
-    ``sensitive_high`` (over all of the row's draws) and ``sensitivity_checked_count`` (draws that were
-    re-run).
+    cell's value on it, ``n``, and for each outcome ``o`` in OUTCOMES: ``o_count``, ``o_rate`` (``None`` if ``n
+    == 0``), ``o_low``, ``o_high`` (Wilson interval); then ``settle_median``, ``settle_p90`` (settling step over
+    the converged draws), ``settle_time_median``, ``settle_time_p90`` (the same in seconds, with the spec's T;
+    absent from results without a ``settle_time`` column) and ``peak_ratio_median``, ``peak_ratio_p90``:
+    ``None`` where there is no value to take a quantile of. Results with the rate columns add
+    ``decay_rate_median`` (over the draws with ``decay_defined``), ``transient_rate_median`` (over the draws
+    with ``transient_defined``; absent from results written before that column), ``excess_settle_median`` (over
+    the converged draws) and the ``growing_*`` counts of the not-settled draws that do not decay. Results with a
+    ``sensitive`` column (a sweep with ``[sensitivity]``) add ``sensitive_count``, ``sensitive_rate``,
+    ``sensitive_low``, ``sensitive_high`` (over all of the row's draws) and ``sensitivity_checked_count`` (draws
+    that were re-run).
     """
 
     rows: list
@@ -160,7 +165,9 @@ class Summary:
         sensitivity = bool(self.rows) and "sensitive_count" in self.rows[0]
         growing = bool(self.rows) and "growing_count" in self.rows[0]
         outcomes = [*OUTCOMES[:2], "of which growing", *OUTCOMES[2:]] if growing else list(OUTCOMES)
-        header = ["cell", *axes, "n", *outcomes, "settle med", "settle p90", "peak_ratio med", "peak_ratio p90"]
+        seconds = bool(self.rows) and "settle_time_median" in self.rows[0]  # the spec's T is known
+        settle = ["settle med", "settle p90", *(["settle med (s)", "settle p90 (s)"] if seconds else [])]
+        header = ["cell", *axes, "n", *outcomes, *settle, "peak_ratio med", "peak_ratio p90"]
         header += ["sensitive (checked)"] if sensitivity else []
         table = [header]
         for row in self.rows:
@@ -169,6 +176,7 @@ class Summary:
             cells.append(str(row["n"]))
             cells += [_rate(row, o) for o in (o.replace("of which ", "") for o in outcomes)]
             cells += [_fmt(row[k], "{:.1f}") for k in ("settle_median", "settle_p90")]
+            cells += [_fmt(row[k], "{:.4g}") for k in ("settle_time_median", "settle_time_p90") if seconds]
             cells += [_fmt(row[k], "{:.3g}") for k in ("peak_ratio_median", "peak_ratio_p90")]
             if sensitivity:
                 cells.append(_rate(row, "sensitive") + f" ({row['sensitivity_checked_count']})")
@@ -177,7 +185,7 @@ class Summary:
         lines = ["  ".join(text.rjust(w) for text, w in zip(line, widths, strict=True)).rstrip() for line in table]
         title = (
             f"Outcome rates in % with Wilson {100 * self.confidence:g}% intervals; "
-            "settle = settling step of the converged draws"
+            "settle = settling step of the converged draws" + (" (and in seconds, (s))" if seconds else "")
         )
         return "\n".join([title, *lines])
 
