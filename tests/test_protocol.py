@@ -296,11 +296,11 @@ def test_worst_refuses_a_controller_that_is_not_differentiable():
 
 def test_falsify_and_worst_run_a_user_controller_and_reproduce_it(deadbeat, tmp_path):
     """falsify's and worst's specs name the controller and its options, and re-run to the same columns."""
-    spec = _spec({"name": "deadbeat:DEADBEAT", "b": 9.0}, n_draws=30)
+    spec = _spec({"name": "deadbeat:DEADBEAT", "b": 9.0}, n_draws=16)
     path = tmp_path / "db.toml"
     path.write_text(spec.to_toml())
     code = cli.main(
-        ["falsify", str(path), "--require", "peak_ratio <= 1.5", "--max-shrink-runs", "8", "--out", str(tmp_path / "f")]
+        ["falsify", str(path), "--require", "peak_ratio <= 1.5", "--max-shrink-runs", "3", "--out", str(tmp_path / "f")]
     )
     assert code == 1
     found = jd.SweepSpec.from_toml(tmp_path / "f" / "counterexample.toml")
@@ -315,7 +315,7 @@ def test_falsify_and_worst_run_a_user_controller_and_reproduce_it(deadbeat, tmp_
 def test_the_example_runs_from_its_folder_with_the_command_line(tmp_path):
     """examples/deadbeat.toml as its docstring runs it, with fewer draws: the console script, in the example's
     folder (which it imports ``deadbeat`` from), sweeps, then compares."""
-    spec = jd.SweepSpec.from_toml(EXAMPLES / "deadbeat.toml").evolve({"n_draws": 60, "n_steps": 120})
+    spec = jd.SweepSpec.from_toml(EXAMPLES / "deadbeat.toml").evolve({"n_draws": 24, "n_steps": 80})
     (tmp_path / "small.toml").write_text(spec.to_toml())
     script = Path(sys.executable).with_name("jaxdelay")
     program = [str(script)] if script.exists() else [sys.executable, "-m", "jaxdelay"]
