@@ -54,6 +54,9 @@ CONTROLLER_OPTIONS = {
     "oracle": (),
     "fixed_delay_rls": ("rls", "project_theta0"),
     "multi_model": ("project_theta0", "forgetting", "hysteresis"),
+    # Their own tuning (pole, forgetting, dwell, ...) is in their Controller.options, a [controller] table.
+    "adaptive_predictor": ("project_theta0",),
+    "switching": ("project_theta0",),
 }
 #: ``multi_model``'s defaults: the forgetting factor lambda of its prediction-error index
 #: ``J_j = lambda J_j + e_j^2`` and its hysteresis h (it switches from model i to the best model j only when

@@ -4,8 +4,9 @@ A controller closes the loop around the plant (5). It is a ``Controller``: a nam
 pure JAX functions written for **one draw** (scalars and small arrays). The package runs thousands of draws at
 once by laying them out batch-last itself (``jax.vmap(..., in_axes=-1, out_axes=-1)``); a controller never
 writes batching code. Every study, comparison, falsification and worst-case search runs any controller the
-same way: the four built-ins (``paper``, ``oracle``, ``fixed_delay_rls``, ``multi_model``, in
-``jaxdelay.loop.controllers``) are ``Controller`` objects too, and the kernel has no special case for any.
+same way: the six built-ins (``paper``, ``oracle``, ``fixed_delay_rls``, ``multi_model``,
+``adaptive_predictor``, ``switching``, in ``jaxdelay.loop.controllers``) are ``Controller`` objects too, and the
+kernel has no special case for any.
 
 The two functions::
 
@@ -79,6 +80,8 @@ _BUILTINS = {
     "oracle": "jaxdelay.loop.controllers:ORACLE",
     "fixed_delay_rls": "jaxdelay.loop.controllers:FIXED_DELAY_RLS",
     "multi_model": "jaxdelay.loop.controllers:MULTI_MODEL",
+    "adaptive_predictor": "jaxdelay.loop.controllers:ADAPTIVE_PREDICTOR",
+    "switching": "jaxdelay.loop.controllers:SWITCHING",
 }
 
 
@@ -177,6 +180,8 @@ class Controller:
         step: ``step(known, options, state, x, k, u_past) -> (state, u, Report)``.
         options: its own options and their defaults (bool, int, float or str), set in a spec's
             ``[controller]`` table; a value of another type, or an unknown key, is a ``ValueError`` naming it.
+            An option whose default is a str also takes a whole number (a choice that is a name or a number,
+            like a spec's ``d_hat``); its ``check`` says which it allows.
         check: ``check(options)`` raises ``ValueError`` naming the key for a value out of its range; run once,
             when a spec or ``simulate`` call is checked.
         regulator_options: the ``[regulator]`` keys of ``jaxdelay.options.Options`` it reads (the built-ins');
@@ -256,7 +261,8 @@ class Controller:
 
 def _typed(key: str, value, default):
     """``value`` for an option whose default is ``default``: of its type (an int where a float is expected
-    becomes one float, so 1 and 1.0 compile one kernel); a ``ValueError`` naming ``controller.<key>``."""
+    becomes one float, so 1 and 1.0 compile one kernel; a str option also takes an int); a ``ValueError``
+    naming ``controller.<key>``."""
     if isinstance(default, bool) or isinstance(value, bool):
         ok = isinstance(value, bool) and isinstance(default, bool)
     elif isinstance(default, float):
@@ -265,6 +271,8 @@ def _typed(key: str, value, default):
     elif isinstance(default, int):
         ok = isinstance(value, numbers.Integral)
         value = int(value) if ok else value
+    elif isinstance(value, numbers.Integral):  # a str option may also be a whole number ("p" or 3, as d_hat)
+        ok, value = True, int(value)
     else:
         ok = isinstance(value, type(default))
     if not ok:

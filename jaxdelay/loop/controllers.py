@@ -40,6 +40,16 @@ draws; a user's controller is written for one draw and mapped by the kernel. The
     ``regulator.hysteresis``). Multiple-model adaptive control with
     switching in the sense of Narendra & Balakrishnan (IEEE TAC 1997) and Morse's supervisory control; it
     starts with the model that assumes the bound, ``d_hat = p``. The (18) is the covariance form.
+``adaptive_predictor``
+    The discrete adaptive predictor (an adaptive Smith predictor / posicast controller) with a designer's
+    closed-loop pole, told ``d_hat``: ``fixed_delay_rls``'s estimator, with an RLS forgetting factor, and its
+    prediction ``z_k`` of ``x_{k+d_hat+1}`` (``u_k = 0``), whose delay-free loop is
+    ``z_{k+1} = phi z_k + (phi gamma1 + gamma2) u_k``; the law places its pole at ``pole`` instead of 0:
+    ``u_k = (pole - phi_hat) z_k / max(phi_hat gamma1_hat + gamma2_hat, min(phi_min, 1) gamma_min)``, so that
+    after the delay the predicted state obeys ``z_{k+1} = pole z_k`` (``ADAPTIVE_PREDICTOR``'s docstring).
+``switching``
+    ``multi_model``'s bank with normalised prediction errors, a dwell time and a chosen initial model
+    (``SWITCHING``'s docstring); its tuning is its own ``[controller]`` options.
 
 Their ``Report``: ``eta``/``eta_hat`` are (8)/(9) for ``paper`` and the predicted state ``z_k`` for the others;
 ``theta_hat`` is an estimate in the coordinates of (6) (the oracle's is the true theta; ``fixed_delay_rls``
@@ -54,7 +64,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdelay.loop.batching import gather
-from jaxdelay.loop.state import FixedDelayState, MultiModelState, RegulatorState
+from jaxdelay.loop.state import FixedDelayState, MultiModelState, RegulatorState, SwitchingState
 from jaxdelay.model import regulator as reg
 from jaxdelay.model import rls_ud
 from jaxdelay.model.metric_projection import no_working_set, project_metric
@@ -62,10 +72,12 @@ from jaxdelay.options import CONTROLLER_OPTIONS
 from jaxdelay.protocol import Controller, Report
 
 __all__ = [
+    "ADAPTIVE_PREDICTOR",
     "FIXED_DELAY_RLS",
     "MULTI_MODEL",
     "ORACLE",
     "PAPER",
+    "SWITCHING",
     "covariance",
     "predict",
     "regulator_init",
@@ -268,28 +280,48 @@ def _oracle_step(known, options, state, x, k, u_past):
 
 
 def _fixed_init(known, options):
+    return _one_model_init(known, options.project_theta0, options.rls)
+
+
+def _one_model_init(known, project_theta0: bool, rls: str):
     zero = jnp.zeros_like(known.phi_min)  # one per draw of the block
     theta0 = known.theta0
     guess = jnp.stack([theta0[0], gather(theta0, known.d_hat + 1), gather(theta0, known.d_hat + 2)])
     theta = guess
-    if options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
+    if project_theta0:  # (19), as L acts on the paper's regulator's theta0
         theta = jnp.concatenate([jnp.maximum(guess[0], known.phi_min)[None], guess[1:]])  # no scatter: jaxdelay._xla
     # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
     batch_axes = (1,) * zero.ndim
-    if options.rls == "ud":
+    if rls == "ud":
         P = (jnp.eye(3).reshape(3, 3, *batch_axes) + zero, known.P0[0, 0] * jnp.ones((3, *zero.shape)))
     else:
         P = known.P0[0, 0] * jnp.eye(3).reshape(3, 3, *batch_axes)
     return FixedDelayState(theta=theta, P=P, regressor=jnp.zeros_like(guess))
 
 
-def _estimate(known, rls: str, theta, P, regressor, x_seen, k):
+def _forgetting_update(forgetting: float):
+    """(17)-(18) with a forgetting factor ``lambda`` (covariance form): ``P_k = (P - P z z' P / (lambda + z' P
+    z)) / lambda`` and ``theta_k = theta + P z e / (lambda + z' P z)``; for ``lambda = 1``, ``rls_update``'s
+    arithmetic exactly."""
+
+    def update(theta, P, zeta_prev, error):
+        P_zeta = reg.materialize(reg.ordered_dot(P, zeta_prev))
+        denominator = reg.materialize(forgetting + reg.ordered_dot(zeta_prev, P_zeta))
+        scaled = P_zeta / jnp.sqrt(denominator)
+        return theta + (P_zeta / denominator) * error, (P - reg.outer(scaled, scaled)) / forgetting
+
+    return update
+
+
+def _estimate(known, rls: str, theta, P, regressor, x_seen, k, forgetting: float = 1.0):
     """One step of the 3-parameter estimator of ``fixed_delay_rls``: (17) without L and (18) on the a priori
-    prediction error, ``phi_hat`` guarded at ``phi_min``, held for ``k <= k0``.
+    prediction error, ``phi_hat`` guarded at ``phi_min``, held for ``k <= k0``; with ``forgetting < 1`` (a
+    static float; the covariance form only) RLS with that forgetting factor.
 
     Returns ``(theta_k, P_k, error, phi guard acted)``."""
     error = x_seen - reg.ordered_dot(theta, regressor)  # prediction error of the 3-parameter model
-    theta_rls, P_rls = _RLS_UPDATES[rls](theta, P, regressor, error)  # (17) w/o L, (18) in form rls
+    update = _RLS_UPDATES[rls] if forgetting == 1.0 else _forgetting_update(forgetting)
+    theta_rls, P_rls = update(theta, P, regressor, error)  # (17) w/o L, (18) in form rls
     adapt = k > known.k0
     phi_hat = jnp.maximum(theta_rls[0], known.phi_min)
     guarded_phi = phi_hat != theta_rls[0]
@@ -297,14 +329,16 @@ def _estimate(known, rls: str, theta, P, regressor, x_seen, k):
     return theta_new, _where(adapt, P_rls, P), error, adapt & guarded_phi
 
 
-def _certainty_equivalent(known, theta, d_hat, x_seen, u_past):
+def _certainty_equivalent(known, theta, d_hat, x_seen, u_past, pole: float = 0.0):
     """The oracle's law with estimates ``theta = [phi, gamma1, gamma2]`` and delay ``d_hat``: ``(u, z, guard
-    on the denominator acted)``."""
+    on the denominator acted)``. With a ``pole`` (a static float) the predicted loop ``z_{k+1} = phi z_k +
+    (phi gamma1 + gamma2) u_k`` is placed at ``z_{k+1} = pole z_k`` instead of 0: ``u = (pole - phi) z / ..``."""
     phi_hat, g1_hat, g2_hat = theta[0], theta[1], theta[2]
     floor = jnp.minimum(known.phi_min, 1.0) * known.gamma_min
     denominator = phi_hat * g1_hat + g2_hat
     z = predict(phi_hat, g1_hat, g2_hat, d_hat, x_seen, u_past)
-    return -phi_hat * z / jnp.maximum(denominator, floor), z, denominator < floor
+    gain = -phi_hat if pole == 0.0 else pole - phi_hat
+    return gain * z / jnp.maximum(denominator, floor), z, denominator < floor
 
 
 def _regressor(x_seen, history, d_hat):
@@ -380,6 +414,100 @@ def _multi_step(known, options, state, x_seen, k, u_past):
     return MultiModelState(theta=theta, P=P, regressor=regressor, index=index, active=active), u, report
 
 
+# --- adaptive_predictor --------------------------------------------------------------------------------
+
+#: ``adaptive_predictor``'s options and defaults (its docstring).
+PREDICTOR_OPTIONS = {"pole": 0.5, "forgetting": 1.0}
+
+
+def _predictor_check(options):
+    if not 0.0 <= options.pole < 1.0:
+        raise ValueError(f"controller.pole must be a number in [0, 1) (the closed-loop pole), got {options.pole!r}")
+    if not 0.0 < options.forgetting <= 1.0:
+        raise ValueError(
+            f"controller.forgetting must be a number in (0, 1] (the RLS forgetting factor), got {options.forgetting!r}"
+        )
+
+
+def _predictor_init(known, options):
+    return _one_model_init(known, options.project_theta0, "covariance")
+
+
+def _predictor_step(known, options, state, x_seen, k, u_past):
+    theta, P, _, guarded_phi = _estimate(
+        known, "covariance", state.theta, state.P, state.regressor, x_seen, k, options.forgetting
+    )
+    u, z, guarded_den = _certainty_equivalent(known, theta, known.d_hat, x_seen, u_past, options.pole)
+    history = _shift(u, u_past)
+    report = Report(
+        theta_hat=_theta_coordinates(theta[0], theta[1], theta[2], known.d_hat, known.mask),
+        projected=guarded_phi | guarded_den,
+        eta=z,
+        eta_hat=z,
+    )
+    return FixedDelayState(theta=theta, P=P, regressor=_regressor(x_seen, history, known.d_hat)), u, report
+
+
+# --- switching -----------------------------------------------------------------------------------------
+
+#: ``switching``'s options and defaults (its docstring).
+SWITCHING_OPTIONS = {"forgetting": 0.9, "hysteresis": 0.1, "dwell": 5, "initial": "zero"}
+
+
+def _switching_check(options):
+    if not 0.0 < options.forgetting <= 1.0:
+        raise ValueError(
+            f"controller.forgetting must be a number in (0, 1] (the index's forgetting factor), got "
+            f"{options.forgetting!r}"
+        )
+    if not 0.0 <= options.hysteresis < float("inf"):
+        raise ValueError(f"controller.hysteresis must be a finite number >= 0, got {options.hysteresis!r}")
+    if not options.dwell >= 1:
+        raise ValueError(f"controller.dwell must be a whole number >= 1 (steps), got {options.dwell!r}")
+    initial = options.initial
+    if not (initial in ("p", "zero") or (isinstance(initial, int) and initial >= 0)):
+        raise ValueError(f'controller.initial must be "p", "zero" or a whole number >= 0, got {initial!r}')
+
+
+def _switching_init(known, options):
+    bank = _multi_init(known, options)
+    p = bank.active  # _multi_init starts at the draw's bound
+    initial = options.initial
+    active = p if initial == "p" else (jnp.zeros_like(p) if initial == "zero" else jnp.minimum(initial, p))
+    return SwitchingState(
+        theta=bank.theta, P=bank.P, regressor=bank.regressor, index=bank.index, active=active, held=p * 0
+    )
+
+
+def _switching_step(known, options, state, x_seen, k, u_past):
+    n_models = state.theta.shape[0]
+    delays = _delays(x_seen, n_models)
+    bank = jax.vmap(lambda th, P, r: _estimate(known, "covariance", th, P, r, x_seen, k))
+    theta, P, error, guarded_phi = bank(state.theta, state.P, state.regressor)
+    # The a priori error normalised by its regressor r_j = [x_{k-1}, u_{k-1-j}, u_{k-2-j}]: e_j^2 / (1 + r'r).
+    norm = jax.vmap(lambda r: 1.0 + reg.ordered_dot(r, r))(state.regressor)
+    index = options.forgetting * state.index + error * error / norm
+    p = jnp.sum(known.mask, axis=0).astype(delays.dtype) - 3
+    ranked = jnp.where(delays <= p, index, jnp.inf)  # only the models d_hat = 0 .. p of this draw
+    best = jnp.argmin(ranked, axis=0)
+    better = (1.0 + options.hysteresis) * gather(ranked, best) < gather(ranked, state.active)
+    switch = (state.held >= options.dwell) & better
+    active = jnp.where(switch, best, state.active)
+    held = jnp.where(switch, 0, state.held) + 1
+    chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
+    u, z, guarded_den = _certainty_equivalent(known, chosen, active, x_seen, u_past)
+    history = _shift(u, u_past)
+    regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
+    report = Report(
+        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, known.mask),
+        projected=gather(guarded_phi, active) | guarded_den,
+        eta=z,
+        eta_hat=z,
+    )
+    new_state = SwitchingState(theta=theta, P=P, regressor=regressor, index=index, active=active, held=held)
+    return new_state, u, report
+
+
 def _builtin(name: str, init, step, **declared) -> Controller:
     return Controller(
         name, init, step, regulator_options=CONTROLLER_OPTIONS[name], batch_last=True, estimate=True, **declared
@@ -394,3 +522,63 @@ ORACLE = _builtin("oracle", _oracle_init, _oracle_step, oracle=True)
 FIXED_DELAY_RLS = _builtin("fixed_delay_rls", _fixed_init, _fixed_step, told=("d_hat",))
 #: Switching among p + 1 known-delay estimators.
 MULTI_MODEL = _builtin("multi_model", _multi_init, _multi_step)
+
+#: The discrete adaptive predictor (adaptive Smith predictor / posicast) with a designer-chosen pole, told
+#: ``d_hat`` (a spec's ``d_hat``: ``"p"``, the default, ``"d"`` or a whole number).
+#:
+#: Law, at step k: the 3-parameter RLS of ``fixed_delay_rls`` on ``x_{k+1} = phi x_k + gamma1 u_{k-d_hat} +
+#: gamma2 u_{k-d_hat-1}``, with forgetting factor ``lambda``: a priori error ``e_k = x_k - theta' r`` with
+#: ``r = [x_{k-1}, u_{k-1-d_hat}, u_{k-2-d_hat}]``, ``P_k = (P - P r r' P / (lambda + r' P r)) / lambda``,
+#: ``theta_k = theta + P r e_k / (lambda + r' P r)``, then ``phi_hat >= phi_min`` (all for ``k > k0``; held
+#: before). The prediction ``z_k = x_{k+d_hat+1}`` of the estimated model with ``u_k = 0``, from ``x_k`` and
+#: its own past inputs (``predict``), obeys ``z_{k+1} = phi z_k + (phi gamma1 + gamma2) u_k``, a delay-free
+#: loop; the law puts its pole at ``pole``: ``u_k = (pole - phi_hat) z_k / max(phi_hat gamma1_hat +
+#: gamma2_hat, min(phi_min, 1) gamma_min)``, so that (for the estimated model) ``z_{k+1} = pole z_k`` and
+#: ``x_{k+d_hat+1}`` decays like ``pole^k`` after the delay.
+#:
+#: Start: the theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]`` (phi guarded unless ``project_theta0 =
+#: False``, the one ``[regulator]`` key it reads), covariance ``P0 I_3``; the (18) is the covariance form.
+#:
+#: Options (``[controller]`` table), with their defaults:
+#:
+#: * ``pole`` in ``[0, 1)``, default 0.5: the designed closed-loop pole of the predicted state. ``pole = 0``
+#:   is deadbeat, and with ``forgetting = 1`` it is ``fixed_delay_rls`` exactly. 0.5 is this package's choice:
+#:   half the deadbeat gain's distance per step, an input ``(phi - pole) / phi`` times the deadbeat one, so a
+#:   wrong delay or a poor early estimate is amplified less (less aggressive than deadbeat, still settling in
+#:   a few steps after the delay).
+#: * ``forgetting`` lambda in ``(0, 1]``, default 1 (plain (17)-(18)): below 1 it tracks drift and a delay's
+#:   change, at the price of covariance wind-up (``P`` grows like ``lambda^-k``) once the state has settled
+#:   and nothing excites the estimator.
+ADAPTIVE_PREDICTOR = _builtin(
+    "adaptive_predictor",
+    _predictor_init,
+    _predictor_step,
+    told=("d_hat",),
+    options=PREDICTOR_OPTIONS,
+    check=_predictor_check,
+)
+#: Multiple-model switching with normalised prediction errors, a dwell time and a chosen initial model.
+#:
+#: Law, at step k: ``multi_model``'s bank (``p + 1`` 3-parameter RLS estimators, ``d_hat = j = 0 .. p``, all fed
+#: the applied input, each from the theta0 entries ``[phi, psi_j, psi_{j+1}]``, covariance ``P0 I_3``,
+#: adapting for ``k > k0``), each with the index ``J_j = lambda J_j + e_j^2 / (1 + |r_j|^2)``: the a priori
+#: prediction error ``e_j = x_k - theta_j' r_j`` normalised by its regressor ``r_j = [x_{k-1}, u_{k-1-j},
+#: u_{k-2-j}]`` (the Euclidean norm, so a large state or input does not by itself decide the choice). With the
+#: active model i applied for ``n_i`` steps so far, it switches to ``j = argmin J`` only when ``n_i >= dwell``
+#: and ``(1 + h) J_j < J_i``; then the certainty-equivalent deadbeat law of the active model (the oracle's
+#: law with its estimates and delay, ``fixed_delay_rls``'s guards).
+#:
+#: Options (``[controller]`` table), with their defaults; ``project_theta0`` is the one ``[regulator]`` key:
+#:
+#: * ``forgetting`` lambda in ``(0, 1]``, default 0.9 (``multi_model``'s).
+#: * ``hysteresis`` h, finite ``>= 0``, default 0.1 (``multi_model``'s).
+#: * ``dwell``, a whole number ``>= 1``, default 5: the fewest steps a model is applied before another may
+#:   replace it (1: no dwell time; with ``dwell = 1`` and unnormalised errors it would be ``multi_model``).
+#: * ``initial``: the model applied first, ``"zero"`` (``d_hat = 0``, the default), ``"p"`` (the bound, as
+#:   ``multi_model`` starts) or a whole number j (``d_hat = min(j, p)``). No fixed start is neutral: until
+#:   its first switch the controller is the known-delay one in the cells whose delay is the initial model's.
+#:   ``"zero"`` assumes nothing beyond a delay-free plant, and it does not coincide with ``fixed_delay_rls``'s
+#:   default guess (``d_hat = p``), nor with ``multi_model``, in the ``d = p`` cells the paper's study
+#:   reports; ``multi_model`` with its ``d_hat = p`` start is the known-delay controller in every one of
+#:   them.
+SWITCHING = _builtin("switching", _switching_init, _switching_step, options=SWITCHING_OPTIONS, check=_switching_check)

@@ -22,6 +22,7 @@ __all__ = [
     "Start",
     "StepInfo",
     "StressParams",
+    "SwitchingState",
 ]
 
 
@@ -93,6 +94,17 @@ class MultiModelState(NamedTuple):
     regressor: jax.Array  # shape=(M, 3): [x_{k-1}, u_{k-1-j}, u_{k-2-j}] of model j
     index: jax.Array  # shape=(M,): J_j, the exponentially weighted squared prediction error
     active: jax.Array  # shape=(), int: the model whose law is applied
+
+
+class SwitchingState(NamedTuple):
+    """What ``switching`` carries: ``multi_model``'s bank and index, and how long the active model has run."""
+
+    theta: jax.Array  # shape=(M, 3): each model's [phi_hat, gamma1_hat, gamma2_hat]_{k-1}
+    P: jax.Array  # shape=(M, 3, 3): each model's P_{k-1} of (18)
+    regressor: jax.Array  # shape=(M, 3): [x_{k-1}, u_{k-1-j}, u_{k-2-j}] of model j
+    index: jax.Array  # shape=(M,): J_j, the exponentially weighted normalised squared prediction error
+    active: jax.Array  # shape=(), int: the model whose law is applied
+    held: jax.Array  # shape=(), int: the steps the active model has been applied since it became active
 
 
 class PlantState(NamedTuple):
