@@ -14,7 +14,7 @@ import pytest
 import jaxdelay as jd
 from jaxdelay.options import CONTROLLERS, PROJECTIONS, RLS_FORMS
 
-NAMES = ("paper", "oracle", "fixed_delay_rls", "multi_model")
+NAMES = ("paper", "oracle", "fixed_delay_rls", "multi_model", "adaptive_predictor", "switching")
 
 #: The controllers each option has a meaning with (README, "Every combination runs" and "Controllers";
 #: jaxdelay.options' docstring):
@@ -26,8 +26,9 @@ HAS = {
     "rls": ("paper", "fixed_delay_rls"),
     # whether the initial estimate passes through L (or the phi_min guard): the controllers with an estimate to
     # start from; the oracle has none
-    "project_theta0": ("paper", "fixed_delay_rls", "multi_model"),
-    # the forgetting factor and the hysteresis of the switching: multi_model's alone
+    "project_theta0": ("paper", "fixed_delay_rls", "multi_model", "adaptive_predictor", "switching"),
+    # the forgetting factor and the hysteresis of the switching: multi_model's alone (adaptive_predictor and
+    # switching have their own, [controller] options, not these [regulator] keys)
     "forgetting": ("multi_model",),
     "hysteresis": ("multi_model",),
 }
@@ -121,7 +122,7 @@ def test_a_stress_that_is_off_for_a_draw_leaves_it_bitwise_as_without_it(control
 def test_the_table_names_every_controller_and_option():
     assert CONTROLLERS == NAMES
     assert set(HAS) == set(OTHER) == {field.name for field in dataclasses.fields(jd.Options)}
-    assert len(VALID) == 8 and len(MEANINGFUL) + len(MEANINGLESS) == 4 * len(HAS)
+    assert len(VALID) == 10 and len(MEANINGFUL) + len(MEANINGLESS) == len(NAMES) * len(HAS)
 
 
 @pytest.mark.parametrize("controller, option", MEANINGFUL, ids=[f"{c}-{o}" for c, o in MEANINGFUL])

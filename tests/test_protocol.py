@@ -333,3 +333,19 @@ def test_sobol_runs_a_user_controller(deadbeat):
     assert result.names == ("a", "b", "tau", "x0")
     for output in result.indices.values():
         assert np.all(np.isfinite(output["ST"]))
+
+
+def test_a_str_option_also_takes_a_whole_number_and_its_check_decides():
+    seen = []
+    mine = jd.Controller(
+        "test_str_or_number",
+        lambda kn, o: (),
+        lambda kn, o, s, x, k, u: (s, -x, jd.Report()),
+        options={"start": "zero"},
+        check=lambda options: seen.append(options.start),
+    )
+    assert mine.bind({"start": 3}).start == 3 and mine.bind({"start": "p"}).start == "p"
+    assert seen == [3, "p"]
+    for bad in (1.5, True):
+        with pytest.raises(ValueError, match=r"controller\.start must be a str like its default 'zero'"):
+            mine.bind({"start": bad})

@@ -5,7 +5,9 @@ Each is a ``jaxdelay.protocol.Controller`` (its module docstring is the protocol
 They are written batch-last like ``jaxdelay.model.regulator`` (index leading axes only, sum with
 ``ordered_dot``; no ``jnp.linalg``) and declare ``batch_last=True``, so the kernel calls them on whole blocks of
 draws; a user's controller is written for one draw and mapped by the kernel. Their options are the
-``[regulator]`` keys of ``jaxdelay.options.Options`` each declares (``jaxdelay.options.CONTROLLER_OPTIONS``).
+``[regulator]`` keys of ``jaxdelay.options.Options`` each declares (``jaxdelay.options.CONTROLLER_OPTIONS``),
+and for ``adaptive_predictor`` and ``switching`` their own ``[controller]`` options (``PREDICTOR_OPTIONS``,
+``SWITCHING_OPTIONS``).
 
 ``paper``
     The paper's regulator ((8), (17)-(18) with L, (13), (9), (15)), ``regulator_step``.

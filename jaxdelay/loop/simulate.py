@@ -96,7 +96,8 @@ def _stress_values(
         values["d_hat"] = dh
     elif d_hat is not None:
         raise ValueError(
-            f"d_hat applies to a controller told an assumed delay (fixed_delay_rls), not {controller.name!r}"
+            f"d_hat applies to a controller told an assumed delay (fixed_delay_rls, adaptive_predictor), not "
+            f"{controller.name!r}"
         )
     if T is not None:
         values["T"] = _validate.positive("T", T)
@@ -183,11 +184,12 @@ def simulate(
         x0: initial state, finite.
         n_steps: horizon, a whole number ``>= 1``.
         controller: a ``jaxdelay.Controller`` or a name ``jaxdelay.resolve_controller`` resolves: a built-in
-            (``"paper"``, ``"oracle"``, ``"fixed_delay_rls"``, ``"multi_model"``), a registered name or
-            ``"module:attribute"``. A ``Controller`` object is registered under its name.
+            (``"paper"``, ``"oracle"``, ``"fixed_delay_rls"``, ``"multi_model"``, ``"adaptive_predictor"``,
+            ``"switching"``), a registered name or ``"module:attribute"``. A ``Controller`` object is registered
+            under its name.
         controller_options: the controller's own options (a mapping; its defaults otherwise).
-        d_hat: the delay a controller told ``d_hat`` assumes (``fixed_delay_rls``), whole, in ``[0, p]``
-            (default each draw's ``p``).
+        d_hat: the delay a controller told ``d_hat`` assumes (``fixed_delay_rls``, ``adaptive_predictor``), whole,
+            in ``[0, p]`` (default each draw's ``p``).
         T: the sampling period in seconds, for a controller told ``T`` (required then).
         noise_std: measurement noise ``>= 0``; draw ``j``'s stream is ``fold_in(key(noise_seed), j)``.
         u_max: actuator limit ``> 0`` (``inf``: none).

@@ -379,8 +379,8 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     if not _told_d_hat(controller):
         if d_hat is not None:
             raise ValueError(
-                f"d_hat applies to a controller told an assumed delay (fixed_delay_rls), got controller = "
-                f"{controller!r}"
+                f"d_hat applies to a controller told an assumed delay (fixed_delay_rls, adaptive_predictor), got "
+                f"controller = {controller!r}"
             )
     elif d_hat is None or d_hat == "p":
         d_hat = "p"
@@ -516,7 +516,8 @@ def _variant_d_hat(key: str, d_hat, controller: str, draws: Draws, p):
     if not _told_d_hat(controller):
         if d_hat is not None:
             raise ValueError(
-                f"{key}.d_hat applies to a controller told an assumed delay (fixed_delay_rls), got {controller!r}"
+                f"{key}.d_hat applies to a controller told an assumed delay (fixed_delay_rls, adaptive_predictor), "
+                f"got {controller!r}"
             )
         return None
     if d_hat is None or d_hat in ("p", "d"):

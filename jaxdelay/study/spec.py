@@ -56,18 +56,19 @@ Grid
 
 Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresses``)
     Top-level ``controller``: a built-in (``"paper"``, the default, ``"oracle"``, ``"fixed_delay_rls"``,
-    ``"multi_model"``) or any controller ``jaxdelay.protocol.resolve_controller`` names (``"module:attribute"``,
-    a registered name, an entry point); as a table (``[controller]`` or inline) ``name`` and the controller's
-    own options. For a controller told an assumed delay (``fixed_delay_rls``) only, ``d_hat = "p"`` (default:
-    each draw's p), ``"d"`` (each draw's true delay: the known-delay adaptive regulator) or a whole number in
-    ``[0, smallest p]``. ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift``
-    (da/dt, continuous form only), ``delay_change_step`` and ``d_after`` (whole, together); and, fixed,
-    ``noise_draw`` (a draw index, with ``noise_std``): every draw then measures the noise stream of that draw
-    instead of its own, so that a single-draw spec replays the noise a draw of another spec saw (the falsifier's
-    shrinking). A stress that is absent is off and not compiled in. Like the other quantities they may be grid
-    axes. Every controller runs with every stress, ``[sensitivity]`` and the regulator options it has:
-    ``projection`` is the paper's regulator's alone, ``rls`` also ``fixed_delay_rls``'s
-    (``jaxdelay.options.CONTROLLER_OPTIONS``); another combination is a ``ValueError`` naming both keys.
+    ``"multi_model"``, ``"adaptive_predictor"``, ``"switching"``) or any controller
+    ``jaxdelay.protocol.resolve_controller`` names (``"module:attribute"``, a registered name, an entry point); as a
+    table (``[controller]`` or inline) ``name`` and the controller's own options. For a controller told an assumed
+    delay (``fixed_delay_rls``, ``adaptive_predictor``) only, ``d_hat = "p"`` (default: each draw's p), ``"d"``
+    (each draw's true delay: the known-delay adaptive regulator) or a whole number in ``[0, smallest p]``.
+    ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt, continuous form
+    only), ``delay_change_step`` and ``d_after`` (whole, together); and, fixed, ``noise_draw`` (a draw index, with
+    ``noise_std``): every draw then measures the noise stream of that draw instead of its own, so that a single-draw
+    spec replays the noise a draw of another spec saw (the falsifier's shrinking). A stress that is absent is off
+    and not compiled in. Like the other quantities they may be grid axes. Every controller runs with every stress,
+    ``[sensitivity]`` and the regulator options it has: ``projection`` is the paper's regulator's alone, ``rls``
+    also ``fixed_delay_rls``'s (``jaxdelay.options.CONTROLLER_OPTIONS``); another combination is a ``ValueError``
+    naming both keys.
 
 Variants on common draws
     ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of
