@@ -181,7 +181,7 @@ def test_sweep_controllers_are_chunk_size_invariant(controller):
     "changes, match",
     [
         (dict(controller="pid"), r"controller 'pid' is not a built-in \('paper', 'oracle'"),
-        (dict(d_hat=0), r"d_hat applies to a controller told an assumed delay \(fixed_delay_rls\)"),
+        (dict(d_hat=0), r"d_hat applies to a controller told an assumed delay \(fixed_delay_rls, adaptive_predictor\)"),
         (
             dict(controller="fixed_delay_rls", d_hat=5),
             r"d_hat must be \"p\", \"d\" or a whole number in \[0, smallest p = 4\]",
