@@ -369,6 +369,23 @@ def _delays(x, n_models):
     return jnp.broadcast_to(jnp.arange(n_models).reshape(-1, *([1] * jnp.ndim(x))), (n_models, *jnp.shape(x)))
 
 
+def _apply_model(known, theta, guarded_phi, active, delays, x_seen, u_past):
+    """A bank's step once it has chosen model ``active``: that model's certainty-equivalent law, every model's
+    next regressor (all are fed the applied input) and the ``Report`` of the chosen model. ``(u, regressor,
+    report)``."""
+    chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
+    u, z, guarded_den = _certainty_equivalent(known, chosen, active, x_seen, u_past)
+    history = _shift(u, u_past)
+    regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
+    report = Report(
+        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, known.mask),
+        projected=gather(guarded_phi, active) | guarded_den,
+        eta=z,
+        eta_hat=z,
+    )
+    return u, regressor, report
+
+
 def _multi_init(known, options):
     zero = jnp.zeros_like(known.phi_min)  # one per draw of the block
     theta0 = known.theta0
@@ -403,16 +420,7 @@ def _multi_step(known, options, state, x_seen, k, u_past):
     best = jnp.argmin(ranked, axis=0)
     current = gather(ranked, state.active)
     active = jnp.where((1.0 + options.hysteresis) * gather(ranked, best) < current, best, state.active)
-    chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
-    u, z, guarded_den = _certainty_equivalent(known, chosen, active, x_seen, u_past)
-    history = _shift(u, u_past)
-    regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
-    report = Report(
-        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, known.mask),
-        projected=gather(guarded_phi, active) | guarded_den,
-        eta=z,
-        eta_hat=z,
-    )
+    u, regressor, report = _apply_model(known, theta, guarded_phi, active, delays, x_seen, u_past)
     return MultiModelState(theta=theta, P=P, regressor=regressor, index=index, active=active), u, report
 
 
@@ -496,16 +504,7 @@ def _switching_step(known, options, state, x_seen, k, u_past):
     switch = (state.held >= options.dwell) & better
     active = jnp.where(switch, best, state.active)
     held = jnp.where(switch, 0, state.held) + 1
-    chosen = jnp.stack([gather(theta[:, i], active) for i in range(3)])
-    u, z, guarded_den = _certainty_equivalent(known, chosen, active, x_seen, u_past)
-    history = _shift(u, u_past)
-    regressor = jax.vmap(lambda d: _regressor(x_seen, history, d))(delays)
-    report = Report(
-        theta_hat=_theta_coordinates(chosen[0], chosen[1], chosen[2], active, known.mask),
-        projected=gather(guarded_phi, active) | guarded_den,
-        eta=z,
-        eta_hat=z,
-    )
+    u, regressor, report = _apply_model(known, theta, guarded_phi, active, delays, x_seen, u_past)
     new_state = SwitchingState(theta=theta, P=P, regressor=regressor, index=index, active=active, held=held)
     return new_state, u, report
 
