@@ -26,6 +26,7 @@ from jaxdelay.protocol import ControllerOptions, builtin_names, resolve_controll
 __all__ = [
     "CONTROLLERS",
     "CONTROLLER_OPTIONS",
+    "INITIAL_GAINS",
     "MULTI_MODEL_FORGETTING",
     "MULTI_MODEL_HYSTERESIS",
     "NUMBER_OPTIONS",
@@ -44,6 +45,14 @@ PROJECTIONS = ("paper", "metric")
 #: The form of (18): ``"covariance"`` as written; ``"ud"`` carries Bierman's factors ``P = U diag(d) U'``
 #: (``jaxdelay.model.rls_ud``), equal in exact arithmetic and positive definite by construction.
 RLS_FORMS = ("covariance", "ud")
+#: How a 3-parameter model ``[phi, gamma1, gamma2]`` with an assumed delay reads the initial estimate theta0
+#: (``fixed_delay_rls``, ``adaptive_predictor``, ``multi_model``, ``switching``): ``"entries"`` (the default)
+#: starts at theta0's entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]``; ``"total"`` at ``[phi, S/2, S/2]`` with
+#: ``S`` the sum of theta0's ``p + 2`` psi entries, the paper's regulator's initial estimate of the total input
+#: gain ``gamma1 + gamma2``, so that every controller starts from the same information. With the paper's
+#: ``[0.1, 0.4, ..., 0.4]`` the first gives a 3-parameter model a gain of 0.8 where the paper's regulator
+#: starts at ``0.4 (p + 2)`` (2.8 at p = 5, 4.8 at p = 10).
+INITIAL_GAINS = ("entries", "total")
 #: The built-in controllers (``jaxdelay.loop.controllers``); the first is the default. Any other controller a
 #: spec names goes through the same protocol (``jaxdelay.protocol``).
 CONTROLLERS = builtin_names()
@@ -52,11 +61,11 @@ CONTROLLERS = builtin_names()
 CONTROLLER_OPTIONS = {
     "paper": ("projection", "rls", "project_theta0"),
     "oracle": (),
-    "fixed_delay_rls": ("rls", "project_theta0"),
-    "multi_model": ("project_theta0", "forgetting", "hysteresis"),
+    "fixed_delay_rls": ("rls", "project_theta0", "initial_gain"),
+    "multi_model": ("project_theta0", "initial_gain", "forgetting", "hysteresis"),
     # Their own tuning (pole, forgetting, dwell, ...) is in their Controller.options, a [controller] table.
-    "adaptive_predictor": ("project_theta0",),
-    "switching": ("project_theta0",),
+    "adaptive_predictor": ("project_theta0", "initial_gain"),
+    "switching": ("project_theta0", "initial_gain"),
 }
 #: ``multi_model``'s defaults: the forgetting factor lambda of its prediction-error index
 #: ``J_j = lambda J_j + e_j^2`` and its hysteresis h (it switches from model i to the best model j only when
@@ -98,6 +107,7 @@ class Options:
             The two differ only when ``theta0`` is outside the set: the paper's ``[0.1, 0.4, ..., 0.4]`` with
             ``phi_min >= 0.1`` (a choice the paper leaves open: it gives neither ``phi_min`` nor a rule for an
             infeasible start). ``fixed_delay_rls`` applies its guard ``phi_hat >= phi_min`` likewise.
+        initial_gain: one of ``INITIAL_GAINS``: how the 3-parameter controllers read theta0's psi entries.
         forgetting: ``multi_model``'s forgetting factor lambda, in ``(0, 1]`` (default
             ``MULTI_MODEL_FORGETTING``): how fast its prediction-error indices forget (1: never).
         hysteresis: ``multi_model``'s hysteresis h, ``>= 0`` (default ``MULTI_MODEL_HYSTERESIS``): it
@@ -107,12 +117,14 @@ class Options:
     projection: str = PROJECTIONS[0]
     rls: str = RLS_FORMS[0]
     project_theta0: bool = True
+    initial_gain: str = INITIAL_GAINS[0]
     forgetting: float = MULTI_MODEL_FORGETTING
     hysteresis: float = MULTI_MODEL_HYSTERESIS
 
     def __post_init__(self):
         _validate.choice("projection", self.projection, PROJECTIONS)
         _validate.choice("rls", self.rls, RLS_FORMS)
+        _validate.choice("initial_gain", self.initial_gain, INITIAL_GAINS)
         if not isinstance(self.project_theta0, bool):
             raise ValueError(f"project_theta0 must be True or False, got {self.project_theta0!r}")
         for name in NUMBER_OPTIONS:

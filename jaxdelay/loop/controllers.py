@@ -28,8 +28,9 @@ and for ``adaptive_predictor`` and ``switching`` their own ``[controller]`` opti
     min(phi_min, 1) gamma_min``, the smallest value Assumptions 2-3 allow for nonnegative gains (the sign
     knowledge L (21) uses). ``projected`` in its output means a guard acted. Its initial estimate is the
     paper's theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]`` (its phi guarded unless
-    ``project_theta0 = False``), its covariance ``P0 I_3``, and it adapts for ``k > k0``, as the paper's
-    regulator does.
+    ``project_theta0 = False``), or with ``initial_gain = "total"`` ``[phi, S/2, S/2]``, ``S`` the sum of
+    theta0's psi entries (the same initial gain as the paper's regulator; every 3-parameter controller reads
+    theta0 so), its covariance ``P0 I_3``, and it adapts for ``k > k0``, as the paper's regulator does.
 
 ``multi_model``
     The classical alternative when the delay is unknown: a bank of ``p + 1`` known-delay estimators, the
@@ -282,15 +283,25 @@ def _oracle_step(known, options, state, x, k, u_past):
 
 
 def _fixed_init(known, options):
-    return _one_model_init(known, options.project_theta0, options.rls)
+    return _one_model_init(known, options, options.rls)
 
 
-def _one_model_init(known, project_theta0: bool, rls: str):
+def _initial_gains(theta0, initial_gain: str, delays):
+    """A 3-parameter model's initial ``(gamma1_hat, gamma2_hat)`` for assumed delays ``delays``
+    (``jaxdelay.options.INITIAL_GAINS``): theta0's entries ``psi_{d_hat}, psi_{d_hat+1}``, or each half the
+    sum of its psi entries (padded with zeros past the draw's ``p + 2``), the paper's regulator's initial gain."""
+    if initial_gain == "total":
+        half = 0.5 * jnp.sum(theta0[1:], axis=0)
+        return half + jnp.zeros_like(delays, half.dtype), half + jnp.zeros_like(delays, half.dtype)
+    return gather(theta0, delays + 1), gather(theta0, delays + 2)
+
+
+def _one_model_init(known, options, rls: str):
     zero = jnp.zeros_like(known.phi_min)  # one per draw of the block
     theta0 = known.theta0
-    guess = jnp.stack([theta0[0], gather(theta0, known.d_hat + 1), gather(theta0, known.d_hat + 2)])
+    guess = jnp.stack([theta0[0], *_initial_gains(theta0, options.initial_gain, known.d_hat)])
     theta = guess
-    if project_theta0:  # (19), as L acts on the paper's regulator's theta0
+    if options.project_theta0:  # (19), as L acts on the paper's regulator's theta0
         theta = jnp.concatenate([jnp.maximum(guess[0], known.phi_min)[None], guess[1:]])  # no scatter: jaxdelay._xla
     # A scalar P0 (every sweep's) is P0 I on the draw's block; of a matrix P0 only the (0, 0) entry is used.
     batch_axes = (1,) * zero.ndim
@@ -391,7 +402,10 @@ def _multi_init(known, options):
     theta0 = known.theta0
     n_models = theta0.shape[0] - 2  # d_hat = 0 .. p_max
     d = _delays(zero, n_models)
-    psi = jnp.stack([theta0[1:-1], theta0[2:]], axis=1)  # model j starts from psi_j, psi_{j+1} of theta0
+    if options.initial_gain == "total":
+        psi = jnp.stack(_initial_gains(theta0, "total", d), axis=1)
+    else:  # model j starts from psi_j, psi_{j+1} of theta0
+        psi = jnp.stack([theta0[1:-1], theta0[2:]], axis=1)
     phi = jnp.broadcast_to(theta0[0], d.shape)
     if options.project_theta0:
         phi = jnp.maximum(phi, known.phi_min)
@@ -440,7 +454,7 @@ def _predictor_check(options):
 
 
 def _predictor_init(known, options):
-    return _one_model_init(known, options.project_theta0, "covariance")
+    return _one_model_init(known, options, "covariance")
 
 
 def _predictor_step(known, options, state, x_seen, k, u_past):
@@ -538,7 +552,9 @@ MULTI_MODEL = _builtin("multi_model", _multi_init, _multi_step)
 #: ``x_{k+d_hat+1}`` decays like ``pole^k`` after the delay.
 #:
 #: Start: the theta0 entries ``[phi, psi_{d_hat}, psi_{d_hat+1}]`` (phi guarded unless ``project_theta0 =
-#: False``, the one ``[regulator]`` key it reads), covariance ``P0 I_3``; the (18) is the covariance form.
+#: False``), or ``[phi, S/2, S/2]`` with ``initial_gain = "total"`` (``fixed_delay_rls``'s), covariance
+#: ``P0 I_3``; the (18) is the covariance form. ``project_theta0`` and ``initial_gain`` are the ``[regulator]``
+#: keys it reads.
 #:
 #: Options (``[controller]`` table), with their defaults:
 #:
@@ -569,7 +585,8 @@ ADAPTIVE_PREDICTOR = _builtin(
 #: and ``(1 + h) J_j < J_i``; then the certainty-equivalent deadbeat law of the active model (the oracle's
 #: law with its estimates and delay, ``fixed_delay_rls``'s guards).
 #:
-#: Options (``[controller]`` table), with their defaults; ``project_theta0`` is the one ``[regulator]`` key:
+#: Options (``[controller]`` table), with their defaults; ``project_theta0`` and ``initial_gain`` (how each
+#: model reads theta0, as ``fixed_delay_rls``) are the ``[regulator]`` keys it reads:
 #:
 #: * ``forgetting`` lambda in ``(0, 1]``, default 0.9 (``multi_model``'s).
 #: * ``hysteresis`` h, finite ``>= 0``, default 0.1 (``multi_model``'s).

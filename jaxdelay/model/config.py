@@ -108,9 +108,11 @@ class RegulatorConfig:
             exact arithmetic and positive definite by construction (``jaxdelay.model.rls_ud``).
         project_theta0: ``True`` (default): the regulator starts from ``L[theta0]``; ``False``: from ``theta0``
             itself, L acting only for ``k > k0`` as (17) writes it (``jaxdelay.options.Options``).
+        initial_gain: ``"entries"`` (default) or ``"total"``: how the 3-parameter controllers read theta0
+            (``jaxdelay.options.INITIAL_GAINS``); the paper's regulator does not read it.
 
-    ``projection``, ``rls`` and ``project_theta0`` are one choice for every draw: each combination compiles its
-    own kernel.
+    ``projection``, ``rls``, ``project_theta0`` and ``initial_gain`` are one choice for every draw: each
+    combination compiles its own kernel.
     """
 
     p: object
@@ -122,9 +124,10 @@ class RegulatorConfig:
     projection: str = "paper"
     rls: str = "covariance"
     project_theta0: bool = True
+    initial_gain: str = "entries"
 
     def __post_init__(self):
-        Options(self.projection, self.rls, self.project_theta0)  # checks the static choices
+        _ = self.options  # checks the static choices
         p = _validate.non_negative_int("p", self.p)
         fields = {
             "p": p,
@@ -151,7 +154,12 @@ class RegulatorConfig:
     @property
     def options(self) -> Options:
         """The static kernel choices of this config."""
-        return Options(projection=self.projection, rls=self.rls, project_theta0=self.project_theta0)
+        return Options(
+            projection=self.projection,
+            rls=self.rls,
+            project_theta0=self.project_theta0,
+            initial_gain=self.initial_gain,
+        )
 
     def per_draw_fields(self) -> dict[str, np.ndarray]:
         """The settings that may hold one value per draw, by name, as arrays (for batch-size checks)."""

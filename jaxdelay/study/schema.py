@@ -12,7 +12,7 @@ import math
 from typing import NamedTuple
 
 from jaxdelay.model import paper
-from jaxdelay.options import PROJECTIONS, RLS_FORMS
+from jaxdelay.options import INITIAL_GAINS, PROJECTIONS, RLS_FORMS
 
 __all__ = [
     "CONTINUOUS",
@@ -140,6 +140,7 @@ SECTION_KEYS = {
         "projection",
         "rls",
         "project_theta0",
+        "initial_gain",
         "forgetting",
         "hysteresis",
         "theta0",
@@ -158,6 +159,7 @@ SECTION_KEYS = {
         "projection",
         "rls",
         "project_theta0",
+        "initial_gain",
         "forgetting",
         "hysteresis",
     ),
@@ -170,7 +172,7 @@ REGULATOR_DEFAULTS = {"phi_min": paper.PHI_MIN, "gamma_min": paper.GAMMA_MIN, "P
 #: The ``[metrics]`` defaults.
 METRIC_DEFAULTS = {"settle_tol": 1e-3, "divergence_bound": 1e12}
 #: The regulator's fixed-string options: allowed values, the first the default (``jaxdelay.options.Options``).
-REGULATOR_CHOICES = {"projection": PROJECTIONS, "rls": RLS_FORMS}
+REGULATOR_CHOICES = {"projection": PROJECTIONS, "rls": RLS_FORMS, "initial_gain": INITIAL_GAINS}
 #: The plant's quantities in the continuous form (4) and the discrete form (5) (``d`` belongs to both).
 CONTINUOUS = ("a", "b", "tau", "delay_fraction")
 DISCRETE = ("phi", "gamma1", "gamma2")

@@ -29,7 +29,10 @@ Regulator options (fixed, not sampled; the same for every draw)
     them only when they differ from the defaults ``"paper"``, ``"covariance"`` and ``true``, so the specs
     written before they existed keep their fingerprints (and their sweeps stay resumable). ``forgetting``
     (in ``(0, 1]``, default 0.9) and ``hysteresis`` (``>= 0``, default 0.1) are ``multi_model``'s switching
-    options (``jaxdelay.options.Options``), held likewise only when not the defaults.
+    options (``jaxdelay.options.Options``), held likewise only when not the defaults. ``initial_gain =
+    "entries" | "total"`` is how the 3-parameter controllers (``fixed_delay_rls``, ``adaptive_predictor``,
+    ``multi_model``, ``switching``) read theta0: its psi entries at their delay (the default), or each half the
+    sum of its psi entries, the paper's regulator's initial gain (``jaxdelay.options.INITIAL_GAINS``).
 
 Initial estimate
     ``regulator.theta0``: absent (the paper's ``[0.1, 0.4, ..., 0.4]``, which fits only its own example's
@@ -73,24 +76,23 @@ Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresse
     naming both keys.
 
 Variants on common draws
-    ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of
-    ``controller``, ``d_hat`` (as above), ``p`` (``"d"``: the regulator told each draw's true delay, or a
-    whole number), the regulator options ``projection``, ``rls``, ``project_theta0``, the initial estimate
+    ``[[variants]]`` tables (at most ``parse.MAX_VARIANTS``), each a ``name`` and overrides of ``controller``,
+    ``d_hat`` (as above), ``p`` (``"d"``: the regulator told each draw's true delay, or a whole number), the
+    regulator options ``projection``, ``rls``, ``project_theta0``, ``initial_gain``, the initial estimate
     ``theta0`` and covariance ``P0`` (in the forms ``[regulator]`` takes: ``theta0`` as ``{ nominal = ... }``
     for any p, or ``p + 3`` numbers for the one p the variant runs with, its own whole-number ``p`` or the
-    spec's fixed p; ``P0`` a number or a distribution, not where it is a grid axis) and the values of the
-    spec's ``[stress]`` quantities (numbers or distributions; only a stress the spec has, and not a grid
-    axis: every variant compiles the same stresses, and ``noise_std = 0`` in ``[stress]`` is off for the
-    variants that keep it); what a variant does not override is the spec's (a variant that changes ``p``
-    under the spec's ``theta0`` vector gives its own). Every draw runs under every variant with the same
-    sampled plant, x0 and noise stream (common random numbers; an overridden ``P0`` or stress quantity is
-    drawn from the subkey the spec's own would use), so paired draws compare initial estimates; the results
-    have one row per draw and variant, with a ``variant`` column indexing ``SweepSpec.variant_names``,
-    ordered by variant, then draw. The ``p`` column holds the bound the variant's regulator was given;
-    ``cell`` stays the draw's cell. Each variant compiles one kernel; with ``[sensitivity]`` each variant
-    re-runs its own checked rows. Not with kept trajectories (not implemented). ``variant_spec(name)`` is one
-    variant as a spec of its own (for the falsifier, the worst-case search and Sobol' indices, which refuse
-    ``[[variants]]``).
+    spec's fixed p; ``P0`` a number or a distribution, not where it is a grid axis) and the values of the spec's
+    ``[stress]`` quantities (numbers or distributions; only a stress the spec has, and not a grid axis: every
+    variant compiles the same stresses, and ``noise_std = 0`` in ``[stress]`` is off for the variants that keep
+    it); what a variant does not override is the spec's (a variant that changes ``p`` under the spec's
+    ``theta0`` vector gives its own). Every draw runs under every variant with the same sampled plant, x0 and
+    noise stream (common random numbers; an overridden ``P0`` or stress quantity is drawn from the subkey the
+    spec's own would use), so paired draws compare initial estimates; the results have one row per draw and
+    variant, with a ``variant`` column indexing ``SweepSpec.variant_names``, ordered by variant, then draw. The
+    ``p`` column holds the bound the variant's regulator was given; ``cell`` stays the draw's cell. Each variant
+    compiles one kernel; with ``[sensitivity]`` each variant re-runs its own checked rows. Not with kept
+    trajectories (not implemented). ``variant_spec(name)`` is one variant as a spec of its own (for the
+    falsifier, the worst-case search and Sobol' indices, which refuse ``[[variants]]``).
 
 Deriving and writing specs
     ``spec.evolve({"plant.a": 1.0, "regulator.tau_p": None}, n_draws=1, grid=None)`` is a spec derived from

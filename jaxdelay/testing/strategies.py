@@ -33,7 +33,7 @@ import numpy as np
 from jaxdelay.model import paper
 from jaxdelay.model.config import RegulatorConfig
 from jaxdelay.model.plant import DiscretePlant, delay_bound_steps, zoh
-from jaxdelay.options import CONTROLLERS, PROJECTIONS, RLS_FORMS, Options
+from jaxdelay.options import CONTROLLERS, INITIAL_GAINS, PROJECTIONS, RLS_FORMS, Options
 from jaxdelay.protocol import resolve_controller
 from jaxdelay.study.schema import QUANTITIES
 from jaxdelay.study.spec import SweepSpec
@@ -402,7 +402,8 @@ def sweep_specs(
     Each spec has one plant form (``a, b, tau``; ``a, b, d`` with or without ``delay_fraction``; ``phi,
     gamma1, gamma2, d``), ``regulator.p`` or ``tau_p``, quantities fixed or drawn from every distribution kind
     (floats of every digit count), some regulator settings given and others defaulted, a controller with any
-    of the options it has (``projection``, ``rls``, ``project_theta0``, ``forgetting``, ``hysteresis``) and,
+    of the options it has (``projection``, ``rls``, ``project_theta0``, ``initial_gain``, ``forgetting``,
+    ``hysteresis``) and,
     for ``fixed_delay_rls``, ``d_hat`` absent, ``"p"``, ``"d"`` or a whole number; ``theta0`` absent, a
     vector (a fixed p) or ``{ nominal = ... }``; any of the stresses (``noise_draw`` with noise), ``[metrics]``
     (``lyapunov`` too), ``[sensitivity]``, up to two grid axes in either order, and ``[[variants]]`` (with
@@ -447,6 +448,7 @@ def sweep_specs(
         "projection": st.sampled_from(PROJECTIONS),
         "rls": st.sampled_from(RLS_FORMS),
         "project_theta0": st.booleans(),
+        "initial_gain": st.sampled_from(INITIAL_GAINS),
         "forgetting": real(1e-3, 1.0),
         "hysteresis": real(0.0, 5.0),
     }
