@@ -190,6 +190,28 @@ def test_diverge_step_is_censored_at_n_steps_and_later_is_better():
     assert row["median"] == 10.0  # sorted -70, -5, 0, 20, 30, 40: (0 + 20) / 2
 
 
+def test_an_infinite_control_effort_is_a_value_not_a_crash():
+    """A draw whose input overflowed has control_effort = inf: it compares as worse than any finite effort, two
+    infinite efforts as the same, and the median and its interval are order statistics of the extended reals."""
+    inf = np.inf
+    base = {"settle_step": [5] * 8, "control_effort": [1.0, 2.0, 3.0, inf, inf, 4.0, 5.0, 6.0]}
+    new = {"settle_step": [5] * 8, "control_effort": [2.0, 2.0, inf, inf, 1.0, 5.0, 7.0, 9.0]}
+    row = only_row(two_variants(base, new), "control_effort")
+    # Differences: +1, 0, +inf, 0 (both overflowed), -inf, +1, +2, +3; lower is better.
+    assert row["n_compared"] == 8 and shares(row) == (1 / 8, 2 / 8, 5 / 8)
+    assert row["median"] == 1.0  # sorted -inf, 0, 0, 1, 1, 2, 3, inf: (1 + 1) / 2
+    assert (row["low"], row["high"]) == (-inf, inf)  # n = 8 at 95 %: only the extremes
+    assert median_interval(np.array([-inf, 1.0, 2.0, 3.0, 4.0, 5.0, inf]))[:2] == (-inf, inf)
+    with pytest.raises(ValueError, match="NaN"):
+        median_interval(np.array([1.0, np.nan, 2.0]))
+
+
+def test_the_median_of_opposite_infinities_is_the_lower():
+    assert compare_module._median(np.array([-np.inf, np.inf])) == -np.inf
+    assert compare_module._median(np.array([1.0, np.inf])) == np.inf
+    assert compare_module._median(np.array([1.0, 2.0, 4.0, 8.0])) == 3.0
+
+
 def test_decay_rate_compares_only_pairs_defined_on_both_sides():
     # Draws 1, 2, 3: the baseline's, the variant's or both rates undefined (there 0.0): left out. The rest:
     # +0.25, -0.125, +0.5, 0; higher is better.

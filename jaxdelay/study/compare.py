@@ -111,7 +111,9 @@ def compare(results, metric: str = DEFAULT_METRIC, baseline: str | None = None, 
 
 def _row(name, cell, values, base_values, usable, fails, base_fails, pair, metric, confidence) -> dict:
     sign = -1.0 if COLUMNS[metric].better == HIGHER else 1.0
-    diff = (values - base_values)[pair & usable]
+    # Two equal values differ by 0, two infinite ones too (both overflowed: inf - inf would be NaN).
+    with np.errstate(invalid="ignore"):
+        diff = np.where(values == base_values, 0.0, values - base_values)[pair & usable]
     low, high, achieved = median_interval(diff, confidence) if diff.size else (None, None, 0.0)
     n = int(np.count_nonzero(pair))
     b = int(np.count_nonzero(pair & fails & ~base_fails))
@@ -122,7 +124,7 @@ def _row(name, cell, values, base_values, usable, fails, base_fails, pair, metri
         "cell": cell,
         "n": n,
         "n_compared": int(diff.size),
-        "median": float(np.median(diff)) if diff.size else None,
+        "median": _median(diff) if diff.size else None,
         "low": low,
         "high": high,
         "coverage": achieved,
@@ -135,6 +137,16 @@ def _row(name, cell, values, base_values, usable, fails, base_fails, pair, metri
         "c": c,
         "mcnemar_p": mcnemar_exact(b, c),
     }
+
+
+def _median(diff: np.ndarray) -> float:
+    """The median of the paired differences; of an even count, the mean of the middle two, or the lower of
+    them where that mean is undefined (-inf and +inf)."""
+    ordered = np.sort(diff)
+    low, high = ordered[(ordered.size - 1) // 2], ordered[ordered.size // 2]
+    if low == high:
+        return float(low)
+    return float(0.5 * (low + high) if np.isfinite(low) or np.isfinite(high) else low)
 
 
 @dataclass(frozen=True)

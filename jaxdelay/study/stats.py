@@ -117,13 +117,16 @@ def median_interval(values, confidence: float = 0.95) -> tuple[float | None, flo
     interval): ``(x_(k), x_(n+1-k))`` in 1-based sorted order with the largest ``k`` such that
     ``P(B <= k - 1) <= (1 - confidence) / 2`` for ``B ~ Binomial(n, 1/2)``.
 
-    Returns ``(low, high, achieved)``: ``achieved = 1 - 2 P(B <= k - 1)`` is the exact coverage, at least
-    ``confidence`` (discreteness makes it larger). With too few values for any such ``k`` (n <= 5 at 95 %)
+    ``values`` may hold +-inf (they sort to the ends), not NaN. Returns ``(low, high, achieved)``:
+    ``achieved = 1 - 2 P(B <= k - 1)`` is the exact coverage, at least ``confidence`` (discreteness makes it
+    larger). With too few values for any such ``k`` (n <= 5 at 95 %)
     the interval is ``(None, None)`` with ``achieved`` 0: nothing is known at that confidence.
     """
     arr = np.sort(np.asarray(values, dtype=np.float64))
-    if arr.ndim != 1 or not np.all(np.isfinite(arr)):
-        raise ValueError("values must be a 1-D array of finite numbers")
+    # Order statistics are defined on the extended reals: an infinite value (the control effort of a draw whose
+    # input overflowed) is a value like any other here; only NaN has no place in the order.
+    if arr.ndim != 1 or np.any(np.isnan(arr)):
+        raise ValueError("values must be a 1-D array of numbers (+-inf allowed), without NaN")
     conf = float(confidence)
     if not 0.0 < conf < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
