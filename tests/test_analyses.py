@@ -24,6 +24,8 @@ ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
 PUBLISHED = ANALYSES / "figures"
 QUICK = ANALYSES / "quick"
 sys.path.insert(0, str(ANALYSES))
+import fair_comparison as F  # noqa: E402
+
 import _common  # noqa: E402
 
 SCRIPTS = (
@@ -36,6 +38,7 @@ SCRIPTS = (
     "projection_fix",
     "defaults",
     "cost_of_the_bound",
+    "fair_comparison",
 )
 
 
@@ -128,6 +131,38 @@ def test_script_writes_its_figures_and_json(name):
     assert math.isfinite(data["wall_time_s"]) and data["wall_time_s"] > 0
     for key in data["numbers"]:
         assert f"{key}:" in stdout, f"{key} is in the JSON but was not printed"
+
+
+@analysis("fair_comparison")
+def test_fair_comparison_numbers_are_consistent():
+    """Every condition ran the same controllers; the equal-peak limit is the smallest median peak |u| and no
+    controller's peak exceeds it there; the equal-effort pole is the one nearest the paper's effort."""
+    _, data, _ = quick_run("fair_comparison")[0]
+    nums = data["numbers"]
+    for p in F.QUICK["ps"]:
+        labels = (*F.STARTS, "equal peak |u|")
+        rows = {label: {n: nums[f"p = {p}, {label}: {n}"] for n in F.VARIANTS} for label in labels}
+        limit = nums[f"p = {p}: equal peak |u| limit U"]
+        assert limit == min(row["peak_abs_u"][0] for row in rows["matched"].values())
+        for label, by_name in rows.items():
+            for row in by_name.values():
+                check_rate(row["failure"])
+                assert row["excess_settle"][0] >= 0  # beyond the known-plant oracle, never below it
+            if label == "equal peak |u|":
+                assert all(row["peak_abs_u"][0] <= limit for row in by_name.values())
+                assert all(0.0 <= row["saturated_share"] <= 1.0 for row in by_name.values())
+            else:
+                assert all(row["saturated_share"] == 0.0 for row in by_name.values())
+        assert rows["matched"]["oracle"]["excess_settle"][0] == 0
+        # The paper's regulator and the oracle do not read initial_gain: the matched and native starts agree.
+        for name in ("paper", "oracle"):
+            assert rows["matched"][name] == rows["native"][name]
+        by_pole = nums[f"p = {p}: predictor - paper by pole"]
+        gaps = {float(q): abs(row["control_effort"]["median"]) for q, row in by_pole.items()}
+        pole = nums[f"p = {p}: equal-effort pole"]
+        assert gaps[pole] == min(gaps.values())
+        chosen = nums[f"p = {p}: equal-effort predictor - paper: excess_settle"]
+        assert chosen["all"] == by_pole[str(pole)]["excess_settle"]
 
 
 @analysis("paper_section4")
