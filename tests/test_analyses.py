@@ -24,6 +24,7 @@ ANALYSES = Path(__file__).resolve().parent.parent / "analyses"
 PUBLISHED = ANALYSES / "figures"
 QUICK = ANALYSES / "quick"
 sys.path.insert(0, str(ANALYSES))
+import claims_vs_choices as V  # noqa: E402
 import fair_comparison as F  # noqa: E402
 
 import _common  # noqa: E402
@@ -39,6 +40,7 @@ SCRIPTS = (
     "defaults",
     "cost_of_the_bound",
     "fair_comparison",
+    "claims_vs_choices",
 )
 
 
@@ -163,6 +165,26 @@ def test_fair_comparison_numbers_are_consistent():
         assert gaps[pole] == min(gaps.values())
         chosen = nums[f"p = {p}: equal-effort predictor - paper: excess_settle"]
         assert chosen["all"] == by_pole[str(pole)]["excess_settle"]
+
+
+@analysis("claims_vs_choices")
+def test_claims_vs_choices_numbers_are_consistent():
+    """Every level of every decider is reported with its three verdicts; the default level of each decider
+    is the same study (the same draws, the same settings), so its verdicts agree across deciders."""
+    _, data, _ = quick_run("claims_vs_choices")[0]
+    nums = {k: v for k, v in data["numbers"].items() if " = " in k}
+
+    expected = len(V.X0) + len(V.PSI_ENTRIES) + len(V.PHI_MINS) + len(V.TOLERANCES)
+    assert len(nums) == expected
+    for row in nums.values():
+        check_rate(row["theorem1_converged"])
+        check_rate(row["lemma1_V_rose"])
+        rho, low, high = row["mismatch_rho"]
+        assert rho is None or (-1.0 <= rho <= 1.0 and -1.0 <= low <= high <= 1.0)
+    # The paper's psi entry 0.4 and the default tolerance 1e-3: the same sweep twice, the same verdicts.
+    paper_theta0, default_tol = nums["psi sum = 2.8"], nums["tolerance = 0.001"]
+    for key in ("theorem1_converged", "lemma1_V_rose", "mismatch_rho"):
+        assert paper_theta0[key] == default_tol[key]
 
 
 @analysis("paper_section4")
