@@ -21,6 +21,7 @@ SPECS = {
             "regulator": {"p": 3},
             "stress": {"noise_std": 0.0, "u_max": 10.0, "drift": 0.0, "delay_change_step": 10, "d_after": 1},
             "sensitivity": {"peak_ratio_above": 10.0},
+            "metrics": {"after_bound": True},
             "variants": [{"name": "paper"}, {"name": "told", "p": "d"}],
         }
     ),
@@ -50,6 +51,7 @@ def test_the_declared_rules():
         "settle_time": ("settle_time", "n_steps * T"),
         "excess_settle": ("settle_step", None),
         "diverge_step": ("diverge_step", "n_steps"),
+        "overflow_step": ("overflow_step", "n_steps"),
         "oracle_settle_step": ("oracle_settle_step", "n_steps"),
         "decade1_step": ("decade1_step", "n_steps"),
         "decade2_step": ("decade2_step", "n_steps"),
@@ -65,12 +67,13 @@ def test_the_declared_rules():
         "max_lyapunov_increase": ("n_lyapunov_increase", -1),
     }
     assert cols.comparable(cols.COLUMNS) == sorted(
-        "settle_step settle_time excess_settle diverge_step decay_rate peak_abs_x peak_abs_u final_abs_x "
+        "settle_step settle_time excess_settle diverge_step overflow_step decay_rate peak_abs_x peak_abs_u final_abs_x "
         "decade1_step decade2_step decade3_step decade6_step transient_rate "
         "peak_ratio control_effort n_saturated n_lyapunov_increase max_lyapunov_increase final_theta_error".split()
     )
     assert [n for n, c in cols.COLUMNS.items() if c.better == cols.HIGHER] == [
         "diverge_step",
+        "overflow_step",
         "decay_rate",
         "transient_rate",
     ]

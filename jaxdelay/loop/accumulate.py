@@ -23,6 +23,15 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
   without ``Scenario.lyapunov``, the two Lyapunov columns are -1 / 0 as well.
 * With saturation (``Scenario.saturation``) the extra column ``n_saturated`` counts the steps before
   divergence where the actuator clipped.
+* With ``MetricSettings.after_bound`` two more columns say what the loop did after step ``K``, read from the
+  loop state that runs on in float64 to the horizon (every column above stays as it was, bit for bit):
+  ``after_bound`` indexes ``metrics.AFTER_BOUND`` (``metrics.after_bound`` is the plain-numpy rule on a full
+  trajectory) and ``overflow_step`` is the first step whose x, u or theta_hat is not finite (-1: none by the
+  horizon; ``K`` itself for a ``non_finite`` draw). Passing 1e12 is a practical failure; it is not yet
+  evidence against Theorem 1, which is asymptotic: a draw can pass the bound and still converge, and one
+  that overflows float64 says nothing about how the exact loop goes on. ``"unresolved"`` (finite, outside
+  the settling band at the horizon) and ``"overflowed"`` are decided by ``jaxdelay.loop.divergence``, which
+  continues the run without an exponent limit.
 
 Rates and costs (``MetricSettings.rates``, on by default):
 
@@ -84,11 +93,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxdelay.loop.metrics import DECADES, OUTCOMES
+from jaxdelay.loop.metrics import AFTER_BOUND, DECADES, OUTCOMES
 from jaxdelay.loop.state import StepInfo
 from jaxdelay.model.regulator import ordered_sum
 
 __all__ = [
+    "AFTER_OVERFLOWED",
+    "AFTER_RETURNED",
+    "AFTER_UNRESOLVED",
+    "AFTER_WITHIN",
     "CONVERGED",
     "DECADES",
     "DIVERGED",
@@ -99,6 +112,7 @@ __all__ = [
     "RATE_MIN_STEPS",
     "RATE_WINDOW_START",
     "Accumulator",
+    "AfterBound",
     "MetricSettings",
     "RateSums",
     "finish",
@@ -124,6 +138,9 @@ _DECADE_LEVELS = tuple(10.0**-n for n in DECADES)
 CONVERGED, NOT_SETTLED, DIVERGED, NON_FINITE = (
     OUTCOMES.index(name) for name in ("converged", "not_settled", "diverged", "non_finite")
 )
+AFTER_WITHIN, AFTER_RETURNED, AFTER_OVERFLOWED, AFTER_UNRESOLVED = (
+    AFTER_BOUND.index(name) for name in ("within_bound", "returned", "overflowed", "unresolved")
+)
 
 
 class MetricSettings(NamedTuple):
@@ -133,6 +150,7 @@ class MetricSettings(NamedTuple):
     divergence_bound: float  # absolute bound on |x|
     rates: bool = True  # the rate and cost columns (module docstring); off only to measure what they cost
     settle_abs: float | None = None  # an absolute settling band |x| <= settle_abs, instead of settle_tol |x0|
+    after_bound: bool = False  # the after_bound and overflow_step columns (module docstring)
 
 
 class Accumulator(NamedTuple):
@@ -152,6 +170,14 @@ class Accumulator(NamedTuple):
     theta_hat: jax.Array  # shape=(n,), float: theta_hat_k at the last step k < K (before any: the true theta)
     n_saturated: object = None  # shape=(), int: clipped steps k <= K; None without saturation
     rate: object = None  # RateSums, or None without MetricSettings.rates
+    after: object = None  # AfterBound, or None without MetricSettings.after_bound
+
+
+class AfterBound(NamedTuple):
+    """What the loop state does over every step, the divergence step and after included (module docstring)."""
+
+    overflow_step: jax.Array  # shape=(), int: first k with x_k, u_k or theta_hat_k not finite, or -1
+    last_outside: jax.Array  # shape=(), int: last k with |x_k| not within the settling threshold, or -1
 
 
 class RateSums(NamedTuple):
@@ -186,6 +212,9 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
         scale = jnp.where(x0 != 0, jnp.abs(x0), 1.0)  # metrics.settle_threshold: absolute for x0 = 0
         levels = tuple(level * scale for level in _DECADE_LEVELS)
         rate = RateSums(zero_i, false, zero_f, zero_f, zero_f, zero_f, levels, tuple(zero_i - 1 for _ in DECADES))
+    after = None
+    if settings is not None and settings.after_bound:
+        after = AfterBound(zero_i - 1, zero_i - 1)
     return Accumulator(
         alive=~false,
         diverge_step=zero_i - 1,
@@ -201,6 +230,7 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
         theta_hat=theta_true,
         n_saturated=zero_i if scenario.saturation else None,
         rate=rate,
+        after=after,
     )
 
 
@@ -238,6 +268,17 @@ def update(
         theta_hat=jnp.where(normal, info.theta_hat, acc.theta_hat),
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
         rate=None if acc.rate is None else _update_rates(acc.rate, info, k, normal, abs_x, rate_start),
+        after=None if acc.after is None else _update_after(acc.after, k, finite, abs_x, threshold),
+    )
+
+
+def _update_after(a: AfterBound, k, finite, abs_x, threshold) -> AfterBound:
+    """Fold step k into the after-bound record, on every step (the draw's own loop state, past K too)."""
+    overflows_now = ~finite & (a.overflow_step < 0)
+    outside = ~(abs_x <= threshold) | ~finite  # a NaN is outside every band (metrics.settle_step's rule)
+    return AfterBound(
+        overflow_step=jnp.where(overflows_now, k, a.overflow_step),
+        last_outside=jnp.where(outside, k, a.last_outside),
     )
 
 
@@ -323,7 +364,22 @@ def finish(
     if acc.rate is not None:
         oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
         out.update(_finish_rates(acc, x0, settle_step, outcome, n_steps, params, oracle, estimates))
+    if acc.after is not None:
+        out.update(_finish_after(acc, n_steps))
     return {name: _finite(value) for name, value in out.items()}
+
+
+def _finish_after(acc: Accumulator, n_steps: int) -> dict[str, jax.Array]:
+    """The after-bound columns (module docstring; ``metrics.after_bound`` is the same rule in numpy)."""
+    a = acc.after
+    overflowed = a.overflow_step >= 0
+    back = a.last_outside + 1 < n_steps  # within the band from some step before the horizon on, finite
+    after = jnp.where(
+        acc.alive,
+        AFTER_WITHIN,
+        jnp.where(overflowed, AFTER_OVERFLOWED, jnp.where(back, AFTER_RETURNED, AFTER_UNRESOLVED)),
+    )
+    return {"after_bound": after.astype(jnp.int8), "overflow_step": a.overflow_step}
 
 
 def _finish_rates(

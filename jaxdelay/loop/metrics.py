@@ -18,13 +18,30 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DECADES", "OUTCOMES", "final_abs", "peak_abs", "settle_step", "settle_threshold"]
+__all__ = [
+    "AFTER_BOUND",
+    "DECADES",
+    "OUTCOMES",
+    "after_bound",
+    "final_abs",
+    "peak_abs",
+    "settle_step",
+    "settle_threshold",
+]
 
 #: A draw's outcome class; the ``outcome`` column of a sweep holds the index into this tuple.
 #: ``converged``: settled by the horizon (``settle_step >= 0``) and never diverged. ``not_settled``: finite
 #: and within the divergence bound throughout, but not settled by the horizon. ``diverged``: ``|x|`` passed
 #: the divergence bound. ``non_finite``: a NaN or infinity appeared in x, u or theta_hat first.
 OUTCOMES = ("converged", "not_settled", "diverged", "non_finite")
+#: What a draw did after it passed the divergence bound (the ``after_bound`` column, ``after_bound`` below):
+#: ``within_bound``: it never did (outcome converged or not_settled). ``returned``: it passed the bound,
+#: stayed finite and was back within the settling band for good before the horizon ("exceeded the bound,
+#: then converged"). ``overflowed``: x, u or theta_hat
+#: became NaN or infinite in float64 at some step. ``unresolved``: finite throughout but outside the band at
+#: the horizon. Neither of the last two says whether the exact loop grows without bound:
+#: ``jaxdelay.loop.divergence`` decides that on a continuation without float64's exponent limit.
+AFTER_BOUND = ("within_bound", "returned", "overflowed", "unresolved")
 #: The decade crossings of a sweep (``jaxdelay.loop.accumulate``): column ``decade{n}_step`` is
 #: ``settle_step(x, 10.0**-n)`` for each ``n`` here, and the transient rate is over the first and the last.
 DECADES = (1, 2, 3, 6)
@@ -153,3 +170,37 @@ def final_abs(x):
     """
     arr = _as_runs("x", x)
     return _magnitude(arr[..., -1])[()]
+
+
+def after_bound(x, u, theta_hat, tol, bound, absolute=None):
+    """The ``AFTER_BOUND`` index of each run from its full trajectory, run on past the divergence bound.
+
+    ``within_bound`` where every ``x_k``, ``u_k`` and ``theta_hat_k`` is finite and ``|x_k| <= bound``;
+    otherwise ``overflowed`` where some step is not finite, ``returned`` where ``settle_step(x, tol,
+    absolute) >= 0`` (within the band for good before the horizon) and ``unresolved`` elsewhere.
+
+    Args:
+        x, u: runs, last axis = step, shape ``(..., n)``.
+        theta_hat: shape ``(..., n, p + 3)`` (the estimate's entries on the last axis).
+        tol, absolute: the settling band (``settle_threshold``).
+        bound: the divergence bound on ``|x|``.
+
+    Returns:
+        int8, shape ``x.shape[:-1]``.
+    """
+    arr = _as_runs("x", x)
+    u, theta_hat = np.asarray(u, np.float64), np.asarray(theta_hat, np.float64)
+    finite = np.isfinite(arr).all(-1) & np.isfinite(u).all(-1) & np.isfinite(theta_hat).all((-1, -2))
+    with np.errstate(invalid="ignore"):
+        passed = ~finite | (_magnitude(arr) > bound).any(-1)
+    back = settle_step(arr, tol, absolute) >= 0
+    index = np.where(
+        ~passed,
+        AFTER_BOUND.index("within_bound"),
+        np.where(
+            ~finite,
+            AFTER_BOUND.index("overflowed"),
+            np.where(back, AFTER_BOUND.index("returned"), AFTER_BOUND.index("unresolved")),
+        ),
+    )
+    return index.astype(np.int8)[()]

@@ -138,6 +138,21 @@ COLUMNS: dict[str, Column] = _table(
         horizon="n_steps",
     ),
     Column("outcome", NONE, "the index into OUTCOMES (a category)"),
+    Column(
+        "after_bound",
+        NONE,
+        "the index into AFTER_BOUND: within the bound, returned (passed it, then converged), overflowed (not "
+        "finite in float64), unresolved (finite, outside the band at the horizon) (a category; [metrics] "
+        "after_bound = true)",
+    ),
+    Column(
+        "overflow_step",
+        HIGHER,
+        "the first step whose x, u or theta_hat is not finite, the loop run on past the divergence bound; -1: "
+        "none by the horizon ([metrics] after_bound = true)",
+        censored_where=("overflow_step", -1),
+        horizon="n_steps",
+    ),
     Column("peak_abs_x", LOWER, "max |x_k| up to the divergence step"),
     Column("peak_abs_u", LOWER, "max |u_k| before the divergence step"),
     Column("final_abs_x", LOWER, "|x| at the horizon, or at the divergence step"),

@@ -127,7 +127,9 @@ class Engine:
         self.call_size = -(-chunk_size // BLOCK) * BLOCK * len(self.devices)
         self.history_length = spec.history_length
         self.scenario = spec.scenario
-        self.settings = MetricSettings(spec.settle_tol, spec.divergence_bound, settle_abs=spec.settle_abs)
+        self.settings = MetricSettings(
+            spec.settle_tol, spec.divergence_bound, settle_abs=spec.settle_abs, after_bound=spec.after_bound
+        )
         variants = spec.parsed_variants
         #: The kernels: one per variant, or the spec's own (no ``variant`` column then).
         self.runs = [self._run(v.scenario, v.d_hat, v.p, v.theta0, v.sampled) for v in variants] or [

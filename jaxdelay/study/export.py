@@ -74,6 +74,7 @@ _UNITS = {
     "decay_rate": "decades per step",
     "outcome": "index into OUTCOMES",
     "outcome_name": "one of OUTCOMES",
+    "after_bound": "index into AFTER_BOUND",
     "variant": "index into the spec's [[variants]]",
     "variant_name": "a [[variants]] name",
     "draw": "index",

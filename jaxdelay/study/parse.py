@@ -415,11 +415,14 @@ def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
 
 
 def _metrics(metrics: Mapping) -> dict:
-    """The ``[metrics]`` table, defaulted; ``lyapunov`` (default true) appears only when false, so that the specs
-    written before it existed keep their fingerprints."""
+    """The ``[metrics]`` table, defaulted; ``lyapunov`` (default true) appears only when false and ``after_bound``
+    (default false) only when true, so that the specs written before they existed keep their fingerprints."""
     lyapunov = metrics.get("lyapunov", True)
     if not isinstance(lyapunov, bool):
         raise ValueError(f"metrics.lyapunov must be true or false, got {lyapunov!r}")
+    after_bound = metrics.get("after_bound", False)
+    if not isinstance(after_bound, bool):
+        raise ValueError(f"metrics.after_bound must be true or false, got {after_bound!r}")
     bands = [k for k in ("settle_tol", "settle_pct", "settle_abs") if k in metrics]
     if len(bands) > 1:
         raise ValueError(f"metrics: give one settling band of settle_tol, settle_pct and settle_abs, got {bands}")
@@ -442,7 +445,12 @@ def _metrics(metrics: Mapping) -> dict:
     bound = number("metrics.divergence_bound", metrics["divergence_bound"], "> 0")
     if bound <= 0:
         raise ValueError(f"metrics.divergence_bound must be > 0, got {bound!r}")
-    return {**settle, "divergence_bound": bound, **({} if lyapunov else {"lyapunov": False})}
+    return {
+        **settle,
+        "divergence_bound": bound,
+        **({} if lyapunov else {"lyapunov": False}),
+        **({"after_bound": True} if after_bound else {}),
+    }
 
 
 def _options_given(regulator: Mapping) -> dict:

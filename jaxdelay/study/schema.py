@@ -161,7 +161,7 @@ SECTION_KEYS = {
         "forgetting",
         "hysteresis",
     ),
-    "metrics": ("settle_tol", "settle_pct", "settle_abs", "divergence_bound", "lyapunov"),
+    "metrics": ("settle_tol", "settle_pct", "settle_abs", "divergence_bound", "lyapunov", "after_bound"),
     "sensitivity": ("peak_ratio_above",),
     "grid": ("replicates", *QUANTITIES),
 }

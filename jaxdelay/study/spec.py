@@ -43,7 +43,9 @@ Metrics
     (> 0: ``|x| <= settle_abs``); ``divergence_bound`` (> 0, default 1e12) and
     ``lyapunov`` (default true): false leaves P^-1 and V (24) out of the kernel (``Scenario.lyapunov``), so
     ``n_lyapunov_increase`` / ``max_lyapunov_increase`` read -1 / 0 and every other column is unchanged, bit
-    for bit. The canonical form holds ``lyapunov`` only when false.
+    for bit. The canonical form holds ``lyapunov`` only when false. ``after_bound`` (default false): true adds
+    the columns ``after_bound`` and ``overflow_step`` (what the loop did after passing the divergence bound,
+    ``jaxdelay.loop.accumulate``), every other column unchanged, bit for bit; held only when true.
 
 Rounding sensitivity
     ``[sensitivity]`` with ``peak_ratio_above = r`` (> 0): draws whose ``peak_ratio`` exceeds ``r`` are
@@ -417,6 +419,11 @@ class SweepSpec:
     @property
     def divergence_bound(self) -> float:
         return self.metrics["divergence_bound"]
+
+    @property
+    def after_bound(self) -> bool:
+        """``metrics.after_bound``: whether the sweep writes the ``after_bound`` and ``overflow_step`` columns."""
+        return self.metrics.get("after_bound", False)
 
     # -- sampling ------------------------------------------------------------------------------------
 
