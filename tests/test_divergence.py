@@ -93,8 +93,10 @@ def test_rescaling_by_powers_of_two_changes_no_bit():
     assert finite.sum() > 75
     unscaled = np.ldexp(scaled["x"][0], scaled["bits"][0])
     np.testing.assert_array_equal(unscaled[finite], plain["x"][0][finite])
-    ref = reference.simulate(*args, **SETTINGS)["x"][:60]
-    np.testing.assert_allclose(scaled["log10_abs_x"][0][:60], np.log10(np.abs(ref)), rtol=0, atol=1e-9)
+    ref = np.log10(np.abs(reference.simulate(*args, **SETTINGS)["x"][:60]))
+    np.testing.assert_allclose(scaled["log10_abs_x"][0][:60], ref, rtol=0, atol=1e-9)
+    wide = divergence.continue_runs(*args, dtype="longdouble", **SETTINGS)  # x87 extended where numpy has it
+    np.testing.assert_allclose(wide["log10_abs_x"][0][:60], ref, rtol=0, atol=1e-9)
 
 
 def test_the_extended_precision_rerun_decides_what_float64_cannot():
@@ -119,7 +121,7 @@ def test_classify_reads_growth_return_and_neither():
     peak_then_back = np.where(k < 300, 0.3 * k, 90.0 - 0.3 * (k - 300))
     assert divergence.classify(peak_then_back, -3.0)[0] == "returned"
     assert divergence.classify(np.full(1000, 20.0) + wiggle, -3.0)[0] == "undecided"
-    # Growth over too few steps is not called growth: a region-A run grew for some 300 steps and came back.
+    # Growth over too few steps is not called growth: a region-A run rose for 270 steps, to 1e216, and came back.
     assert divergence.classify(12.0 + 0.3 * k[:300], -3.0)[0] == "undecided"
     assert divergence.classify(12.0 + 0.3 * k[:300], -3.0, min_steps=200)[0] == "grows"
 

@@ -18,10 +18,11 @@ so its scaled entry grows as ``c^2``. ``numpy.longdouble`` (x87 extended on x86-
 exponent to about 1e4932) leaves room for ``c`` up to about 1e2400 of such growth, float64 for 1e154.
 
 **The rounding check.** The same code runs on ``mpmath`` numbers (object arrays), at a given number of
-decimal digits and with mpmath's unbounded exponent. Past the bound the covariance form (18) is badly
-conditioned (the directions the growing regressor no longer excites keep their ``P`` entries), so float64
-and even 30 digits part from the exact run within a few hundred steps. ``resolve`` climbs a precision
-ladder (50, 100, 200, 400 digits) until two successive precisions agree, and says on how many steps.
+decimal digits and with mpmath's unbounded exponent. Past the bound the run is very sensitive to rounding
+(probably the covariance form (18): the directions the growing regressor no longer excites keep their ``P``
+entries): float64 parts from the exact run within a few steps, and 30 digits within a few hundred.
+``resolve`` climbs a precision ladder (50, 100, 200, 400 digits by default) until two successive precisions
+agree, and says on how many steps.
 
 **Growth.** ``classify`` reads the continued ``log10 |x_k|``: ``grows`` where the run has a sustained positive
 growth rate over a long tail (the rule in ``classify``), ``returned`` where it is back within the settling
@@ -42,9 +43,9 @@ __all__ = ["GROWTH_CLASSES", "agreed_steps", "classify", "continue_runs", "resol
 
 #: ``classify``'s classes.
 GROWTH_CLASSES = ("grows", "returned", "undecided")
-#: Rescale when the largest signal magnitude leaves [2^-LOW, 2^HIGH] (``HIGH`` well inside every format's
-#: range, so ``x^2`` terms never come near it; below, only back towards the unscaled run: scaling down a
-#: converging run would push its scaled ``P``, which does not shrink, up without need).
+#: Rescale down when the largest signal magnitude passes 2^_HIGH (well inside every format's range, so the
+#: ``x^2`` terms of (18) never come near its end), and back up only while the run is scaled down: scaling a
+#: converging run up would push its scaled ``P``, which does not shrink with x, out of range without need.
 _HIGH = 64
 
 
@@ -119,7 +120,7 @@ def continue_runs(
     gamma_min: float,
     P0=5.0,
     project_theta0: bool = True,
-    dtype="longdouble",
+    dtype="float64",
     digits: int = 50,
     rescale: bool = True,
 ) -> dict:
@@ -131,9 +132,8 @@ def continue_runs(
     runs the plain loop (for the test that rescaling changes no bit).
 
     Returns ``log10_abs_x`` (float64, ``(B, n_steps)``: ``log10 |x_k|`` of the unscaled run, NaN from the first
-    step at which a value of the scaled run is not finite), ``finite_steps`` (``(B,)``: how many steps are
-    finite), ``x`` (``(B, n_steps)``, of ``dtype``: the scaled ``x_k``) and ``bits`` (``(B, n_steps)``: the scale
-    exponent at step k, so that ``x_k = x * 2^bits``).
+    step at which a value of the scaled run is not finite), ``x`` (``(B, n_steps)``, of ``dtype``: the scaled
+    ``x_k``) and ``bits`` (``(B, n_steps)``: the scale exponent at step k, so that ``x_k = x * 2^bits``).
     """
     arrays = np.broadcast_arrays(
         *(np.atleast_1d(np.asarray(v, np.float64)) for v in (phi, gamma1, gamma2, x0, P0)), np.atleast_1d(d)
@@ -189,8 +189,7 @@ def continue_runs(
         alive &= ok
         if rescale:
             x, u_hist, zeta_prev, P, bits = _rescale(x, u_hist, zeta_prev, P, bits, alive, dtype, two)
-    finite_steps = np.sum(np.isfinite(log_x) | (log_x == -np.inf), axis=1)
-    return {"log10_abs_x": log_x, "finite_steps": finite_steps, "x": scaled_x, "bits": bits_at}
+    return {"log10_abs_x": log_x, "x": scaled_x, "bits": bits_at}
 
 
 def _rescale(x, u_hist, zeta_prev, P, bits, alive, dtype, two):
@@ -227,7 +226,8 @@ def classify(
     above the previous window's highest decile (the run does not fall back to where it was; a dip of |x| at a
     zero crossing, a step or two, does not count), the last window's lowest decile is past the divergence
     bound (``bound_level``), on at least ``min_steps`` steps: a region-A run of
-    ``analyses/divergence_evidence.py`` grew for some 300 steps, to 1e144, and then came back.
+    ``analyses/divergence_evidence.py`` (draw 6) passed the bound at step 14, rose to 1e216 at step 286 and was
+    back within the settling band from step 374.
     ``undecided``: neither, or fewer than ``4 windows`` steps.
     """
     y = np.asarray(log10_abs_x, np.float64)
