@@ -119,7 +119,8 @@ def test_classify_reads_growth_return_and_neither():
     rate = divergence.classify(12.0 + 0.3 * k + wiggle, -3.0)[1]
     assert rate == pytest.approx(0.3, abs=0.01)
     peak_then_back = np.where(k < 300, 0.3 * k, 90.0 - 0.3 * (k - 300))
-    assert divergence.classify(peak_then_back, -3.0)[0] == "returned"
+    assert divergence.classify(peak_then_back, -3.0) == ("returned", pytest.approx(-0.3))  # the rate as it is
+    assert divergence.classify(np.r_[peak_then_back[:-1], -np.inf], -3.0)[0] == "returned"  # x = 0 exactly
     assert divergence.classify(np.full(1000, 20.0) + wiggle, -3.0)[0] == "undecided"
     # Growth over too few steps is not called growth: a region-A run rose for 270 steps, to 1e216, and came back.
     assert divergence.classify(12.0 + 0.3 * k[:300], -3.0)[0] == "undecided"

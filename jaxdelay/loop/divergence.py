@@ -233,7 +233,8 @@ def classify(
     y = np.asarray(log10_abs_x, np.float64)
     if y.size < 4 * windows or not np.all(np.isfinite(y) | (y == -np.inf)):
         return "undecided", 0.0
-    y = np.maximum(y, -400.0)  # an exact 0 is settled; a finite stand-in keeps the slopes finite
+    if np.isinf(y).any():  # an exact 0 (x stays 0 after it): the smallest value seen stands in for the slopes
+        y = np.where(np.isinf(y), np.min(y[np.isfinite(y)], initial=settle_level), y)
     tail = y[y.size // 2 :]
     rate = _slope(tail)
     back = max(min_back, y.size // 10)
