@@ -67,13 +67,12 @@ def test_the_declared_rules():
         "max_lyapunov_increase": ("n_lyapunov_increase", -1),
     }
     assert cols.comparable(cols.COLUMNS) == sorted(
-        "settle_step settle_time excess_settle diverge_step overflow_step decay_rate peak_abs_x peak_abs_u final_abs_x "
+        "settle_step settle_time excess_settle diverge_step decay_rate peak_abs_x peak_abs_u final_abs_x "
         "decade1_step decade2_step decade3_step decade6_step transient_rate "
         "peak_ratio control_effort n_saturated n_lyapunov_increase max_lyapunov_increase final_theta_error".split()
     )
     assert [n for n, c in cols.COLUMNS.items() if c.better == cols.HIGHER] == [
         "diverge_step",
-        "overflow_step",
         "decay_rate",
         "transient_rate",
     ]

@@ -23,7 +23,8 @@ sentinel is ever compared or summarised as if it were a value. Two kinds of entr
 Direction (``Column.better``): ``"lower"`` or ``"higher"`` is better, or ``"none"``: a sampled parameter, a
 bookkeeping index, a category (``outcome``: compare tests failure with McNemar's test instead), a flag, or a
 diagnostic that is neither good nor bad (``n_projection``, ``psi_argmax``, the oracle's own settling step,
-the same under every variant). Only a column with a direction can be compared.
+the same under every variant, ``overflow_step``, which belongs to float64 rather than to the loop). Only a
+column with a direction can be compared.
 
 Plain data and numpy: no JAX.
 """
@@ -147,9 +148,10 @@ COLUMNS: dict[str, Column] = _table(
     ),
     Column(
         "overflow_step",
-        HIGHER,
+        NONE,
         "the first step whose x, u or theta_hat is not finite, the loop run on past the divergence bound; -1: "
-        "none by the horizon ([metrics] after_bound = true)",
+        "none by the horizon ([metrics] after_bound = true; a diagnostic of float64, not of the loop: which "
+        "step overflows depends on the format)",
         censored_where=("overflow_step", -1),
         horizon="n_steps",
     ),
