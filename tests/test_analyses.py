@@ -36,6 +36,7 @@ SCRIPTS = (
     "projection_fix",
     "defaults",
     "cost_of_the_bound",
+    "divergence_evidence",
 )
 
 
@@ -304,3 +305,27 @@ def test_paired_zero_test_pairs_each_draw_with_its_mirror():
     circle = _common.paired_zero_test(phi, g1, g1, d, x0, config, 200)
     assert circle["only_stable_converged"] == circle["only_unstable_converged"] == 0
     assert circle["stable_converged"] == circle["unstable_converged"] and circle["mcnemar_p"] == 1.0
+
+
+@analysis("divergence_evidence")
+def test_divergence_evidence_numbers_are_consistent():
+    d, data, _ = quick_run("divergence_evidence")[0]
+    nums = data["numbers"]
+    cases = nums["cases"]
+    assert set(cases) == {"pinned counterexamples", "region A sample"}  # a quick run skips the falsify case
+    table = (d / "divergence_evidence.md").read_text()
+    for group, rows in cases.items():
+        exact = nums[f"{group}: exact class"]
+        assert set(exact) == {"grows", "returned", "undecided"} and sum(exact.values()) == len(rows)
+        assert sum(nums[f"{group}: kernel after bound"].values()) == len(rows)
+        for r in rows:
+            assert 0 < r["exact_agreed_steps"] <= r["n_steps"] and r["exact_checked_against_digits"] < r["exact_digits"]
+            assert r["float64_agrees_with_exact_steps"] <= r["n_steps"]
+            if r["exact_class"] == "returned":
+                assert r["exact_last_log10_abs_x"] <= math.log10(1e-3 * abs(r["x0"]))
+            if r["exact_class"] == "grows":
+                assert r["exact_rate_decades_per_step"] > 0 and r["exact_last_log10_abs_x"] > 12
+            assert f"| {r['case']} |" in table and f"**{r['exact_class']}**" in table
+    census = nums["A_kernel_after_bound"]
+    assert sum(census["after_bound_of_diverged"].values()) == census["diverged"]
+    assert census["after_bound_of_diverged"]["within_bound"] == 0  # a diverged draw passed the bound
