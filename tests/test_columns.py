@@ -21,6 +21,7 @@ SPECS = {
             "regulator": {"p": 3},
             "stress": {"noise_std": 0.0, "u_max": 10.0, "drift": 0.0, "delay_change_step": 10, "d_after": 1},
             "sensitivity": {"peak_ratio_above": 10.0},
+            "metrics": {"after_bound": True},
             "variants": [{"name": "paper"}, {"name": "told", "p": "d"}],
         }
     ),
@@ -50,6 +51,7 @@ def test_the_declared_rules():
         "settle_time": ("settle_time", "n_steps * T"),
         "excess_settle": ("settle_step", None),
         "diverge_step": ("diverge_step", "n_steps"),
+        "overflow_step": ("overflow_step", "n_steps"),
         "oracle_settle_step": ("oracle_settle_step", "n_steps"),
         "decade1_step": ("decade1_step", "n_steps"),
         "decade2_step": ("decade2_step", "n_steps"),
