@@ -79,9 +79,10 @@ def number_option(key: str, name: str, value) -> float:
     return float(value)
 
 
-#: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift and
-#: a delay change; each is compiled in only when a scenario has it.
-STRESSES = ("noise", "saturation", "drift", "delay_change")
+#: The stresses of ``jaxdelay.loop.stresses``: measurement noise, actuator saturation, parameter drift, a
+#: delay change, per-packet network jitter, a ramp of the packet delay and an additive disturbance; each is
+#: compiled in only when a scenario has it.
+STRESSES = ("noise", "saturation", "drift", "delay_change", "jitter", "delay_ramp", "disturbance")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +134,9 @@ class Scenario:
             resolves.
         options: the regulator's ``Options``; a field the controller does not have
             (``CONTROLLER_OPTIONS``) must stay at its default.
-        noise, saturation, drift, delay_change: which stresses are compiled in (``STRESSES``).
+        noise, saturation, drift, delay_change, jitter, delay_ramp, disturbance: which stresses are compiled in
+            (``STRESSES``). ``jitter`` and ``delay_ramp`` each set every packet's delay, which a delay change
+            would contradict: at most one of the three.
         lyapunov: whether the paper's regulator carries ``P_k^-1`` and evaluates V (24) for the Lyapunov
             metrics; without it ``V`` is 0 and the Lyapunov columns read "undefined" (-1 / 0).
         controller_options: the controller's own options (a ``[controller]`` table), ``(key, value)`` pairs;
@@ -146,6 +149,9 @@ class Scenario:
     saturation: bool = False
     drift: bool = False
     delay_change: bool = False
+    jitter: bool = False
+    delay_ramp: bool = False
+    disturbance: bool = False
     lyapunov: bool = True
     controller_options: tuple = ()
 
@@ -166,6 +172,9 @@ class Scenario:
         for name in (*STRESSES, "lyapunov"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        delays = [name for name in ("delay_change", "jitter", "delay_ramp") if getattr(self, name)]
+        if len(delays) > 1:
+            raise ValueError(f"{' and '.join(delays)}: each sets the plant's delay; a scenario has at most one")
         given = dict(self.controller_options)
         # Stored as the checked values, sorted: one Scenario (one compiled kernel) per distinct setting.
         bound = controller.bind(given, self.options)

@@ -7,6 +7,11 @@ writes it, every vector has exactly p + 3 entries, and the paper's theta_hat_0 a
 its own. The options beyond the paper are independent of the kernel's too: the ``P^-1``-metric projection
 is a primal active-set method (the kernel runs a dual one) and the U-D form of (18) a textbook loop with
 its own factorization of P0.
+
+Two stresses run here too, from their definitions (``jaxdelay.loop.stresses`` states them): packet delays
+that vary, as a receiver that handles each packet's arrival event, and an additive disturbance computed from
+its formula. The random parts (jitter's packet delays, the disturbance's ``r_k``) are arguments: the
+reference draws nothing.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ __all__ = [
     "project",
     "project_metric",
     "psis",
+    "ramp_delays",
     "simulate",
     "ud_update",
 ]
@@ -167,6 +173,12 @@ def psis(phi, beta):
     return psi
 
 
+def ramp_delays(start, end, n_steps):
+    """The delay ramp's packet delays: ``start + round((end - start) j / (n_steps - 1))``, halves up."""
+    last = max(n_steps - 1, 1)
+    return [int(np.floor(start + (end - start) * j / last + 0.5)) for j in range(n_steps)]
+
+
 def simulate(
     phi,
     gamma1,
@@ -185,8 +197,19 @@ def simulate(
     projection="paper",
     rls="covariance",
     project_theta0=True,
+    packet_delays=None,
+    disturbance=None,
+    disturbance_r=None,
+    disturbance_on="input",
 ):
     """Run the closed loop of one draw for ``n_steps`` steps.
+
+    ``packet_delays``: the delay ``d_j`` of each command's packet (``n_steps`` whole numbers >= 0), or None
+    (the plant's d for every packet, the paper's plant). The actuator holds the newest command received
+    (largest send index), a packet older than the held one is dropped, and the plant (5) takes the held inputs
+    in place of ``u_{k-d}`` and ``u_{k-d-1}``. ``disturbance = (const, sine, freq, random, T)``: ``e_k = const +
+    sine sin(freq k T) + random r_k`` with ``r_k = disturbance_r[k]``, added to the plant through ``gamma1 +
+    gamma2`` (``disturbance_on = "input"``) or as it is (``"state"``).
 
     ``projection`` (``"paper"`` or ``"metric"``) and ``rls`` (``"covariance"`` or ``"ud"``) as in
     ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
@@ -197,9 +220,11 @@ def simulate(
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
     ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``),
     ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
-    ``projected`` (L changed the RLS estimate at step k).
+    ``projected`` (L changed the RLS estimate at step k); with ``packet_delays`` also ``applied`` (the input
+    the actuator held at step k) and ``dropped`` (the send indices of the packets dropped on arrival).
     """
     _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
+    _check_stresses(packet_delays, disturbance, disturbance_r, disturbance_on, n_steps)
     _check_start(theta0, nominal, project_theta0)
     n = p + 3
     P = P0 * np.eye(n) if np.ndim(P0) == 0 else np.array(P0, dtype=np.float64)
@@ -224,6 +249,7 @@ def simulate(
     u_past = {}  # u_past[j] = u_j; inputs before step 0 are zero
     x = float(x0)
     out = {name: [] for name in ("x", "u", "eta", "eta_hat", "theta_hat", "estimate", "zeta", "P", "projected")}
+    held, held_before, arrivals, applied, dropped = -1, 0.0, {}, [], []  # held: send index of the held command
     zeta_prev = np.zeros(n)
 
     def u_at(j):
@@ -261,8 +287,42 @@ def simulate(
             ("projected", projected),
         ):
             out[name].append(value)
-        x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
-    return {name: np.array(values) for name, values in out.items()}
+        if packet_delays is None:
+            x_next = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
+        else:
+            arrivals.setdefault(k + int(packet_delays[k]), []).append(k)
+            for j in sorted(arrivals.pop(k, []), reverse=True):  # the packets that land at step k, newest first
+                if j > held:
+                    held = j
+                else:  # older than the one held: never applied
+                    dropped.append(j)
+            now = u_at(held) if held >= 0 else 0.0
+            x_next = phi * x + gamma1 * now + gamma2 * held_before  # (5) with the held inputs
+            held_before = now
+            applied.append(now)
+        if disturbance is not None:
+            const, sine, freq, random, T = disturbance
+            e = const + sine * np.sin(freq * (k * T)) + random * (0.0 if disturbance_r is None else disturbance_r[k])
+            x_next = x_next + (gamma1 + gamma2 if disturbance_on == "input" else 1.0) * e
+        x = x_next
+    result = {name: np.array(values) for name, values in out.items()}
+    if packet_delays is not None:
+        result.update(applied=np.array(applied), dropped=np.array(sorted(dropped), dtype=np.int64))
+    return result
+
+
+def _check_stresses(packet_delays, disturbance, disturbance_r, disturbance_on, n_steps):
+    if packet_delays is not None:
+        delays = np.asarray(packet_delays)
+        if delays.shape != (n_steps,) or not np.issubdtype(delays.dtype, np.integer) or np.any(delays < 0):
+            raise ValueError(f"packet_delays must be {n_steps} whole numbers >= 0, got {packet_delays!r}")
+    if disturbance is not None:
+        if np.shape(disturbance) != (5,) or not np.all(np.isfinite(disturbance)):
+            raise ValueError(f"disturbance must be (const, sine, freq, random, T), finite, got {disturbance!r}")
+        if disturbance[3] != 0 and np.shape(disturbance_r) != (n_steps,):
+            raise ValueError(f"a random disturbance needs disturbance_r, {n_steps} numbers in [-1, 1)")
+    if disturbance_on not in ("input", "state"):
+        raise ValueError(f"disturbance_on must be 'input' or 'state', got {disturbance_on!r}")
 
 
 def _check_start(theta0, nominal, project_theta0):

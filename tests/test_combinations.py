@@ -52,6 +52,13 @@ STRESS = {
     "drift": {"choice": [0.0, 0.05]},
     "delay_change_step": {"choice": [20, 1000]},
     "d_after": {"integers": [0, 2]},
+    "disturbance_const": {"choice": [0.0, 0.02]},
+    "disturbance_random": {"choice": [0.0, 0.01]},
+}
+#: The stresses that set every packet's delay instead of a delay change (a scenario has one of the three).
+PACKET_DELAYS = {
+    "jitter": {"jitter_lo": {"integers": [0, 1]}, "jitter_hi": 2},
+    "delay_ramp": {"ramp_from": {"integers": [0, 2]}, "ramp_to": {"integers": [0, 2]}},
 }
 
 
@@ -79,7 +86,8 @@ def spec(controller, projection="paper", rls="covariance", options=None, **extra
 @pytest.mark.parametrize("controller, projection, rls", VALID, ids=IDS)
 def test_every_valid_combination_runs_in_a_sweep_with_every_stress_and_sensitivity(controller, projection, rls):
     s = spec(controller, projection, rls, stress=STRESS, sensitivity={"peak_ratio_above": 1.0})
-    assert s.scenario.stresses == jd.options.STRESSES and s.options == jd.Options(projection, rls)
+    every = tuple(name for name in jd.options.STRESSES if name not in PACKET_DELAYS)
+    assert s.scenario.stresses == every and s.options == jd.Options(projection, rls)
     cols = jd.run_sweep(s, chunk_size=5, devices=1, progress=False).columns
     for name in ("n_saturated", "assumption_broken", "sensitive", "sensitivity_checked", "noise_std", "d_after"):
         assert name in cols, name
@@ -87,6 +95,18 @@ def test_every_valid_combination_runs_in_a_sweep_with_every_stress_and_sensitivi
         assert np.all(np.isfinite(column)), name
     assert cols["sensitivity_checked"].any() and cols["assumption_broken"].any()
     assert np.any(cols["n_saturated"] > 0)
+
+
+@pytest.mark.parametrize("delays", PACKET_DELAYS)
+@pytest.mark.parametrize("controller", NAMES)
+def test_every_controller_runs_with_packet_delays_that_vary(controller, delays):
+    stress = {k: v for k, v in STRESS.items() if k not in ("delay_change_step", "d_after")} | PACKET_DELAYS[delays]
+    s = spec(controller, stress=stress)
+    assert delays in s.scenario.stresses and "delay_change" not in s.scenario.stresses
+    cols = jd.run_sweep(s, chunk_size=5, devices=1, progress=False).columns
+    for name, column in cols.items():
+        assert np.all(np.isfinite(column)), name
+    assert cols["assumption_broken"].any() and "residual_x" in cols
 
 
 #: Stresses compiled in but off for draw 1 of the two below. Drift and a delay change together are not in one

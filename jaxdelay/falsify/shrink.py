@@ -9,9 +9,9 @@ kept at the spec's magnitude: ``x0_scale``) by re-running
 small fixed-value specs through the same engine. A fixed-value spec (``fixed_spec``) is the region's spec
 derived by ``SweepSpec.evolve`` with its drawn quantities set: the controller, ``d_hat``, the regulator options,
 ``theta0``, the stresses, ``[metrics]`` and ``[sensitivity]`` stay the region's, so the shrinking runs the loop
-the region ran, and with measurement noise every run replays the first failure's noise stream
-(``stress.noise_draw``). Candidates stay inside the region (``_in_region``), so every setting the region's spec
-accepted (a whole-number ``d_hat`` at most the smallest p) holds for them too.
+the region ran, and with measurement noise, jitter or a random disturbance every run replays the first
+failure's random streams (``stress.noise_draw``). Candidates stay inside the region (``_in_region``), so every
+setting the region's spec accepted (a whole-number ``d_hat`` at most the smallest p) holds for them too.
 
 The single-draw spec of the counterexample is run once more before it is reported, and the columns reported
 are that run's: ``reproduced`` says whether it still violates the requirement; where it does not, the same spec
@@ -33,6 +33,7 @@ from jaxdelay.falsify.predicate import parse_predicate
 from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.model import paper
 from jaxdelay.study.engine import column_dtypes, outcome_class
+from jaxdelay.study.parse import STREAM_STRESSES
 from jaxdelay.study.results import Results
 from jaxdelay.study.schema import QUANTITIES, STRESS_QUANTITIES
 from jaxdelay.study.spec import SweepSpec
@@ -471,7 +472,8 @@ def falsify(
     if len(failures) == 0:
         return FalsifyResult(text, len(results), results, failures, None, None, None, 0, True)
     first = _row(failures.columns, int(np.argmin(failures.columns["draw"])))
-    if "noise_std" in region.sources and region.noise_draw is None:  # every run replays the first failure's noise
+    # Every run replays the first failure's random streams (noise, jitter, a random disturbance).
+    if any(n in region.sources for n in STREAM_STRESSES) and region.noise_draw is None:
         region = region.evolve({"stress.noise_draw": first["draw"]})
     values = {k: first[k] for k in fixed_names(region)}
     row, runs = first, 0

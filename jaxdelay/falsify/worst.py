@@ -16,8 +16,11 @@ every ``theta0`` (the paper's, a vector, ``{ nominal = ... }``), the stresses ``
 ``divergence_bound``, as the sweep runs them. Refused before anything runs, each a ``ValueError`` naming
 the key: ``stress.noise_std`` (a noisy draw's objective belongs to its own noise stream, which the gradient
 holds fixed and which no single-draw spec can reproduce: its draw 0 has another stream) and
-``[[variants]]`` (one controller per draw; choose one with ``SweepSpec.variant_spec``). The ascent leaves
-V (24) and the rate columns out of its kernel (they rank nothing); the confirming re-runs report them.
+``[[variants]]`` (one controller per draw; choose one with ``SweepSpec.variant_spec``); ``stress.jitter_lo``
+/ ``jitter_hi`` and ``stress.disturbance_random`` are refused for the same reason as noise (their own random
+streams). The delay ramp and the constant and sinusoidal disturbance run, their values held at each start's.
+The ascent leaves V (24) and the rate columns out of its kernel (they rank nothing); the confirming re-runs
+report them.
 
 What is searched. Every real quantity the spec draws from a ``uniform`` or ``log_uniform`` range (``a``,
 ``b``, ``tau`` or ``delay_fraction``, or ``phi``, ``gamma1``, ``gamma2``; ``phi_min``, ``gamma_min``,
@@ -703,6 +706,13 @@ def _check_objective(spec, objective) -> None:
             "belongs to its draw's noise stream, which the gradient holds fixed and no single-draw spec reproduces "
             "(its draw 0 has another); remove noise_std from [stress] (falsify runs noisy draws)"
         )
+    for name, what in (("jitter_lo", "each packet's delay"), ("disturbance_random", "the random disturbance")):
+        if name in spec.sources:
+            raise ValueError(
+                f"stress.{name}: worst_case searches deterministic loops; {what} is drawn from the draw's own random "
+                f"stream, which the gradient holds fixed and no single-draw spec reproduces; remove {name} from "
+                "[stress] (falsify runs such draws)"
+            )
 
 
 def _check_args(spec, objective, budget, n_starts, n_random, learning_rate) -> int:

@@ -23,6 +23,13 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
   without ``Scenario.lyapunov``, the two Lyapunov columns are -1 / 0 as well.
 * With saturation (``Scenario.saturation``) the extra column ``n_saturated`` counts the steps before
   divergence where the actuator clipped.
+* With a disturbance (``Scenario.disturbance``) the extra column ``residual_x`` is ``max |x_k|`` over the last
+  quarter of the run, the steps ``k >= ceil(RESIDUAL_WINDOW_START n_steps)`` before the divergence step (0
+  where none is). A regulator without integral action holds a disturbed plant in a band, not at 0, so a band
+  relative to ``|x0|`` may never hold and the draw reads ``not_settled`` however well it regulates. The
+  band-settling rule is the absolute band ``[metrics] settle_abs``: a draw settles when ``|x|`` stays in it,
+  and ``residual_x`` is the band its last quarter holds (a draw with ``residual_x <= settle_abs`` has settled
+  by step ``ceil(3 n_steps / 4)`` at the latest). The quarter is a choice of this package.
 
 Rates and costs (``MetricSettings.rates``, on by default):
 
@@ -98,6 +105,7 @@ __all__ = [
     "RATE_FLOOR",
     "RATE_MIN_STEPS",
     "RATE_WINDOW_START",
+    "RESIDUAL_WINDOW_START",
     "Accumulator",
     "MetricSettings",
     "RateSums",
@@ -105,6 +113,7 @@ __all__ = [
     "init",
     "oracle_settle_step",
     "rate_window_start",
+    "residual_window_start",
     "settle_threshold",
     "theta_error",
     "update",
@@ -118,6 +127,8 @@ LYAPUNOV_RISE_RTOL = 1e-9
 RATE_WINDOW_START = 3 / 8
 RATE_FLOOR = 1e-250
 RATE_MIN_STEPS = 10
+#: The residual band's window (module docstring): the last quarter of the horizon.
+RESIDUAL_WINDOW_START = 3 / 4
 #: The levels of the decade crossings ``DECADES`` (module docstring): 1e-1, 1e-2, 1e-3, 1e-6.
 _DECADE_LEVELS = tuple(10.0**-n for n in DECADES)
 
@@ -152,6 +163,7 @@ class Accumulator(NamedTuple):
     theta_hat: jax.Array  # shape=(n,), float: theta_hat_k at the last step k < K (before any: the true theta)
     n_saturated: object = None  # shape=(), int: clipped steps k <= K; None without saturation
     rate: object = None  # RateSums, or None without MetricSettings.rates
+    residual: object = None  # shape=(), float: max |x_k| over the residual window so far; None without disturbance
 
 
 class RateSums(NamedTuple):
@@ -201,6 +213,7 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
         theta_hat=theta_true,
         n_saturated=zero_i if scenario.saturation else None,
         rate=rate,
+        residual=zero_f if scenario.disturbance else None,
     )
 
 
@@ -209,11 +222,25 @@ def rate_window_start(n_steps: int) -> int:
     return math.ceil(RATE_WINDOW_START * n_steps)
 
 
+def residual_window_start(n_steps: int) -> int:
+    """The first step of the residual window, ``ceil(RESIDUAL_WINDOW_START n_steps)`` (300 for 400 steps)."""
+    return math.ceil(RESIDUAL_WINDOW_START * n_steps)
+
+
 def update(
-    acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings, clipped=None, rate_start=0
+    acc: Accumulator,
+    info: StepInfo,
+    k,
+    threshold,
+    params,
+    settings: MetricSettings,
+    clipped=None,
+    rate_start=0,
+    residual_start=0,
 ) -> Accumulator:
     """Fold step k's values into the accumulator (a no-op once the draw has diverged); ``clipped``: whether the
-    actuator clipped ``u_k`` (with saturation); ``rate_start``: ``rate_window_start(n_steps)``."""
+    actuator clipped ``u_k`` (with saturation); ``rate_start``: ``rate_window_start(n_steps)``;
+    ``residual_start``: ``residual_window_start(n_steps)``."""
     abs_x = jnp.abs(info.x)
     x_finite = jnp.isfinite(info.x)
     finite = x_finite & jnp.isfinite(info.u) & jnp.all(jnp.isfinite(info.theta_hat), axis=0)
@@ -238,6 +265,9 @@ def update(
         theta_hat=jnp.where(normal, info.theta_hat, acc.theta_hat),
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
         rate=None if acc.rate is None else _update_rates(acc.rate, info, k, normal, abs_x, rate_start),
+        residual=None
+        if acc.residual is None
+        else jnp.where(normal & (k >= residual_start), jnp.maximum(acc.residual, abs_x), acc.residual),
     )
 
 
@@ -320,6 +350,8 @@ def finish(
     out["representable"] = defined
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
+    if acc.residual is not None:
+        out["residual_x"] = acc.residual
     if acc.rate is not None:
         oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
         out.update(_finish_rates(acc, x0, settle_step, outcome, n_steps, params, oracle, estimates))

@@ -3,9 +3,10 @@
 One step k (``step``): the controller (any ``jaxdelay.protocol.Controller``, the built-ins of
 ``jaxdelay.loop.controllers`` among them) sees ``x_k`` (plus noise) and its past commands, commands ``u_k``;
 the actuator applies it (clipped, with saturation); the plant (5) moves to ``x_{k+1}`` with its step-k
-parameters (drift, a delay change). ``rollout`` scans it and returns every step's ``StepInfo``;
-``rollout_metrics`` folds each step into the per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps no
-trajectory. Both are written for one draw and run on batches through ``jaxdelay.loop.batching``.
+parameters (drift, a delay change), the input the actuator holds (jitter, a delay ramp) and a disturbance.
+``rollout`` scans it and returns every step's ``StepInfo``; ``rollout_metrics`` folds each step into the
+per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps no trajectory. Both are written for one draw
+and run on batches through ``jaxdelay.loop.batching``.
 
 Everything static is one ``jaxdelay.options.Scenario`` (controller, projection, form of (18), stresses,
 Lyapunov metrics), plus the shapes: ``n = p_max + 3``, the plant's input-history length and the horizon.
@@ -122,19 +123,23 @@ def initial_state(
     return LoopState(k=jnp.zeros((), dtype=jnp.int64), controller=state, plant=plant, commanded=commanded)
 
 
-def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
-    """The plant (5): ``x_{k+1} = phi x_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``."""
+def plant_step(params: DrawParams, plant: PlantState, u, lags=None) -> PlantState:
+    """The plant (5): ``x_{k+1} = phi x_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``.
+
+    ``lags``: the indices in ``[u_k, u_{k-1}, ...]`` of the inputs gamma1 and gamma2 multiply, ``(d, d + 1)``
+    unless the packet delays vary (``jaxdelay.loop.stresses.packet_lags``: the held inputs ``v_k, v_{k-1}``)."""
     history = jnp.concatenate([u[None], plant.u_history[:-1]])  # [u_k, u_{k-1}, ...]
-    x_next = (
-        params.phi * plant.x + params.gamma1 * gather(history, params.d) + params.gamma2 * gather(history, params.d + 1)
-    )
+    first, second = (params.d, params.d + 1) if lags is None else lags
+    x_next = params.phi * plant.x + params.gamma1 * gather(history, first) + params.gamma2 * gather(history, second)
     return PlantState(x=x_next, u_history=history)
 
 
-def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, state: LoopState, w):
+def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, state: LoopState, w, lags=None, e=None):
     """One closed-loop step k: ``(state_{k+1}, StepInfo_k, whether the actuator clipped u_k)``.
 
-    ``w`` is this step's standard normal (read only with noise); the clip flag is None without saturation."""
+    ``w`` is this step's standard normal (read only with noise), ``lags`` the history indices of the held inputs
+    (with jitter or a delay ramp), ``e`` the disturbance ``e_k`` (with one); the clip flag is None without
+    saturation."""
     x = state.plant.x
     x_seen = stresses.measured(x, stress, w, scenario)
     controller = scenario.control
@@ -149,7 +154,9 @@ def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, st
     else:
         V = jnp.zeros_like(x)
     u, clipped = stresses.actuated(commanded, stress, scenario)
-    plant = plant_step(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
+    moving = stresses.plant_at(params, stress, scenario, state.k)
+    plant = plant_step(moving, state.plant, u, lags)
+    plant = plant._replace(x=stresses.disturbed(plant.x, moving, stress, e, scenario))
     info = StepInfo(
         x=x, u=u, eta=report.eta, eta_hat=report.eta_hat, theta_hat=report.theta_hat, V=V, projected=report.projected
     )
@@ -161,9 +168,15 @@ def _truth(params: DrawParams) -> Truth:
     return Truth(params.phi, params.gamma1, params.gamma2, params.d, params.theta_true, params.representable)
 
 
-def _noise(stress, scenario: Scenario, n_steps: int):
-    """The scan's per-step input: the draw's standard normals with noise, else nothing."""
-    return stresses.standard_normals(stress.noise_key, n_steps) if scenario.noise else None
+def _per_step(stress, scenario: Scenario, n_steps: int, history_length: int):
+    """The scan's per-step inputs ``(w, lags, e)``, each None where its stress is absent: the draw's standard
+    normals (noise), the held inputs' history indices (jitter, a delay ramp), the disturbance."""
+    w = stresses.standard_normals(stress.noise_key, n_steps) if scenario.noise else None
+    lags = None
+    if scenario.jitter or scenario.delay_ramp:
+        lags = stresses.packet_lags(stresses.packet_delays(stress, scenario, n_steps), history_length)
+    e = stresses.disturbance(stress, n_steps) if scenario.disturbance else None
+    return w, lags, e
 
 
 def rollout(
@@ -182,15 +195,15 @@ def rollout(
     written nor, where nothing else needs it, computed."""
     init = initial_state(params, start, stress, scenario, history_length)
 
-    def body(state, w):
-        state, info, _ = step(params, stress, scenario, state, w)
+    def body(state, xs):
+        state, info, _ = step(params, stress, scenario, state, *xs)
         kept = (value if name in fields else None for name, value in zip(StepInfo._fields, info, strict=True))
         return state, StepInfo(*kept)
 
     _, info = jax.lax.scan(
         body,
         init,
-        _noise(stress, scenario, n_steps),
+        _per_step(stress, scenario, n_steps, history_length),
         length=n_steps,
     )
     return info
@@ -219,11 +232,12 @@ def rollout_metrics(
     x0 = start.x0
     threshold = accumulate.settle_threshold(x0, settings)
     rate_start = accumulate.rate_window_start(n_steps)
+    residual_start = accumulate.residual_window_start(n_steps)
 
-    def body(carry, w):
+    def body(carry, xs):
         loop, acc = carry
-        advanced, info, clipped = step(params, stress, scenario, loop, w)
-        acc = accumulate.update(acc, info, loop.k, threshold, params, settings, clipped, rate_start)
+        advanced, info, clipped = step(params, stress, scenario, loop, *xs)
+        acc = accumulate.update(acc, info, loop.k, threshold, params, settings, clipped, rate_start, residual_start)
         return (advanced, acc), None
 
     if checkpoint:
@@ -232,7 +246,7 @@ def rollout_metrics(
     (_, acc), _ = jax.lax.scan(
         body,
         (init, accumulate.init(x0, scenario, params.theta_true, settings)),
-        _noise(stress, scenario, n_steps),
+        _per_step(stress, scenario, n_steps, history_length),
         length=n_steps,
     )
     return accumulate.finish(acc, x0, n_steps, params, scenario, threshold, history_length)

@@ -65,6 +65,17 @@ class StressParams(NamedTuple):
     T: jax.Array  # shape=()
     change_step: jax.Array  # shape=(), int: first step with the new delay (stresses.NEVER: no change)
     d_after: jax.Array  # shape=(), int
+    jitter_lo: jax.Array  # shape=(), int: each packet's delay is uniform on jitter_lo .. jitter_hi steps
+    jitter_hi: jax.Array  # shape=(), int
+    jitter_key: jax.Array  # shape=(2,), uint32: raw threefry key of the draw's packet-delay stream
+    ramp_from: jax.Array  # shape=(), int: the packet delay at step 0 of the ramp
+    ramp_to: jax.Array  # shape=(), int: the packet delay at the last step
+    disturbance_const: jax.Array  # shape=(), float: e_k = const + sine sin(freq k T) + random r_k
+    disturbance_sine: jax.Array  # shape=(), float >= 0
+    disturbance_freq: jax.Array  # shape=(), float >= 0, rad/s
+    disturbance_random: jax.Array  # shape=(), float >= 0
+    disturbance_key: jax.Array  # shape=(2,), uint32: raw threefry key of the draw's r_k stream
+    disturbance_state: jax.Array  # shape=(), bool: e_k enters the state (else the input)
 
 
 class RegulatorState(NamedTuple):

@@ -119,6 +119,10 @@ _STEP_COLUMNS = (
     "decade6_step",
     "delay_change_step",
     "d_after",
+    "jitter_lo",
+    "jitter_hi",
+    "ramp_from",
+    "ramp_to",
     "psi_argmax",
 )
 

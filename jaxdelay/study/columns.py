@@ -144,6 +144,7 @@ COLUMNS: dict[str, Column] = _table(
     Column("peak_ratio", LOWER, "peak_abs_x / |x0|"),
     Column("control_effort", LOWER, "sum of u_k^2 before the divergence step"),
     Column("n_saturated", LOWER, "steps where the actuator clipped u (with saturation)"),
+    Column("residual_x", LOWER, "max |x_k| over the last quarter of the run, before divergence (with a disturbance)"),
     Column("n_projection", NONE, "steps where L changed the estimate (a diagnostic)"),
     Column(
         "n_lyapunov_increase",

@@ -45,6 +45,24 @@ __all__ = [
 #: The relative change of x0 in the rounding-sensitivity re-run: far below any physical meaning.
 X0_NUDGE = 1e-12
 _OTHER_RLS = {"covariance": "ud", "ud": "covariance"}
+#: The columns that go into ``StressParams`` under their own names.
+_STRESS_COLUMNS = (
+    "noise_std",
+    "u_max",
+    "drift",
+    "d_after",
+    "a",
+    "b",
+    "tau",
+    "jitter_lo",
+    "jitter_hi",
+    "ramp_from",
+    "ramp_to",
+    "disturbance_const",
+    "disturbance_sine",
+    "disturbance_freq",
+    "disturbance_random",
+)
 #: The trajectory fields kept for ``keep_trajectories``.
 TRAJECTORY_FIELDS = ("x", "u", "eta", "eta_hat", "theta_hat", "V")
 
@@ -62,11 +80,19 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
     ``d > p`` at any step (the initial delay, or ``d_after`` when the change happens within the horizon;
     Assumption 1), a delay that changes within the horizon (the plant (4) has a constant delay),
     ``phi < phi_min`` (Assumption 2), ``gamma1 + gamma2 < gamma_min`` (Assumption 3), ``noise_std > 0``
-    (the regulator sees x exactly), ``drift != 0`` (constant a), or a saturated input at some step
-    (``n_saturated > 0``: the plant gets the commanded u).
+    (the regulator sees x exactly), ``drift != 0`` (constant a), a saturated input at some step
+    (``n_saturated > 0``: the plant gets the commanded u), packet delays that vary (``jitter_lo !=
+    jitter_hi``, ``ramp_from != ramp_to``: a time-varying delay) or any disturbance (the plant (5) has none).
+    With jitter or a ramp the packets' delays replace d (``jaxdelay.loop.stresses``), all of them within
+    ``[0, p]`` (the spec checks it), so ``d > p`` is not a broken assumption there.
     """
     c = columns
-    broken = (c["d"] > c["p"]) | (c["phi"] < c["phi_min"]) | (c["gamma1"] + c["gamma2"] < c["gamma_min"])
+    if "jitter_lo" in c or "ramp_from" in c:
+        lo, hi = (c["jitter_lo"], c["jitter_hi"]) if "jitter_lo" in c else (c["ramp_from"], c["ramp_to"])
+        broken = (lo != hi) | (np.maximum(lo, hi) > c["p"])
+    else:
+        broken = c["d"] > c["p"]
+    broken = broken | (c["phi"] < c["phi_min"]) | (c["gamma1"] + c["gamma2"] < c["gamma_min"])
     if "delay_change_step" in c:
         changes = (c["delay_change_step"] < n_steps) & (c["d_after"] != c["d"])
         broken |= changes | ((c["delay_change_step"] < n_steps) & (c["d_after"] > c["p"]))
@@ -76,6 +102,9 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
         broken |= c["drift"] != 0
     if "n_saturated" in metric_columns:
         broken |= metric_columns["n_saturated"] > 0
+    for name in ("disturbance_const", "disturbance_sine", "disturbance_random"):
+        if name in c:
+            broken |= c[name] != 0
     return np.asarray(broken, bool)
 
 
@@ -263,14 +292,20 @@ class Engine:
         ``"d"`` or a whole number."""
         spec, c = self.spec, columns
         values = {"d_hat": c[d_hat] if d_hat in ("p", "d") else (c["p"] if d_hat is None else d_hat), "T": spec.T}
-        values.update(
-            {name: c[name] for name in ("noise_std", "u_max", "drift", "d_after", "a", "b", "tau") if name in c}
-        )
+        values.update({name: c[name] for name in _STRESS_COLUMNS if name in c})
         if "delay_change_step" in c:
             values["change_step"] = c["delay_change_step"]
-        if "noise_std" in c:
-            streams = indices if spec.noise_draw is None else np.full(len(indices), spec.noise_draw)
-            values["noise_key"] = noise_keys(spec.seed, QUANTITY_ID["noise_stream"], streams)
+        # stress.noise_draw: every draw sees that draw's random streams (the falsifier's replay), else its own.
+        streams = indices if spec.noise_draw is None else np.full(len(indices), spec.noise_draw)
+        for key, stream, present in (
+            ("noise_key", "noise_stream", "noise_std" in c),
+            ("jitter_key", "jitter_stream", "jitter_lo" in c),
+            ("disturbance_key", "disturbance_stream", "disturbance_random" in c),
+        ):
+            if present:
+                values[key] = noise_keys(spec.seed, QUANTITY_ID[stream], streams)
+        if spec.stress is not None and spec.stress.get("disturbance_kind") == "state":
+            values["disturbance_state"] = True
         return stress_params(len(indices), **values)
 
 

@@ -25,6 +25,7 @@ from jaxdelay.study.schema import (
     CONTINUOUS,
     DISCRETE,
     DISTRIBUTION_KINDS,
+    DISTURBANCE_KINDS,
     MAX_DRAWS,
     MAX_WHOLE,
     METRIC_DEFAULTS,
@@ -37,13 +38,16 @@ from jaxdelay.study.schema import (
 )
 
 __all__ = [
+    "DISTURBANCES",
     "MAX_DELAY",
     "MAX_P",
     "MAX_STEPS",
     "MAX_VARIANTS",
     "Draws",
     "ParsedSpec",
+    "STREAM_STRESSES",
     "Variant",
+    "check_packet_delay",
     "freeze",
     "number",
     "parse_quantity",
@@ -399,17 +403,84 @@ def _controller(controller, d_hat, draws: Draws, form: str):
         )
     if "drift" in draws and form != "continuous":
         raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
+    _packet_delays(draws)
+    if "disturbance_freq" in draws and "disturbance_sine" not in draws:
+        raise ValueError(
+            f"{draws.where('disturbance_freq')} needs stress.disturbance_sine: the sinusoid's amplitude, "
+            "e_k = ... + disturbance_sine sin(disturbance_freq k T)"
+        )
     return controller, own, d_hat
 
 
+#: The pairs of [stress] quantities given together: each is one stress.
+_PAIRS = (
+    ("jitter_lo", "jitter_hi", "each packet's delay is uniform on jitter_lo .. jitter_hi steps"),
+    ("ramp_from", "ramp_to", "the packet delay moves from ramp_from at step 0 to ramp_to at the last step"),
+)
+
+
+def _packet_delays(draws: Draws) -> None:
+    """Check jitter and the delay ramp: each pair given together, at most one stress that sets the delay, every
+    packet delay whole in ``[0, p]`` for every draw's p (and ``jitter_lo <= jitter_hi``)."""
+    for first, second, meaning in _PAIRS:
+        if (first in draws) != (second in draws):
+            given, missing = (first, second) if first in draws else (second, first)
+            raise ValueError(f"{draws.where(given)} needs stress.{missing}: {meaning}")
+    setting = [name for name in ("d_after", "jitter_lo", "ramp_from") if name in draws]
+    if len(setting) > 1:
+        raise ValueError(
+            f"{' and '.join(draws.where(n) for n in setting)}: a delay change, jitter and a delay ramp each set the "
+            "plant's delay; give at most one"
+        )
+    if "jitter_lo" in draws and draws.largest("jitter_lo") > draws.smallest("jitter_hi"):
+        raise ValueError(
+            f"{draws.where('jitter_lo')} must be <= {draws.where('jitter_hi')} for every draw, but jitter_lo reaches "
+            f"{draws.largest('jitter_lo')} and jitter_hi goes down to {draws.smallest('jitter_hi')}"
+        )
+    for name in ("jitter_hi", "ramp_from", "ramp_to"):
+        if name in draws:
+            check_packet_delay(draws.where(name), draws.largest(name), draws.smallest("p"))
+
+
+def check_packet_delay(where: str, largest, p) -> None:
+    """A packet delay must lie in ``[0, p]`` (whole numbers >= 0 are the quantity's support): the stress is a
+    delay that varies inside the regulator's bound, Assumption 1 read per packet."""
+    if largest > p:
+        raise ValueError(
+            f"{where} must be a whole number of steps in [0, p] for every draw, but it reaches {largest} and the "
+            f"smallest p is {p}"
+        )
+
+
+def _disturbance_kind(stress: Mapping, draws: Draws) -> str | None:
+    """``stress.disturbance_kind``: ``"input"`` (the default, left implicit) or ``"state"``: where the
+    disturbance enters (``jaxdelay.loop.stresses``); it needs a disturbance."""
+    if "disturbance_kind" not in stress:
+        return None
+    if not any(n in draws for n in DISTURBANCES):
+        raise ValueError(
+            "stress.disturbance_kind needs a disturbance: stress.disturbance_const, disturbance_sine or "
+            "disturbance_random"
+        )
+    kind = _validate.choice("stress.disturbance_kind", stress["disturbance_kind"], DISTURBANCE_KINDS)
+    return None if kind == DISTURBANCE_KINDS[0] else kind
+
+
+#: The disturbance's amplitudes (``jaxdelay.loop.stresses``): any of them makes the stress.
+DISTURBANCES = ("disturbance_const", "disturbance_sine", "disturbance_random")
+#: The [stress] quantities that read a random stream of the draw: what ``stress.noise_draw`` replays.
+STREAM_STRESSES = ("noise_std", "jitter_lo", "disturbance_random")
+
+
 def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
-    """``stress.noise_draw``: absent (each draw measures its own noise stream), or the draw index whose stream
-    every draw measures; it needs measurement noise (``stress.noise_std``)."""
+    """``stress.noise_draw``: absent (each draw sees its own random streams), or the draw index whose streams
+    (measurement noise, jitter, a random disturbance) every draw sees; it needs one of them."""
     if "noise_draw" not in stress:
         return None
-    if "noise_std" not in draws:
+    if not any(n in draws for n in STREAM_STRESSES):
         raise ValueError(
-            "stress.noise_draw needs stress.noise_std: it chooses whose measurement-noise stream every draw sees"
+            "stress.noise_draw needs stress.noise_std, jitter_lo / jitter_hi or disturbance_random: it chooses whose "
+            "random streams every draw sees"
         )
     return whole("stress.noise_draw", stress["noise_draw"], 0, MAX_DRAWS - 1)
 
@@ -564,7 +635,28 @@ def _variant_sampled(key: str, entry: Mapping, draws: Draws) -> tuple:
         out.append((name, parse_quantity(QUANTITIES[name], where, entry[name])))
         if name == "d_after":
             _check_delay(where, out[-1][1].bounds()[1])
+
     return tuple(out)
+
+
+def _variant_packet_delays(key: str, sampled: dict, draws: Draws, p) -> None:
+    """A variant's packet delays (its own or the spec's) in ``[0, p]`` for the p it runs with, ``jitter_lo <=
+    jitter_hi``."""
+
+    def bound(name, end):
+        if name in sampled:
+            return f"{key}.{name}", sampled[name].bounds()[end]
+        return draws.where(name), (draws.smallest(name) if end == 0 else draws.largest(name))
+
+    smallest_p = draws.smallest("p") if p is None else (draws.smallest("d") if p == "d" else p)
+    for name in ("jitter_hi", "ramp_from", "ramp_to"):
+        if name in draws:
+            check_packet_delay(*bound(name, 1), smallest_p)
+    if "jitter_lo" in draws and bound("jitter_lo", 1)[1] > bound("jitter_hi", 0)[1]:
+        raise ValueError(
+            f"{key}: {bound('jitter_lo', 1)[0]} must be <= {bound('jitter_hi', 0)[0]} for every draw, but they reach "
+            f"{bound('jitter_lo', 1)[1]} and {bound('jitter_hi', 0)[1]}"
+        )
 
 
 def _variant_theta0(key: str, value, draws: Draws, p, T: float) -> list[float] | dict:
@@ -639,6 +731,7 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0, T: flo
         inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
         d_hat = _variant_d_hat(key, inherited, controller, draws, p)
         sampled = _variant_sampled(key, entry, draws)
+        _variant_packet_delays(key, dict(sampled), draws, p)
         estimate = initial_estimate(theta0 if own_theta0 is None else own_theta0, T)
         out.append(Variant(name, scenario, d_hat, p, estimate, sampled))
         canonical.append(
@@ -699,6 +792,7 @@ def parse_spec(
         raise ValueError(_p_too_large(draws.where("p") if tau_p is None else "regulator.tau_p", draws.largest("p")))
     controller_, own_, d_hat_ = _controller(controller, d_hat, draws, form)
     noise_draw = _noise_draw(stress_, draws)
+    disturbance_kind = _disturbance_kind(stress_, draws)
     if "x0" not in draws:
         raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
     for name, default in REGULATOR_DEFAULTS.items():
@@ -717,6 +811,9 @@ def parse_spec(
         saturation="u_max" in draws,
         drift="drift" in draws,
         delay_change="d_after" in draws,
+        jitter="jitter_lo" in draws,
+        delay_ramp="ramp_from" in draws,
+        disturbance=any(n in draws for n in DISTURBANCES),
         lyapunov=metrics_out.get("lyapunov", True),
     )
 
@@ -750,7 +847,12 @@ def parse_spec(
     canonical.update(
         controller=controller_value(controller_, scenario.controller_options),
         d_hat=d_hat_,
-        stress={**section("stress"), **({} if noise_draw is None else {"noise_draw": noise_draw})} or None,
+        stress={
+            **section("stress"),
+            **({} if noise_draw is None else {"noise_draw": noise_draw}),
+            **({} if disturbance_kind is None else {"disturbance_kind": disturbance_kind}),
+        }
+        or None,
         variants=None,
     )
     parsed_variants = ()

@@ -18,6 +18,7 @@ __all__ = [
     "CONTINUOUS",
     "DISCRETE",
     "DISTRIBUTION_KINDS",
+    "DISTURBANCE_KINDS",
     "FRACTION",
     "MAX_DRAWS",
     "MAX_WHOLE",
@@ -101,12 +102,25 @@ QUANTITIES = {
         Quantity("drift", "stress", False, REAL, 17),
         Quantity("delay_change_step", "stress", True, NON_NEGATIVE, 18),
         Quantity("d_after", "stress", True, NON_NEGATIVE, 19),
+        Quantity("jitter_lo", "stress", True, NON_NEGATIVE, 21),
+        Quantity("jitter_hi", "stress", True, NON_NEGATIVE, 22),
+        Quantity("ramp_from", "stress", True, NON_NEGATIVE, 23),
+        Quantity("ramp_to", "stress", True, NON_NEGATIVE, 24),
+        Quantity("disturbance_const", "stress", False, REAL, 25),
+        Quantity("disturbance_sine", "stress", False, NON_NEGATIVE, 26),
+        Quantity("disturbance_freq", "stress", False, NON_NEGATIVE, 27),
+        Quantity("disturbance_random", "stress", False, NON_NEGATIVE, 28),
     )
 }
 #: The documented subkey id of each quantity (module docstring).
 QUANTITY_ID = {name: q.id for name, q in QUANTITIES.items()}
 #: The measurement-noise stream of a draw, fold_in(draw_key, 20), then fold_in(step) (``jaxdelay.loop.stresses``).
 QUANTITY_ID["noise_stream"] = 20
+#: The per-packet delays of network jitter and the random disturbance, each its own stream likewise.
+QUANTITY_ID["jitter_stream"] = 29
+QUANTITY_ID["disturbance_stream"] = 30
+#: Where an input disturbance enters the plant (``jaxdelay.loop.stresses``); the first is the default.
+DISTURBANCE_KINDS = ("input", "state")
 #: The [stress] quantities.
 STRESS_QUANTITIES = tuple(n for n, q in QUANTITIES.items() if q.section == "stress")
 
@@ -128,8 +142,9 @@ SECTION_KEYS = {
         "stress",
         "variants",
     ),
-    # The sampled stresses, and ``noise_draw``: every draw measures the noise stream of that draw index.
-    "stress": (*STRESS_QUANTITIES, "noise_draw"),
+    # The sampled stresses; ``noise_draw``: every draw sees the random streams (noise, jitter, random
+    # disturbance) of that draw index; ``disturbance_kind``: where the disturbance enters (DISTURBANCE_KINDS).
+    "stress": (*STRESS_QUANTITIES, "noise_draw", "disturbance_kind"),
     # A [[variants]] table: a name and overrides of the controller, the regulator's static choices, its initial
     # estimate and covariance and the values of the spec's stresses.
     "variants": (

@@ -64,10 +64,25 @@ Controllers and stresses (``jaxdelay.loop.controllers``, ``jaxdelay.loop.stresse
     delay (``fixed_delay_rls``, ``adaptive_predictor``) only, ``d_hat = "p"`` (default: each draw's p), ``"d"``
     (each draw's true delay: the known-delay adaptive regulator) or a whole number in ``[0, smallest p]``.
     ``[stress]`` takes sampled quantities: ``noise_std`` (>= 0), ``u_max`` (> 0), ``drift`` (da/dt, continuous form
-    only), ``delay_change_step`` and ``d_after`` (whole, together); and, fixed, ``noise_draw`` (a draw index, with
-    ``noise_std``): every draw then measures the noise stream of that draw instead of its own, so that a single-draw
-    spec replays the noise a draw of another spec saw (the falsifier's shrinking). A stress that is absent is off
-    and not compiled in. Like the other quantities they may be grid axes. Every controller runs with every stress,
+    only), ``delay_change_step`` and ``d_after`` (whole, together); per-packet network jitter ``jitter_lo`` and
+    ``jitter_hi`` (whole, together, ``0 <= jitter_lo <= jitter_hi <= p`` for every draw: each command's packet
+    delay is drawn per step, uniform on ``jitter_lo .. jitter_hi``, from the draw's own stream); a delay ramp
+    ``ramp_from`` and ``ramp_to`` (whole, together, each in ``[0, p]``: the packet delay moves in a straight line
+    from ``ramp_from`` at step 0 to ``ramp_to`` at the last); at most one of the delay change, jitter and the
+    ramp; a disturbance ``e_k = disturbance_const + disturbance_sine sin(disturbance_freq k T) +
+    disturbance_random r_k`` (``disturbance_const`` any real, the others >= 0, ``disturbance_freq`` in rad/s
+    with ``disturbance_sine``, ``r_k`` uniform on ``[-1, 1)`` per step from the draw's own stream). Jitter's range
+    is two quantities, not one ``{ integers = [lo, hi] }``: a distribution in a spec is drawn once per draw, so
+    the per-step draw gets keys of its own, and each end can itself be drawn per draw, a grid axis or a
+    variant's. ``jaxdelay.loop.stresses`` states the receiver (the newest packet received is held, an older
+    one arriving later is dropped) and the plant's equations. Fixed: ``disturbance_kind = "input"`` (the
+    default: a load disturbance at the plant input, through the ZOH gain ``gamma1 + gamma2``) or ``"state"``
+    (added to ``x_{k+1}``); ``noise_draw`` (a draw index, with ``noise_std``, jitter or ``disturbance_random``):
+    every draw then sees the random streams of that draw instead of its own, so that a single-draw spec replays
+    the noise, packet delays and disturbance a draw of another spec saw (the falsifier's shrinking). A stress
+    that is absent is off and not compiled in; with a disturbance use ``metrics.settle_abs`` as the settling
+    band (a disturbed draw settles into a band, not to 0; the column ``residual_x`` is the band the run's last
+    quarter holds). Like the other quantities they may be grid axes. Every controller runs with every stress,
     ``[sensitivity]`` and the regulator options it has: ``projection`` is the paper's regulator's alone, ``rls``
     also ``fixed_delay_rls``'s (``jaxdelay.options.CONTROLLER_OPTIONS``); another combination is a ``ValueError``
     naming both keys.
@@ -383,9 +398,11 @@ class SweepSpec:
 
     @property
     def history_length(self) -> int:
-        """Past inputs the plant keeps: the largest delay before and after a change (in any variant), plus 2."""
-        after = [int(self.sources.largest("d_after"))] if "d_after" in self.sources else []
-        after += [int(dist.bounds()[1]) for v in self.parsed_variants for name, dist in v.sampled if name == "d_after"]
+        """Past inputs the plant keeps: the largest delay before and after a change, or of a packet (in any
+        variant), plus 2."""
+        delays = ("d_after", "jitter_hi", "ramp_from", "ramp_to")  # every delay a packet may have
+        after = [int(self.sources.largest(name)) for name in delays if name in self.sources]
+        after += [int(dist.bounds()[1]) for v in self.parsed_variants for name, dist in v.sampled if name in delays]
         return max([self.d_max, *after]) + 2
 
     @property
@@ -395,8 +412,8 @@ class SweepSpec:
 
     @property
     def noise_draw(self) -> int | None:
-        """``stress.noise_draw``: the draw index whose measurement-noise stream every draw sees, or None (each
-        draw its own)."""
+        """``stress.noise_draw``: the draw index whose random streams (measurement noise, jitter, a random
+        disturbance) every draw sees, or None (each draw its own)."""
         return None if self.stress is None else self.stress.get("noise_draw")
 
     @property
