@@ -442,3 +442,31 @@ def test_assumption_broken_with_packet_delays_and_a_disturbance():
     broken = assumption_broken(cols, {}, n_steps=100)
     # every packet at delay 3 <= p (d is not the plant's then); a varying delay; none broken; a disturbance
     assert broken.tolist() == [False, True, False, True]
+
+
+def test_simulate_runs_the_new_stresses_as_the_kernel_with_its_documented_streams():
+    n_steps, lo, hi = 120, 1, 5
+    traj = paper_run(n_steps, jitter=(lo, hi), jitter_seed=9, disturbance=(0.01, 0.0, 0.0, 0.02), disturbance_seed=4)
+    key = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.key(9), 0)))[None]
+    r_key = np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.key(4), 0)))[None]
+    delays = np.array(
+        [
+            int(jax.random.randint(jax.random.fold_in(jax.random.wrap_key_data(key[0]), k), (), lo, hi + 1))
+            for k in range(n_steps)
+        ]
+    )
+    r = np.array(
+        [
+            float(jax.random.uniform(jax.random.fold_in(jax.random.wrap_key_data(r_key[0]), k), (), minval=-1.0))
+            for k in range(n_steps)
+        ]
+    )
+    ref = reference_run(n_steps, packet_delays=delays, disturbance=(0.01, 0.0, 0.0, 0.02, 1.0), disturbance_r=r)
+    np.testing.assert_allclose(traj.x, ref["x"], rtol=1e-12, atol=1e-14)
+    ramp = paper_run(n_steps, delay_ramp=(5, 2))
+    ref = reference_run(n_steps, packet_delays=np.array(reference.ramp_delays(5, 2, n_steps)))
+    np.testing.assert_allclose(ramp.x, ref["x"], rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match=r"jitter must be whole packet delays in \[0, p\]"):
+        paper_run(10, jitter=(0, P + 1))
+    with pytest.raises(ValueError, match="disturbance sine must be >= 0"):
+        paper_run(10, disturbance=(0.0, -1.0, 1.0, 0.0), T=0.1)

@@ -55,6 +55,44 @@ class Trajectory(StepInfo):
     __slots__ = ()
 
 
+def _stream_keys(seed: int, n_draws: int) -> np.ndarray:
+    """Draw ``j``'s raw key ``fold_in(key(seed), j)``, ``(n_draws, 2)``."""
+    fold = jax.vmap(lambda j: jax.random.key_data(jax.random.fold_in(jax.random.key(seed), j)))
+    return np.asarray(fold(jnp.arange(n_draws)))
+
+
+def _packet_values(p, jitter, jitter_seed, delay_ramp, n_draws):
+    """Checked jitter or delay-ramp values (``jaxdelay.loop.stresses``) and their flag."""
+    if jitter is not None and delay_ramp is not None:
+        raise ValueError("jitter and delay_ramp each set every packet's delay: give one")
+    name, pair = ("jitter", jitter) if jitter is not None else ("delay_ramp", delay_ramp)
+    if len(pair) != 2:
+        raise ValueError(f"{name} must be a pair ({'lo, hi' if name == 'jitter' else 'from, to'}), got {pair!r}")
+    first, second = (_validate.non_negative_int(name, v) for v in pair)
+    if np.any(np.maximum(first, second) > p):
+        raise ValueError(f"{name} must be whole packet delays in [0, p] (p = {p.tolist()}), got {pair!r}")
+    if name == "delay_ramp":
+        return {"ramp_from": first, "ramp_to": second}, {"delay_ramp": True}
+    if np.any(first > second):
+        raise ValueError(f"jitter = (lo, hi) must have lo <= hi, got {pair!r}")
+    return {"jitter_lo": first, "jitter_hi": second, "jitter_key": _stream_keys(jitter_seed, n_draws)}, {"jitter": True}
+
+
+def _disturbance_values(disturbance, disturbance_seed, disturbance_kind, T, n_draws):
+    """Checked disturbance values ``(const, sine, freq, random)`` and the flag."""
+    if len(disturbance) != 4:
+        raise ValueError(f"disturbance must be (const, sine, freq, random), got {disturbance!r}")
+    const, sine, freq, random = disturbance
+    values = {"disturbance_const": _validate.as_float_array("disturbance const", const)}
+    for name, v in (("sine", sine), ("freq", freq), ("random", random)):
+        values[f"disturbance_{name}"] = _validate.non_negative(f"disturbance {name}", v)
+    if np.any(values["disturbance_sine"] != 0) and T is None:
+        raise ValueError("a sinusoidal disturbance sin(freq k T) needs T (seconds, > 0)")
+    values["disturbance_key"] = _stream_keys(disturbance_seed, n_draws)
+    values["disturbance_state"] = _validate.choice("disturbance_kind", disturbance_kind, ("input", "state")) == "state"
+    return values, {"disturbance": True}
+
+
 def _stress_values(
     n_draws, controller, d_hat, p, noise_std, noise_seed, u_max, drift, continuous, delay_change_step, d_after, T
 ):
@@ -172,6 +210,12 @@ def simulate(
     continuous=None,
     delay_change_step=None,
     d_after=None,
+    jitter=None,
+    jitter_seed: int = 0,
+    delay_ramp=None,
+    disturbance=None,
+    disturbance_seed: int = 0,
+    disturbance_kind="input",
     fields=None,
     devices=None,
 ) -> Trajectory:
@@ -197,6 +241,14 @@ def simulate(
             samples.
         delay_change_step, d_after: from step ``delay_change_step`` on the plant delay is ``d_after``
             (give both).
+        jitter: ``(lo, hi)``, whole, ``0 <= lo <= hi <= p``: each command's packet delay is uniform on
+            ``lo .. hi`` per step, draw ``j``'s stream ``fold_in(key(jitter_seed), j)``; the actuator holds the
+            newest packet received (``jaxdelay.loop.stresses``).
+        delay_ramp: ``(from, to)``, whole, in ``[0, p]``: the packet delay moves in a straight line from
+            ``from`` at step 0 to ``to`` at the last step. Neither with a delay change, nor with each other.
+        disturbance: ``(const, sine, freq, random)``: ``e_k = const + sine sin(freq k T) + random r_k``, ``r_k``
+            uniform on ``[-1, 1)`` from ``fold_in(key(disturbance_seed), j)``; ``disturbance_kind`` ``"input"``
+            (through ``gamma1 + gamma2``) or ``"state"``.
         fields: the trajectory fields to return (``FIELDS``; default all); the others are None and are
             not stored. Without ``"V"`` the regulator does not carry ``P_k^-1`` (V (24) is its only use).
         devices: how many of JAX's local devices to split the batch over (default all; a CPU is split
@@ -223,8 +275,9 @@ def simulate(
         raise ValueError(f"n_steps must be a whole number >= 1, got {n_steps!r}")
     fields = check_plant(plant)
     history = int(np.max(fields["d"])) + 2
-    if d_after is not None:
-        history = max(history, int(np.max(_validate.non_negative_int("d_after", d_after))) + 2)
+    for name, values in (("d_after", (d_after,)), ("jitter", jitter), ("delay_ramp", delay_ramp)):
+        for value in values if values is not None and values[0] is not None else ():  # every delay a packet has
+            history = max(history, int(np.max(_validate.non_negative_int(name, value))) + 2)
     params, start, history_length, batch = build_draws(plant, config, x0, history_length=history)
     n_draws = params.phi.shape[0]
     values, flags = _stress_values(
@@ -241,6 +294,15 @@ def simulate(
         d_after,
         T,
     )
+    p = np.broadcast_to(config.p, (n_draws,))
+    if jitter is not None or delay_ramp is not None:
+        more, on = _packet_values(p, jitter, jitter_seed, delay_ramp, n_draws)
+        values.update(more)
+        flags.update(on)
+    if disturbance is not None:
+        more, on = _disturbance_values(disturbance, disturbance_seed, disturbance_kind, T, n_draws)
+        values.update(more)
+        flags.update(on)
     scenario = Scenario(
         controller=control.name if isinstance(controller, Controller) else controller,
         controller_options=tuple(dict(controller_options or {}).items()),

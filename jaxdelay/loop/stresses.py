@@ -1,4 +1,5 @@
-"""Real-world stresses on the closed loop: measurement noise, actuator saturation, drift, a delay change.
+"""Real-world stresses on the closed loop: measurement noise, actuator saturation, drift, a delay change,
+packet delays that vary (network jitter, a delay ramp) and an additive disturbance.
 
 At step k the controller sees ``x_seen = x_k + noise_std w_k`` (``measured``); the actuator applies
 ``clip(u_k, -u_max, u_max)`` (``actuated``); the plant (5) moves with its step-k parameters (``plant_at``):
@@ -8,8 +9,9 @@ step, ``jaxdelay.model.plant.zoh``; the delay d is held), and the delay ``d`` be
 
 Which stresses are present is static (``jaxdelay.options.Scenario``): a stress that is absent is not in the
 compiled code at all. Per draw the values are arrays (``StressParams``), and a draw whose value means "off"
-(``noise_std = 0``, ``u_max = inf``, ``drift = 0``, a change after the horizon) runs bitwise as the
-unstressed loop: the stressed value is selected with ``where``, never computed into the unstressed one
+(``noise_std = 0``, ``u_max = inf``, ``drift = 0``, a change after the horizon, every packet at the draw's
+own delay, zero disturbance amplitudes) runs bitwise as the unstressed loop: the stressed value is selected
+with ``where`` (or, for the packets, is the same history index), never computed into the unstressed one
 (tests/test_stresses.py).
 
 Noise: ``w_k`` is standard normal from ``fold_in(noise_key, k)``, ``noise_key = fold_in(draw_key,

@@ -639,16 +639,21 @@ def _variant_sampled(key: str, entry: Mapping, draws: Draws) -> tuple:
     return tuple(out)
 
 
-def _variant_packet_delays(key: str, sampled: dict, draws: Draws, p) -> None:
+def _variant_packet_delays(key: str, sampled: dict, draws: Draws, p, T: float) -> None:
     """A variant's packet delays (its own or the spec's) in ``[0, p]`` for the p it runs with, ``jitter_lo <=
     jitter_hi``."""
+    if "jitter_lo" not in draws and "ramp_from" not in draws:
+        return
 
     def bound(name, end):
         if name in sampled:
             return f"{key}.{name}", sampled[name].bounds()[end]
         return draws.where(name), (draws.smallest(name) if end == 0 else draws.largest(name))
 
-    smallest_p = draws.smallest("p") if p is None else (draws.smallest("d") if p == "d" else p)
+    if p == "d":  # the smallest true delay: d, or tau's whole steps (zoh's)
+        smallest_p = draws.smallest("d") if "d" in draws else int(delay_bound_steps(draws.smallest("tau"), T))
+    else:
+        smallest_p = draws.smallest("p") if p is None else p
     for name in ("jitter_hi", "ramp_from", "ramp_to"):
         if name in draws:
             check_packet_delay(*bound(name, 1), smallest_p)
@@ -731,7 +736,7 @@ def _variants(variants, base: Scenario, base_d_hat, draws: Draws, theta0, T: flo
         inherited = base_d_hat if controller == base.controller and "d_hat" not in entry else entry.get("d_hat")
         d_hat = _variant_d_hat(key, inherited, controller, draws, p)
         sampled = _variant_sampled(key, entry, draws)
-        _variant_packet_delays(key, dict(sampled), draws, p)
+        _variant_packet_delays(key, dict(sampled), draws, p, T)
         estimate = initial_estimate(theta0 if own_theta0 is None else own_theta0, T)
         out.append(Variant(name, scenario, d_hat, p, estimate, sampled))
         canonical.append(
