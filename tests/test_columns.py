@@ -8,8 +8,8 @@ import jaxdelay as jd
 from jaxdelay.study import columns as cols
 from jaxdelay.study.engine import column_dtypes
 
-#: Specs whose sweeps write, together, every column there is: the default (a grid), and one with every
-#: stress, saturation, the rounding-sensitivity check and variants.
+#: Specs whose sweeps write, together, every column there is: the default (a grid), one with every stress
+#: that goes with a delay change, saturation, the rounding-sensitivity check and variants, and the packet delays.
 SPECS = {
     "default": jd.default_spec(),
     "everything": jd.SweepSpec.from_dict(
@@ -22,6 +22,34 @@ SPECS = {
             "stress": {"noise_std": 0.0, "u_max": 10.0, "drift": 0.0, "delay_change_step": 10, "d_after": 1},
             "sensitivity": {"peak_ratio_above": 10.0},
             "variants": [{"name": "paper"}, {"name": "told", "p": "d"}],
+        }
+    ),
+    # jitter and the delay ramp each replace the delay change, so they need specs of their own
+    "packets": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {"a": 0.1, "b": 1.0, "tau": 0.1},
+            "regulator": {"p": 3},
+            "stress": {
+                "jitter_lo": 0,
+                "jitter_hi": 2,
+                "disturbance_const": 0.1,
+                "disturbance_sine": 0.1,
+                "disturbance_freq": 1.0,
+                "disturbance_random": 0.1,
+            },
+        }
+    ),
+    "ramp": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {"a": 0.1, "b": 1.0, "tau": 0.1},
+            "regulator": {"p": 3},
+            "stress": {"ramp_from": 0, "ramp_to": 3},
         }
     ),
 }
@@ -67,7 +95,8 @@ def test_the_declared_rules():
     assert cols.comparable(cols.COLUMNS) == sorted(
         "settle_step settle_time excess_settle diverge_step decay_rate peak_abs_x peak_abs_u final_abs_x "
         "decade1_step decade2_step decade3_step decade6_step transient_rate "
-        "peak_ratio control_effort n_saturated n_lyapunov_increase max_lyapunov_increase final_theta_error".split()
+        "peak_ratio control_effort n_saturated residual_x n_lyapunov_increase max_lyapunov_increase "
+        "final_theta_error".split()
     )
     assert [n for n, c in cols.COLUMNS.items() if c.better == cols.HIGHER] == [
         "diverge_step",

@@ -398,6 +398,9 @@ def test_the_band_settling_rule_settles_a_disturbed_draw_into_its_absolute_band(
         fixed_delay_spec(metrics={"settle_abs": band}, **disturbed), chunk_size=16, devices=1, progress=False
     ).columns
     assert np.array_equal(absolute["residual_x"], relative["residual_x"])
+    assert "disturbance_band" in [w.code for w in jd.study_warnings(fixed_delay_spec(**disturbed))]
+    banded = fixed_delay_spec(metrics={"settle_abs": band}, **disturbed)
+    assert "disturbance_band" not in [w.code for w in jd.study_warnings(banded)]
     settle = absolute["settle_step"]
     assert np.all(absolute["outcome"] == 0) and np.all((settle >= 0) & (settle <= 120))
 

@@ -38,7 +38,6 @@ from jaxdelay.study.schema import (
 )
 
 __all__ = [
-    "DISTURBANCES",
     "MAX_DELAY",
     "MAX_P",
     "MAX_STEPS",
@@ -47,7 +46,6 @@ __all__ = [
     "ParsedSpec",
     "STREAM_STRESSES",
     "Variant",
-    "check_packet_delay",
     "freeze",
     "number",
     "parse_quantity",
@@ -412,6 +410,10 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     return controller, own, d_hat
 
 
+#: The disturbance's amplitudes (``jaxdelay.loop.stresses``): any of them makes the stress.
+_DISTURBANCES = ("disturbance_const", "disturbance_sine", "disturbance_random")
+#: The [stress] quantities that read a random stream of the draw: what ``stress.noise_draw`` replays.
+STREAM_STRESSES = ("noise_std", "jitter_lo", "disturbance_random")
 #: The pairs of [stress] quantities given together: each is one stress.
 _PAIRS = (
     ("jitter_lo", "jitter_hi", "each packet's delay is uniform on jitter_lo .. jitter_hi steps"),
@@ -439,10 +441,10 @@ def _packet_delays(draws: Draws) -> None:
         )
     for name in ("jitter_hi", "ramp_from", "ramp_to"):
         if name in draws:
-            check_packet_delay(draws.where(name), draws.largest(name), draws.smallest("p"))
+            _check_packet_delay(draws.where(name), draws.largest(name), draws.smallest("p"))
 
 
-def check_packet_delay(where: str, largest, p) -> None:
+def _check_packet_delay(where: str, largest, p) -> None:
     """A packet delay must lie in ``[0, p]`` (whole numbers >= 0 are the quantity's support): the stress is a
     delay that varies inside the regulator's bound, Assumption 1 read per packet."""
     if largest > p:
@@ -457,19 +459,13 @@ def _disturbance_kind(stress: Mapping, draws: Draws) -> str | None:
     disturbance enters (``jaxdelay.loop.stresses``); it needs a disturbance."""
     if "disturbance_kind" not in stress:
         return None
-    if not any(n in draws for n in DISTURBANCES):
+    if not any(n in draws for n in _DISTURBANCES):
         raise ValueError(
             "stress.disturbance_kind needs a disturbance: stress.disturbance_const, disturbance_sine or "
             "disturbance_random"
         )
     kind = _validate.choice("stress.disturbance_kind", stress["disturbance_kind"], DISTURBANCE_KINDS)
     return None if kind == DISTURBANCE_KINDS[0] else kind
-
-
-#: The disturbance's amplitudes (``jaxdelay.loop.stresses``): any of them makes the stress.
-DISTURBANCES = ("disturbance_const", "disturbance_sine", "disturbance_random")
-#: The [stress] quantities that read a random stream of the draw: what ``stress.noise_draw`` replays.
-STREAM_STRESSES = ("noise_std", "jitter_lo", "disturbance_random")
 
 
 def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
@@ -635,7 +631,6 @@ def _variant_sampled(key: str, entry: Mapping, draws: Draws) -> tuple:
         out.append((name, parse_quantity(QUANTITIES[name], where, entry[name])))
         if name == "d_after":
             _check_delay(where, out[-1][1].bounds()[1])
-
     return tuple(out)
 
 
@@ -656,7 +651,7 @@ def _variant_packet_delays(key: str, sampled: dict, draws: Draws, p, T: float) -
         smallest_p = draws.smallest("p") if p is None else p
     for name in ("jitter_hi", "ramp_from", "ramp_to"):
         if name in draws:
-            check_packet_delay(*bound(name, 1), smallest_p)
+            _check_packet_delay(*bound(name, 1), smallest_p)
     if "jitter_lo" in draws and bound("jitter_lo", 1)[1] > bound("jitter_hi", 0)[1]:
         raise ValueError(
             f"{key}: {bound('jitter_lo', 1)[0]} must be <= {bound('jitter_hi', 0)[0]} for every draw, but they reach "
@@ -818,7 +813,7 @@ def parse_spec(
         delay_change="d_after" in draws,
         jitter="jitter_lo" in draws,
         delay_ramp="ramp_from" in draws,
-        disturbance=any(n in draws for n in DISTURBANCES),
+        disturbance=any(n in draws for n in _DISTURBANCES),
         lyapunov=metrics_out.get("lyapunov", True),
     )
 

@@ -11,6 +11,10 @@ likely to decide the study's outcome without the user having chosen so:
   with ``project_theta0 = false`` the start stays outside L's set until k0 + 1. (A fixed ``phi_min`` above
   the paper's 0.1 with ``project_theta0 = true`` is the package's documented default reading and is not
   flagged: every draw starts from the same ``phi_hat_0 = phi_min``.)
+* ``disturbance_band``: a disturbance with a settling band relative to ``|x0|`` (``settle_tol`` or
+  ``settle_pct``): a regulator without integral action holds a disturbed plant in a band the disturbance
+  sets, so such a band may never hold and draws read ``not_settled`` however well they regulate; the
+  band-settling rule is ``settle_abs`` (``jaxdelay.loop.accumulate``, ``residual_x``).
 
 ``results_warnings(results)`` reads a sweep's results: ``horizon``, too many draws decaying but not settled
 by ``n_steps``, or the slowest settling too close to it. ``sobol_warnings`` (carried by ``SobolResult``) flags
@@ -62,8 +66,8 @@ _CONVERGED = OUTCOMES.index("converged")
 
 
 class StudyWarning(NamedTuple):
-    """One warning: a short ``code`` (``"theta0_scale"``, ``"theta0_phi"``, ``"horizon"``, ``"sobol_failures"``)
-    and the ``message``; ``str()`` is the line the command line prints."""
+    """One warning: a short ``code`` (``"theta0_scale"``, ``"theta0_phi"``, ``"disturbance_band"``, ``"horizon"``,
+    ``"sobol_failures"``) and the ``message``; ``str()`` is the line the command line prints."""
 
     code: str
     message: str
@@ -195,6 +199,16 @@ def study_warnings(spec) -> list[StudyWarning]:
         phi = _theta0_phi(spec, project)
         if phi is not None:
             warnings.append(phi)
+    if spec.scenario.disturbance and spec.settle_abs is None:
+        warnings.append(
+            StudyWarning(
+                "disturbance_band",
+                f"a disturbance with the relative settling band settle_tol = {spec.settle_tol:g} |x0|: a disturbed "
+                "plant settles into a band the disturbance sets, not to 0, so draws may read not_settled however "
+                "well they regulate; give [metrics] settle_abs (compare the residual_x column) to settle them into "
+                "a band",
+            )
+        )
     return warnings
 
 
