@@ -566,10 +566,13 @@ def test_draw_keys_follow_the_documented_contract():
     # the ids are part of the format: renumbering them changes every stored study
     names = ("a", "b", "tau", "d", "delay_fraction", "phi", "gamma1", "gamma2", "x0")
     names += ("p", "phi_min", "gamma_min", "P0", "k0")
-    names += ("noise_std", "u_max", "drift", "delay_change_step", "d_after", "noise_stream")  # issue 8, appended
+    names += ("noise_std", "u_max", "drift", "delay_change_step", "d_after", "noise_stream")  # appended
+    names += ("jitter_lo", "jitter_hi", "ramp_from", "ramp_to")  # appended after them, and so on
+    names += ("disturbance_const", "disturbance_sine", "disturbance_freq", "disturbance_random")
+    names += ("jitter_stream", "disturbance_stream")
     assert QUANTITY_ID == {name: i + 1 for i, name in enumerate(names)}
-    # every sampled quantity has an id; the noise stream is a key, not a sampled quantity
-    assert sorted(QUANTITY_ID) == sorted([*QUANTITIES, "noise_stream"])
+    # every sampled quantity has an id; the streams are keys, not sampled quantities
+    assert sorted(QUANTITY_ID) == sorted([*QUANTITIES, "noise_stream", "jitter_stream", "disturbance_stream"])
 
 
 @pytest.mark.parametrize(

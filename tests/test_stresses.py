@@ -473,3 +473,18 @@ def test_simulate_runs_the_new_stresses_as_the_kernel_with_its_documented_stream
         paper_run(10, jitter=(0, P + 1))
     with pytest.raises(ValueError, match="disturbance sine must be >= 0"):
         paper_run(10, disturbance=(0.0, -1.0, 1.0, 0.0), T=0.1)
+
+
+def test_falsify_replays_a_jittered_and_disturbed_draw_through_noise_draw():
+    from jaxdelay import falsify
+
+    spec = fixed_delay_spec(n_draws=8, jitter_lo=0, jitter_hi=4, disturbance_random=0.05)
+    result = falsify.falsify(spec, "final_abs_x < 1e-3", shrink=False)
+    first = result.first_failure
+    assert result.reproduced and result.counterexample_spec.noise_draw == first["draw"]
+    for name in ("peak_abs_x", "final_abs_x", "residual_x"):
+        np.testing.assert_allclose(result.replay[name], first[name], rtol=1e-9, err_msg=name)
+    # the same single-draw spec with another draw's packet delays and disturbance is another run
+    other = result.counterexample_spec.evolve({"stress.noise_draw": first["draw"] + 1})
+    own = jd.run_sweep(other, None, progress=False).columns
+    assert abs(own["residual_x"][0] / first["residual_x"] - 1) > 1e-6
