@@ -422,6 +422,11 @@ def test_worst_case_refuses_the_random_stresses_by_name():
     ):
         with pytest.raises(ValueError, match=f"stress.{name}: worst_case searches deterministic loops"):
             worst_case(fixed_delay_spec(**stress), "final_abs_x", budget=4)
+    # the ramp and a sinusoidal disturbance are deterministic: searched around, held at each start's values
+    spec = fixed_delay_spec(n_draws=4, ramp_from=1, ramp_to=4, disturbance_sine=0.05, disturbance_freq=2.0)
+    result = worst_case(spec, "final_abs_x", budget=6, n_starts=2, n_random=4)
+    assert result.searched == ("a", "b") and result.plants[0].confirmed
+    assert result.plants[0].parameters["ramp_to"] == 4 and result.plants[0].engine["residual_x"] > 0
 
 
 def test_a_scenario_has_at_most_one_stress_that_sets_the_delay():

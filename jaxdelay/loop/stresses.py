@@ -31,9 +31,10 @@ until the first packet lands, as the plant's zero input history does. Writing ``
 actuator holds at step k, the plant (5) moves with ``x_{k+1} = phi x_k + gamma1 v_k + gamma2 v_{k-1}``:
 ``v_k`` replaces ``u_{k-d}`` and ``v_{k-1}`` replaces ``u_{k-d-1}``. The delay is whole steps per packet,
 and the plant's own sub-sample fraction stays in its ``gamma1, gamma2`` (the ZOH of (4) with its ``tau``):
-the honest reading of (5) for an input sequence that is not a shifted copy of ``u``. The plant's ``d`` is
-not used; where every packet has the delay d (``jitter_lo = jitter_hi = d``, ``ramp_from = ramp_to = d``)
-``v_k = u_{k-d}`` and the run is bitwise the unstressed one. ``packet_lags`` turns the packet delays into
+the simplest reading of (5) for an input sequence that is not a shifted copy of ``u``. With saturation the
+held commands are the clipped ones (clipping commutes with holding). The plant's ``d`` is not used; where
+every packet has the delay d (``jitter_lo = jitter_hi = d``, ``ramp_from = ramp_to = d``) ``v_k = u_{k-d}``
+and the run is bitwise the unstressed one. ``packet_lags`` turns the packet delays into
 the indices of ``v_k`` and ``v_{k-1}`` in the plant's input history, once per run before the scan.
 
 Disturbance (``Scenario.disturbance``): ``e_k = disturbance_const + disturbance_sine sin(disturbance_freq k T)
