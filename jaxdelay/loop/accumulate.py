@@ -32,6 +32,13 @@ draw is its own lane of the batch-last arrays, and no metric reads a draw's valu
   that overflows float64 says nothing about how the exact loop goes on. ``"unresolved"`` (finite, outside
   the settling band at the horizon) and ``"overflowed"`` are decided by ``jaxdelay.loop.divergence``, which
   continues the run without an exponent limit.
+* With a disturbance (``Scenario.disturbance``) the extra column ``residual_x`` is ``max |x_k|`` over the last
+  quarter of the run, the steps ``k >= ceil(RESIDUAL_WINDOW_START n_steps)`` before the divergence step (0
+  where none is). A regulator without integral action holds a disturbed plant in a band, not at 0, so a band
+  relative to ``|x0|`` may never hold and the draw reads ``not_settled`` however well it regulates. The
+  band-settling rule is the absolute band ``[metrics] settle_abs``: a draw settles when ``|x|`` stays in it,
+  and ``residual_x`` is the band its last quarter holds (a draw with ``residual_x <= settle_abs`` has settled
+  by step ``ceil(3 n_steps / 4)`` at the latest). The quarter is a choice of this package.
 
 Rates and costs (``MetricSettings.rates``, on by default):
 
@@ -111,6 +118,7 @@ __all__ = [
     "RATE_FLOOR",
     "RATE_MIN_STEPS",
     "RATE_WINDOW_START",
+    "RESIDUAL_WINDOW_START",
     "Accumulator",
     "AfterBound",
     "MetricSettings",
@@ -119,6 +127,7 @@ __all__ = [
     "init",
     "oracle_settle_step",
     "rate_window_start",
+    "residual_window_start",
     "settle_threshold",
     "theta_error",
     "update",
@@ -132,6 +141,8 @@ LYAPUNOV_RISE_RTOL = 1e-9
 RATE_WINDOW_START = 3 / 8
 RATE_FLOOR = 1e-250
 RATE_MIN_STEPS = 10
+#: The residual band's window (module docstring): the last quarter of the horizon.
+RESIDUAL_WINDOW_START = 3 / 4
 #: The levels of the decade crossings ``DECADES`` (module docstring): 1e-1, 1e-2, 1e-3, 1e-6.
 _DECADE_LEVELS = tuple(10.0**-n for n in DECADES)
 
@@ -171,6 +182,7 @@ class Accumulator(NamedTuple):
     n_saturated: object = None  # shape=(), int: clipped steps k <= K; None without saturation
     rate: object = None  # RateSums, or None without MetricSettings.rates
     after: object = None  # AfterBound, or None without MetricSettings.after_bound
+    residual: object = None  # shape=(), float: max |x_k| over the residual window so far; None without disturbance
 
 
 class AfterBound(NamedTuple):
@@ -231,6 +243,7 @@ def init(x0, scenario, theta_true, settings: MetricSettings | None = None) -> Ac
         n_saturated=zero_i if scenario.saturation else None,
         rate=rate,
         after=after,
+        residual=zero_f if scenario.disturbance else None,
     )
 
 
@@ -239,11 +252,25 @@ def rate_window_start(n_steps: int) -> int:
     return math.ceil(RATE_WINDOW_START * n_steps)
 
 
+def residual_window_start(n_steps: int) -> int:
+    """The first step of the residual window, ``ceil(RESIDUAL_WINDOW_START n_steps)`` (300 for 400 steps)."""
+    return math.ceil(RESIDUAL_WINDOW_START * n_steps)
+
+
 def update(
-    acc: Accumulator, info: StepInfo, k, threshold, params, settings: MetricSettings, clipped=None, rate_start=0
+    acc: Accumulator,
+    info: StepInfo,
+    k,
+    threshold,
+    params,
+    settings: MetricSettings,
+    clipped=None,
+    rate_start=0,
+    residual_start=0,
 ) -> Accumulator:
     """Fold step k's values into the accumulator (a no-op once the draw has diverged); ``clipped``: whether the
-    actuator clipped ``u_k`` (with saturation); ``rate_start``: ``rate_window_start(n_steps)``."""
+    actuator clipped ``u_k`` (with saturation); ``rate_start``: ``rate_window_start(n_steps)``;
+    ``residual_start``: ``residual_window_start(n_steps)``."""
     abs_x = jnp.abs(info.x)
     x_finite = jnp.isfinite(info.x)
     finite = x_finite & jnp.isfinite(info.u) & jnp.all(jnp.isfinite(info.theta_hat), axis=0)
@@ -269,6 +296,9 @@ def update(
         n_saturated=None if acc.n_saturated is None else acc.n_saturated + (alive & clipped),
         rate=None if acc.rate is None else _update_rates(acc.rate, info, k, normal, abs_x, rate_start),
         after=None if acc.after is None else _update_after(acc.after, k, finite, abs_x, threshold),
+        residual=None
+        if acc.residual is None
+        else jnp.where(normal & (k >= residual_start), jnp.maximum(acc.residual, abs_x), acc.residual),
     )
 
 
@@ -361,6 +391,8 @@ def finish(
     out["representable"] = defined
     if acc.n_saturated is not None:
         out["n_saturated"] = acc.n_saturated
+    if acc.residual is not None:
+        out["residual_x"] = acc.residual
     if acc.rate is not None:
         oracle = oracle_settle_step(x0, params, threshold, n_steps, history_length)
         out.update(_finish_rates(acc, x0, settle_step, outcome, n_steps, params, oracle, estimates))
