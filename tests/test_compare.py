@@ -206,10 +206,23 @@ def test_an_infinite_control_effort_is_a_value_not_a_crash():
         median_interval(np.array([1.0, np.nan, 2.0]))
 
 
-def test_the_median_of_opposite_infinities_is_the_lower():
-    assert compare_module._median(np.array([-np.inf, np.inf])) == -np.inf
-    assert compare_module._median(np.array([1.0, np.inf])) == np.inf
-    assert compare_module._median(np.array([1.0, 2.0, 4.0, 8.0])) == 3.0
+@pytest.mark.parametrize(
+    "base, new, median",
+    [
+        ([np.inf, 1.0], [1.0, np.inf], -np.inf),  # differences -inf, +inf: the lower middle value
+        ([0.0, 0.0], [1.0, np.inf], np.inf),  # 1, +inf: their mean
+        ([0.0, 0.0, 0.0, 0.0], [1.0, 2.0, 4.0, 8.0], 3.0),
+    ],
+)
+def test_the_median_of_an_even_count_with_infinities(base, new, median):
+    row = only_row(
+        two_variants(
+            {"settle_step": [5] * len(base), "control_effort": base},
+            {"settle_step": [5] * len(new), "control_effort": new},
+        ),
+        "control_effort",
+    )
+    assert row["median"] == median
 
 
 def test_decay_rate_compares_only_pairs_defined_on_both_sides():
