@@ -50,7 +50,7 @@ def _initial_factors(P0_setting, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.broadcast_to(U0, P0.shape), np.broadcast_to(d0, (n_draws, n))
 
 
-def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, Start]:
+def draw_inputs(columns, *, n: int, rls: str, theta0=None, plant=None) -> tuple[DrawParams, Start]:
     """The kernel's padded inputs for per-draw columns that are already checked.
 
     Args:
@@ -60,6 +60,9 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, 
         n: padded vector length, at least ``p_max + 3``.
         rls: the form of (18) (``Options.rls``): ``"ud"`` adds the initial U-D factors to ``Start``.
         theta0: one initial estimate (length ``p + 3``, a single ``p``), or ``None`` for the paper's.
+        plant: a higher-order plant (``jaxdelay.model.plant.SampledStateSpace``, one per draw) that runs instead
+            of (5), or ``None``. It has no theta of (6), so no draw is ``representable`` (the metrics that
+            need the true theta read "undefined"); ``phi, gamma1, gamma2`` are then its first-order part's.
     """
     per_draw = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "k0")
     n_draws = max(np.size(columns[name]) for name in per_draw + (("P0",) if np.ndim(columns["P0"]) <= 1 else ()))
@@ -86,7 +89,8 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None) -> tuple[DrawParams, 
         gamma_min=settings["gamma_min"],
         k0=settings["k0"],
         theta_true=_true_thetas(draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n),
-        representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]),
+        representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]) & (plant is None),
+        plant=plant,
     )
     start = Start(
         x0=draws["x0"],

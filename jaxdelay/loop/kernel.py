@@ -34,6 +34,7 @@ __all__ = [
     "rollout",
     "rollout_batch",
     "rollout_metrics",
+    "state_space_step",
     "step",
 ]
 
@@ -113,7 +114,8 @@ def initial_state(
     x0 = jnp.asarray(start.x0, dtype=start.theta0.dtype)
     controller = scenario.control
     state = _init(controller, known(params, stress, scenario, start), scenario.bound_options, x0.ndim)
-    plant = PlantState(x=x0, u_history=jnp.zeros((history_length, *x0.shape), dtype=x0.dtype))
+    history = jnp.zeros((history_length, *x0.shape), dtype=x0.dtype)
+    plant = PlantState(x=x0, u_history=history, z=None if params.plant is None else _state_at(params.plant.c, x0))
     commanded = None
     if controller.past_inputs:
         memory = max(history_length, params.mask.shape[0])  # every past input it may need: >= d_max + 2, >= n
@@ -129,6 +131,26 @@ def plant_step(params: DrawParams, plant: PlantState, u) -> PlantState:
         params.phi * plant.x + params.gamma1 * gather(history, params.d) + params.gamma2 * gather(history, params.d + 1)
     )
     return PlantState(x=x_next, u_history=history)
+
+
+def _state_at(c, y0):
+    """The least-norm state with output ``c' z = y0``: for ``jaxdelay.model.plant.cascade`` (``c = e_1``) the plant
+    at ``x = y0`` with its extra dynamics at rest."""
+    return c * (y0 / jnp.sum(c * c, axis=0))
+
+
+def state_space_step(params: DrawParams, plant: PlantState, u) -> PlantState:
+    """A higher-order plant, the vector form of (5): ``z_{k+1} = Phi z_k + gamma1 u_{k-d} + gamma2 u_{k-d-1}``,
+    measured as ``y_{k+1} = c' z_{k+1}`` (``jaxdelay.model.plant.SampledStateSpace``); axis 0 of ``z`` is the
+    state, any draw axes trail."""
+    sampled = params.plant
+    history = jnp.concatenate([u[None], plant.u_history[:-1]])  # [u_k, u_{k-1}, ...]
+    z_next = (
+        jnp.sum(sampled.Phi * plant.z[None], axis=1)
+        + sampled.gamma1 * gather(history, params.d)
+        + sampled.gamma2 * gather(history, params.d + 1)
+    )
+    return PlantState(x=jnp.sum(sampled.c * z_next, axis=0), u_history=history, z=z_next)
 
 
 def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, state: LoopState, w):
@@ -149,7 +171,10 @@ def step(params: DrawParams, stress: StressParams | None, scenario: Scenario, st
     else:
         V = jnp.zeros_like(x)
     u, clipped = stresses.actuated(commanded, stress, scenario)
-    plant = plant_step(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
+    # The plant model is static: a higher-order plant's matrices are part of the inputs' structure, and the
+    # paper's plant (4) compiles without them.
+    move = plant_step if params.plant is None else state_space_step
+    plant = move(stresses.plant_at(params, stress, scenario, state.k), state.plant, u)
     info = StepInfo(
         x=x, u=u, eta=report.eta, eta_hat=report.eta_hat, theta_hat=report.theta_hat, V=V, projected=report.projected
     )

@@ -39,6 +39,9 @@ class DrawParams(NamedTuple):
     k0: jax.Array  # shape=(), int: adaptation starts after step k0 (17)-(18)
     theta_true: jax.Array  # shape=(n,), float: (6)-(7), meaningful only where representable
     representable: jax.Array  # shape=(), bool: the plant has the form (6) for this p
+    # A higher-order plant (``jaxdelay.model.plant.SampledStateSpace``) that runs instead of (5), whose phi,
+    # gamma1, gamma2 are then its first-order part's; None for the paper's plant (4), and then not in the kernel.
+    plant: object = None
 
 
 class Start(NamedTuple):
@@ -110,8 +113,9 @@ class SwitchingState(NamedTuple):
 class PlantState(NamedTuple):
     """The plant's own state: its input history is separate from zeta, so d > p runs."""
 
-    x: jax.Array  # shape=(): x_k
+    x: jax.Array  # shape=(): x_k; for a higher-order plant its output y_k = c' z_k, what the regulator measures
     u_history: jax.Array  # shape=(d_max+2,): [u_{k-1}, u_{k-2}, ...]
+    z: object = None  # shape=(order,): a higher-order plant's state z_k; None for the paper's plant (4)
 
 
 class LoopState(NamedTuple):

@@ -27,8 +27,8 @@ from jaxdelay.loop.batching import BLOCK
 from jaxdelay.loop.inputs import draw_inputs
 from jaxdelay.loop.stresses import noise_keys, stress_params
 from jaxdelay.options import Scenario
-from jaxdelay.study.sampler import compiled_overrides
-from jaxdelay.study.schema import QUANTITY_ID
+from jaxdelay.study.sampler import compiled_overrides, sampled_plant
+from jaxdelay.study.schema import MODEL_QUANTITIES, QUANTITY_ID
 from jaxdelay.study.spec import SweepSpec
 
 __all__ = [
@@ -62,8 +62,9 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
     ``d > p`` at any step (the initial delay, or ``d_after`` when the change happens within the horizon;
     Assumption 1), a delay that changes within the horizon (the plant (4) has a constant delay),
     ``phi < phi_min`` (Assumption 2), ``gamma1 + gamma2 < gamma_min`` (Assumption 3), ``noise_std > 0``
-    (the regulator sees x exactly), ``drift != 0`` (constant a), or a saturated input at some step
-    (``n_saturated > 0``: the plant gets the commanded u).
+    (the regulator sees x exactly), ``drift != 0`` (constant a), a saturated input at some step
+    (``n_saturated > 0``: the plant gets the commanded u), or a plant of higher order than (4) (``plant.model``
+    ``"actuator_lag"``, or ``"state_space"`` with an extra pole).
     """
     c = columns
     broken = (c["d"] > c["p"]) | (c["phi"] < c["phi_min"]) | (c["gamma1"] + c["gamma2"] < c["gamma_min"])
@@ -76,6 +77,8 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
         broken |= c["drift"] != 0
     if "n_saturated" in metric_columns:
         broken |= metric_columns["n_saturated"] > 0
+    if any(name in c for model in MODEL_QUANTITIES.values() for name in model):
+        broken |= True
     return np.asarray(broken, bool)
 
 
@@ -155,9 +158,11 @@ class Engine:
 
     @property
     def labels_assumptions(self) -> bool:
-        """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress
-        (in any variant)."""
-        return any(run.scenario.controller != "paper" or bool(run.scenario.stresses) for run in self.runs)
+        """Whether results get ``assumption_broken``: with a controller other than the paper's, any stress
+        (in any variant) or a plant model other than (4)."""
+        return self.spec.plant_model != "first_order" or any(
+            run.scenario.controller != "paper" or bool(run.scenario.stresses) for run in self.runs
+        )
 
     def sample(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """The sampled columns (numpy) of these draw indices."""
@@ -187,7 +192,8 @@ class Engine:
         (``stress`` is None when it needs none), with ``run``'s width, ``d_hat`` and initial estimate (default
         the first kernel's)."""
         run = self.runs[0] if run is None else run
-        params, start = draw_inputs(columns, n=run.n, rls=scenario.options.rls, theta0=run.theta0)
+        plant = sampled_plant(columns, self.spec.plant_model, self.spec.T)
+        params, start = draw_inputs(columns, n=run.n, rls=scenario.options.rls, theta0=run.theta0, plant=plant)
         stress = self.stress_params(columns, indices, run.d_hat) if scenario.needs_stress_params else None
         return params, start, stress
 

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 from jaxdelay import _validate
 from jaxdelay.model.config import NominalTheta0, check_nominal
-from jaxdelay.model.plant import delay_bound_steps
+from jaxdelay.model.plant import MAX_ORDER, PLANT_MODELS, delay_bound_steps
 from jaxdelay.options import CONTROLLERS, NUMBER_OPTIONS, Options, Scenario, number_option
 from jaxdelay.protocol import resolve_controller
 from jaxdelay.study.schema import (
@@ -28,10 +28,13 @@ from jaxdelay.study.schema import (
     MAX_DRAWS,
     MAX_WHOLE,
     METRIC_DEFAULTS,
+    MODEL_QUANTITIES,
+    POLES,
     QUANTITIES,
     REGULATOR_CHOICES,
     REGULATOR_DEFAULTS,
     SECTION_KEYS,
+    ZEROS,
     Distribution,
     Quantity,
 )
@@ -236,6 +239,81 @@ def _plant_form(draws: Draws) -> str:
     return form
 
 
+#: The stiffest extra section sampled: ``T / t_a`` or ``-pole T`` up to this. Van Loan's exponential of a matrix
+#: with larger entries needs more squarings than float64 carries through accurately, and a section this fast
+#: has settled within a millionth of a step: leave it out of the model instead.
+MAX_STIFFNESS = 1e6
+
+
+def _plant_model(plant: Mapping, draws: Draws, form: str, T: float) -> str:
+    """``plant.model`` (default ``"first_order"``), checking that the plant's quantities are the model's own:
+    ``t_a`` for ``"actuator_lag"``, ``pole_1 .. pole_m`` (no gaps) and optional ``zero_i`` beside ``pole_i`` for
+    ``"state_space"`` (``jaxdelay.model.plant.cascade``), the continuous form, and no section too stiff to
+    sample."""
+    model = _validate.choice("plant.model", plant.get("model", PLANT_MODELS[0]), PLANT_MODELS)
+    own = MODEL_QUANTITIES[model]
+    for name in (n for quantities in MODEL_QUANTITIES.values() for n in quantities):
+        if name in draws and name not in own:
+            needs = next(m for m, quantities in MODEL_QUANTITIES.items() if name in quantities)
+            raise ValueError(f"{draws.where(name)} belongs to plant.model = {needs!r}, not {model!r}")
+    if model == PLANT_MODELS[0]:
+        return model
+    if form != "continuous":
+        raise ValueError(
+            f"plant.model = {model!r} needs the continuous plant form a, b and tau (or d): the higher-order plant "
+            "is (4) behind extra dynamics, sampled together"
+        )
+    if model == "actuator_lag":
+        if "t_a" not in draws:
+            raise ValueError(
+                "plant.t_a is required with plant.model = 'actuator_lag': the actuator's time constant, > 0 s"
+            )
+        if T / draws.smallest("t_a") > MAX_STIFFNESS:
+            raise ValueError(
+                f"{draws.where('t_a')} must be >= T / {MAX_STIFFNESS:g} = {T / MAX_STIFFNESS:.6g} s: a faster actuator "
+                "has settled within a millionth of a step (use model = 'first_order')"
+            )
+        return model
+    poles = [n for n in POLES if n in draws]
+    if poles != list(POLES[: len(poles)]):
+        gap = next(n for n in POLES if n not in draws)
+        raise ValueError(
+            f"{draws.where(poles[-1])} needs plant.{gap}: number the extra poles pole_1, pole_2, ... in order"
+        )
+    for pole, zero in zip(POLES, ZEROS, strict=True):
+        if pole in draws and -draws.smallest(pole) * T > MAX_STIFFNESS:
+            raise ValueError(
+                f"{draws.where(pole)} must be >= -{MAX_STIFFNESS:g} / T = {-MAX_STIFFNESS / T:.6g}: a faster pole has "
+                "settled within a millionth of a step (leave it out)"
+            )
+        if zero not in draws:
+            continue
+        if pole not in draws:
+            raise ValueError(
+                f"{draws.where(zero)} needs plant.{pole}: a zero sits in the section of the pole with its number, so "
+                "the plant stays strictly proper"
+            )
+        dist = draws.axes.get(zero) or draws.dists[zero]
+        lo, hi, _ = dist.bounds()
+        if (0.0 in dist.params) if dist.kind in ("fixed", "choice") else lo <= 0.0 <= hi:
+            raise ValueError(
+                f"{draws.where(zero)} must be non-zero (> 0: a right-half-plane zero, < 0: a left-half-plane one), "
+                f"a range that excludes 0; got {dist.to_value()!r}"
+            )
+    return model
+
+
+def _refuse_extra_poles(plant) -> None:
+    """Name the order limit for a pole or zero past the last (``table`` would only call it an unknown key)."""
+    for name in plant if isinstance(plant, Mapping) else ():
+        head, _, index = str(name).partition("_")
+        if head in ("pole", "zero") and index.isdigit() and int(index) >= MAX_ORDER:
+            raise ValueError(
+                f"plant.{name}: a state_space plant has order <= {MAX_ORDER}, (4)'s pole and pole_1 .. "
+                f"pole_{MAX_ORDER - 1} (each with an optional zero_i)"
+            )
+
+
 def _delay_bound(draws: Draws, regulator: Mapping, form: str, T: float) -> float | None:
     """Check p / tau_p; with tau_p, set p from it (Assumption 1) and check that no delay exceeds it."""
     if ("p" in draws) == ("tau_p" in regulator):
@@ -400,6 +478,23 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     if "drift" in draws and form != "continuous":
         raise ValueError(f"{draws.where('drift')} needs the continuous plant form (a, b, tau): a(t) = a + drift t")
     return controller, own, d_hat
+
+
+def _refuse_with_model(model: str, controller: str, draws: Draws) -> None:
+    """What a higher-order plant cannot run with: drift, which re-samples the first-order plant (4) each step,
+    and an oracle, which is told the true plant (5) the higher-order plant does not have."""
+    if model == PLANT_MODELS[0]:
+        return
+    if "drift" in draws:
+        raise ValueError(
+            f"{draws.where('drift')} re-samples the first-order plant (4) each step; plant.model = {model!r} is not "
+            "re-sampled: remove one of them"
+        )
+    if resolve_controller(controller).oracle:
+        raise ValueError(
+            f"controller = {controller!r} is told the true plant (5), which plant.model = {model!r} does not have "
+            "(its true theta of (6) is undefined); choose another controller"
+        )
 
 
 def _noise_draw(stress: Mapping, draws: Draws) -> int | None:
@@ -668,6 +763,7 @@ class ParsedSpec(NamedTuple):
     replicates: int  # draws per grid cell (n_draws without a grid)
     scenario: Scenario  # the static kernel choices
     variants: tuple = ()  # the Variant s of [[variants]]; empty without
+    model: str = PLANT_MODELS[0]  # plant.model: "first_order" (4), "actuator_lag" or "state_space"
 
 
 def parse_spec(
@@ -681,6 +777,7 @@ def parse_spec(
         raise ValueError(f"T must be > 0 (the sampling period), got {T!r}")
     if plant is None:
         raise ValueError("plant is required: a [plant] table with a, b and tau (or d), or phi, gamma1, gamma2, d")
+    _refuse_extra_poles(plant)
     plant_, regulator_ = table("plant", plant), table("regulator", regulator)
     metrics_, grid_ = table("metrics", metrics), table("grid", grid)
     choices = _choices(regulator_)
@@ -689,6 +786,7 @@ def parse_spec(
     stress_ = table("stress", stress)
     draws = _collect(plant_, regulator_, x0, grid_, stress_)
     form = _plant_form(draws)
+    model = _plant_model(plant_, draws, form, T_)
     if form == "continuous" and draws.largest("a") * T_ >= 709.0:
         raise ValueError(
             f"{draws.where('a')}: a * T reaches {draws.largest('a') * T_}; phi = exp(a T) overflows (need a * T < 709)"
@@ -698,6 +796,7 @@ def parse_spec(
     if draws.largest("p") > MAX_P:
         raise ValueError(_p_too_large(draws.where("p") if tau_p is None else "regulator.tau_p", draws.largest("p")))
     controller_, own_, d_hat_ = _controller(controller, d_hat, draws, form)
+    _refuse_with_model(model, controller_, draws)
     noise_draw = _noise_draw(stress_, draws)
     if "x0" not in draws:
         raise ValueError("x0 is required: a number or a distribution, e.g. x0 = { uniform = [-5.0, 5.0] }")
@@ -738,7 +837,8 @@ def parse_spec(
         "T": T_,
         "n_draws": n_draws_,
         "x0": draws.dists["x0"].to_value() if "x0" in draws.dists else None,
-        "plant": section("plant"),
+        # model only when not the default, so that the specs written before it existed keep their fingerprints
+        "plant": {**({} if model == PLANT_MODELS[0] else {"model": model}), **section("plant")},
         "regulator": regulator_out,
         "metrics": metrics_out,
         "sensitivity": sensitivity_,
@@ -756,4 +856,4 @@ def parse_spec(
     parsed_variants = ()
     if variants is not None:
         canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0, T_)
-    return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants))
+    return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants), model)

@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdelay.model.plant import zoh
-from jaxdelay.study.schema import QUANTITY_ID, STRESS_QUANTITIES, Distribution
+from jaxdelay.model.plant import PLANT_MODELS, state_space_zoh, zoh
+from jaxdelay.study.schema import MODEL_QUANTITIES, POLES, QUANTITY_ID, STRESS_QUANTITIES, ZEROS, Distribution
 
 __all__ = [
     "columns",
@@ -27,6 +27,7 @@ __all__ = [
     "draw",
     "given",
     "sample_quantity",
+    "sampled_plant",
 ]
 
 
@@ -90,6 +91,7 @@ def columns(v: dict, cell, *, form: str, T: float) -> dict:
     (``tau`` from ``d + delay_fraction`` when given so), in the documented order (``SweepSpec.sample``)."""
     names = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "P0", "k0", "cell")
     names += tuple(n for n in STRESS_QUANTITIES if n in v)
+    names += tuple(n for model in MODEL_QUANTITIES.values() for n in model if n in v)
     if form == "continuous":
         names += ("a", "b", "tau", "delay_fraction") if "delay_fraction" in v else ("a", "b", "tau")
     v = derived(v, form=form, T=T)
@@ -112,6 +114,35 @@ def derived(values: dict, *, form: str, T: float) -> dict:
         plant = zoh(v["a"], v["b"], v["tau"], T)
         v.update(phi=plant.phi, gamma1=plant.gamma1, gamma2=plant.gamma2, d=plant.d)
     return v
+
+
+# Compiled once per number of extra sections: the sampling of every draw of a chunk in one call.
+_state_space_zohs = jax.jit(jax.vmap(state_space_zoh, in_axes=(0, 0, 0, None, 0, 0)))
+
+
+def sampled_plant(columns: dict, model: str, T: float):
+    """The higher-order plant of each draw (``jaxdelay.model.plant.SampledStateSpace``, batch-first) from its
+    sampled columns, by exact zero-order hold (``van_loan``); None for ``model = "first_order"``, whose plant (5)
+    is the columns ``phi, gamma1, gamma2``. Sampled once per draw, never per step.
+
+    ``actuator_lag``: one section with pole ``-1 / t_a`` and no zero; ``state_space``: section i has ``pole_i``
+    and, where given, ``zero_i`` (``jaxdelay.model.plant.cascade``)."""
+    if model == PLANT_MODELS[0]:
+        return None
+    a, b, tau = (jnp.asarray(columns[name], jnp.float64) for name in ("a", "b", "tau"))
+    if model == "actuator_lag":
+        poles = (-1.0 / jnp.asarray(columns["t_a"], jnp.float64))[:, None]
+        inverse_zeros = jnp.zeros_like(poles)
+    else:
+        sections = [i for i, pole in enumerate(POLES) if pole in columns]
+        poles = jnp.zeros((a.shape[0], len(sections)))
+        inverse_zeros = jnp.zeros_like(poles)
+        for i in sections:
+            poles = poles.at[:, i].set(columns[POLES[i]])
+            if ZEROS[i] in columns:
+                inverse_zeros = inverse_zeros.at[:, i].set(1.0 / jnp.asarray(columns[ZEROS[i]], jnp.float64))
+    plant, _ = _state_space_zohs(a, b, tau, T, poles, inverse_zeros)
+    return jax.device_get(plant)
 
 
 @functools.lru_cache(maxsize=16)

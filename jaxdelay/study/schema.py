@@ -12,6 +12,7 @@ import math
 from typing import NamedTuple
 
 from jaxdelay.model import paper
+from jaxdelay.model.plant import MAX_ORDER
 from jaxdelay.options import PROJECTIONS, RLS_FORMS
 
 __all__ = [
@@ -22,7 +23,10 @@ __all__ = [
     "MAX_DRAWS",
     "MAX_WHOLE",
     "METRIC_DEFAULTS",
+    "MODEL_QUANTITIES",
+    "NEGATIVE",
     "NON_NEGATIVE",
+    "POLES",
     "POSITIVE",
     "QUANTITIES",
     "QUANTITY_ID",
@@ -31,6 +35,7 @@ __all__ = [
     "REGULATOR_DEFAULTS",
     "SECTION_KEYS",
     "STRESS_QUANTITIES",
+    "ZEROS",
     "Distribution",
     "Quantity",
     "Support",
@@ -60,6 +65,7 @@ REAL = Support(-math.inf, math.inf, True, True, "a finite real number")
 NON_NEGATIVE = Support(0.0, math.inf, False, True, ">= 0")
 POSITIVE = Support(0.0, math.inf, True, True, "> 0")
 FRACTION = Support(0.0, 1.0, False, True, "in [0, 1)")
+NEGATIVE = Support(-math.inf, 0.0, True, True, "< 0")
 
 
 class Quantity(NamedTuple):
@@ -101,6 +107,10 @@ QUANTITIES = {
         Quantity("drift", "stress", False, REAL, 17),
         Quantity("delay_change_step", "stress", True, NON_NEGATIVE, 18),
         Quantity("d_after", "stress", True, NON_NEGATIVE, 19),
+        # The higher-order plants (``plant.model``, ``jaxdelay.model.plant.cascade``); id 20 is the noise stream.
+        Quantity("t_a", "plant", False, POSITIVE, 21),
+        *(Quantity(f"pole_{i}", "plant", False, NEGATIVE, 21 + i) for i in range(1, MAX_ORDER)),
+        *(Quantity(f"zero_{i}", "plant", False, REAL, 26 + i) for i in range(1, MAX_ORDER)),
     )
 }
 #: The documented subkey id of each quantity (module docstring).
@@ -146,7 +156,7 @@ SECTION_KEYS = {
         "P0",
         *STRESS_QUANTITIES,
     ),
-    "plant": tuple(n for n, q in QUANTITIES.items() if q.section == "plant"),
+    "plant": (*(n for n, q in QUANTITIES.items() if q.section == "plant"), "model"),
     "regulator": (
         "p",
         "tau_p",
@@ -174,6 +184,11 @@ REGULATOR_CHOICES = {"projection": PROJECTIONS, "rls": RLS_FORMS}
 #: The plant's quantities in the continuous form (4) and the discrete form (5) (``d`` belongs to both).
 CONTINUOUS = ("a", "b", "tau", "delay_fraction")
 DISCRETE = ("phi", "gamma1", "gamma2")
+#: The extra poles and zeros of ``model = "state_space"``: section i has pole_i and, optionally, zero_i.
+POLES = tuple(f"pole_{i}" for i in range(1, MAX_ORDER))
+ZEROS = tuple(f"zero_{i}" for i in range(1, MAX_ORDER))
+#: The quantities of each plant model beyond (4)'s ``a, b`` and delay.
+MODEL_QUANTITIES = {"first_order": (), "actuator_lag": ("t_a",), "state_space": (*POLES, *ZEROS)}
 #: The distributions a quantity may take besides a fixed value.
 DISTRIBUTION_KINDS = ("uniform", "log_uniform", "integers", "choice")
 

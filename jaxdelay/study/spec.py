@@ -291,6 +291,11 @@ class SweepSpec:
         return self._parsed.form
 
     @property
+    def plant_model(self) -> str:
+        """``plant.model``: ``"first_order"`` (4), the default, ``"actuator_lag"`` or ``"state_space"``."""
+        return self._parsed.model
+
+    @property
     def sources(self) -> Draws:
         """Where each sampled quantity comes from: ``sources.axes`` (grid axes, in TOML order) and
         ``sources.dists`` (distributions and fixed values)."""
