@@ -6,7 +6,9 @@ with powers of phi_hat (the kernel uses a recurrence), P_k zeta is a second matr
 writes it, every vector has exactly p + 3 entries, and the paper's theta_hat_0 and the input checks are
 its own. The options beyond the paper are independent of the kernel's too: the ``P^-1``-metric projection
 is a primal active-set method (the kernel runs a dual one) and the U-D form of (18) a textbook loop with
-its own factorization of P0.
+its own factorization of P0. The higher-order plants (``sample_plant``) are built by series connection of
+state-space sections and sampled through the eigendecomposition of A, where the package writes the cascade's
+matrix out and takes Van Loan's matrix exponential.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ __all__ = [
     "project",
     "project_metric",
     "psis",
+    "sample_plant",
     "simulate",
     "ud_update",
 ]
@@ -167,6 +170,56 @@ def psis(phi, beta):
     return psi
 
 
+def sample_plant(a, b, tau, T, poles=(), zeros=None):
+    """A higher-order plant sampled by zero-order hold with the fractional delay: ``(plant, d)`` with
+    ``plant = (Phi, gamma1, gamma2, c)`` for ``simulate``.
+
+    The plant is ``G(s) = b / (s - a) * prod_i (1 - s / zeros[i]) / (1 - s / poles[i])`` (``zeros[i]`` None:
+    no zero in section i), realised as the series connection u -> section m -> ... -> section 1 -> (4), each
+    section ``w' = p w + beta s``, ``out = w + e s`` with ``e = p / z`` (0 without a zero) and ``beta = -p (1 - e)``;
+    the state is ``[x, w_1, ..., w_m]`` and ``y = x``. With ``tau = d T + eps``: ``Phi = exp(A T)``,
+    ``gamma1 = int_0^(T-eps) exp(A s) ds B``, ``gamma2 = exp(A (T-eps)) int_0^eps exp(A s) ds B``, each from
+    ``A = V diag(lambda) V^-1``, so the eigenvalues ``a, poles`` must be distinct.
+    """
+    poles = [float(p) for p in poles]
+    zeros = [None] * len(poles) if zeros is None else list(zeros)
+    if len(zeros) != len(poles):
+        raise ValueError(f"zeros must have one entry (a number or None) per pole, got {zeros!r}")
+    eigenvalues = np.array([a, *poles], dtype=np.float64)
+    gaps = np.abs(eigenvalues[:, None] - eigenvalues[None, :]) + np.eye(eigenvalues.size)
+    if np.any(gaps < 1e-6 * np.abs(eigenvalues).max()):
+        raise ValueError(f"the poles a, {poles} must be distinct (the reference diagonalises A)")
+    # The chain from u to the input of (4), built from its last section forwards.
+    A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
+    for p, z in reversed(list(zip(poles, zeros, strict=True))):
+        e = 0.0 if z is None else p / z
+        beta = -p * (1.0 - e)
+        m = B.size
+        A = np.block([[np.array([[p]]), beta * C[None, :]], [np.zeros((m, 1)), A]])
+        B = np.r_[beta * D, B]
+        C = np.r_[1.0, e * C]
+        D = e * D
+    m = B.size
+    A = np.block([[np.array([[a]]), b * C[None, :]], [np.zeros((m, 1)), A]])
+    B = np.r_[b * D, B]
+    c = np.r_[1.0, np.zeros(m)]
+    lam, V = np.linalg.eig(A)
+    V_inv = np.linalg.inv(V)
+
+    def exp_A(h):
+        return (V * np.exp(lam * h)) @ V_inv
+
+    def hold(h):  # int_0^h exp(A s) ds B, each mode's integral h expm1(lambda h) / (lambda h)
+        z = lam * h
+        safe = np.where(z == 0, 1.0, z)
+        return (V * (h * np.where(z == 0, 1.0, np.expm1(safe) / safe))) @ (V_inv @ B)
+
+    d = int(np.floor(tau / T + 1e-12))
+    eps = max(tau - d * T, 0.0)
+    plant = (exp_A(T).real, hold(T - eps).real, (exp_A(T - eps) @ hold(eps)).real, c)
+    return plant, d
+
+
 def simulate(
     phi,
     gamma1,
@@ -185,6 +238,7 @@ def simulate(
     projection="paper",
     rls="covariance",
     project_theta0=True,
+    plant=None,
 ):
     """Run the closed loop of one draw for ``n_steps`` steps.
 
@@ -192,13 +246,22 @@ def simulate(
     ``jaxdelay.RegulatorConfig``; for ``rls="ud"`` the returned ``P`` is ``U diag(d) U'``.
     ``nominal = (a, b, T)`` (instead of ``theta0``) starts from the nominal plant ``xdot = a x + b u``:
     ``phi_hat = exp(a T)`` and every psi entry ``b int_0^T exp(a s) ds / (p + 2)``. ``project_theta0=False``
-    starts from ``theta0`` itself, L acting only for ``k > k0`` as (17) writes it.
+    starts from ``theta0`` itself, L acting only for ``k > k0`` as (17) writes it. ``plant = (Phi, gamma1, gamma2,
+    c)`` (``sample_plant``; ``phi``, ``gamma1``, ``gamma2`` then None) runs a higher-order plant
+    ``z[k+1] = Phi z[k] + gamma1 u[k-d] + gamma2 u[k-d-1]`` instead of (5), from ``z_0 = x0 c / (c' c)``, and the
+    regulator measures ``x = c' z``.
 
     Returns a dict of numpy arrays indexed by step k: ``x``, ``u``, ``eta``, ``eta_hat``,
     ``theta_hat``, ``estimate`` (the RLS estimate (17) before L) and ``zeta`` (shape ``(n_steps, p + 3)``),
     ``P`` (shape ``(n_steps, p + 3, p + 3)``) and
     ``projected`` (L changed the RLS estimate at step k).
     """
+    if plant is not None:
+        if (phi, gamma1, gamma2) != (None, None, None):
+            raise ValueError("give the plant (5) as phi, gamma1, gamma2 or a higher-order plant, not both")
+        Phi, g1, g2, c = (np.asarray(v, dtype=np.float64) for v in plant)
+        z = x0 * c / (c @ c)
+        phi = gamma1 = gamma2 = 0.0  # unused: the checks below see numbers
     _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
     _check_start(theta0, nominal, project_theta0)
     n = p + 3
@@ -261,7 +324,11 @@ def simulate(
             ("projected", projected),
         ):
             out[name].append(value)
-        x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
+        if plant is None:
+            x = phi * x + gamma1 * u_at(k - d) + gamma2 * u_at(k - d - 1)  # plant (5)
+        else:  # the vector form of (5)
+            z = Phi @ z + g1 * u_at(k - d) + g2 * u_at(k - d - 1)
+            x = c @ z
     return {name: np.array(values) for name, values in out.items()}
 
 

@@ -34,7 +34,7 @@ from jaxdelay.loop.metrics import OUTCOMES
 from jaxdelay.model import paper
 from jaxdelay.study.engine import column_dtypes, outcome_class
 from jaxdelay.study.results import Results
-from jaxdelay.study.schema import QUANTITIES, STRESS_QUANTITIES
+from jaxdelay.study.schema import MODEL_QUANTITIES, QUANTITIES, STRESS_QUANTITIES
 from jaxdelay.study.spec import SweepSpec
 from jaxdelay.study.sweep import run_sweep
 
@@ -56,12 +56,14 @@ REGULATOR_NAMES = ("p", "phi_min", "gamma_min", "P0", "k0")
 
 def plant_names(spec: SweepSpec) -> tuple[str, ...]:
     """The plant quantities a fixed-value spec of ``spec``'s plant form gives: discrete ``phi, gamma1, gamma2,
-    d``, continuous ``a, b, tau`` or ``a, b, d, delay_fraction``."""
+    d``, continuous ``a, b, tau`` or ``a, b, d, delay_fraction``, and a higher-order plant's own (``t_a``,
+    ``pole_i``, ``zero_i``; ``plant.model`` itself is carried)."""
     if spec.form == "discrete":
         return ("phi", "gamma1", "gamma2", "d")
+    own = tuple(n for n in MODEL_QUANTITIES[spec.plant_model] if n in spec.sources)
     if "tau" in spec.sources:  # in [plant] or a grid axis
-        return ("a", "b", "tau")
-    return ("a", "b", "d", "delay_fraction")
+        return ("a", "b", "tau", *own)
+    return ("a", "b", "d", "delay_fraction", *own)
 
 
 def _run(spec: SweepSpec, devices: int) -> Results:

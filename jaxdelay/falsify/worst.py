@@ -692,6 +692,11 @@ def _check_objective(spec, objective) -> None:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     spec.refuse_variants("the worst-case search")
+    if spec.plant_model != "first_order":
+        raise ValueError(
+            f"plant.model = {spec.plant_model!r}: the worst-case search differentiates the first-order plant's "
+            "sampling (5); search a first-order plant, or run falsify on this one"
+        )
     if not spec.scenario.control.differentiable:
         raise ValueError(
             f"controller {spec.scenario.controller!r} declares differentiable=False: the worst-case search ascends "
