@@ -272,6 +272,7 @@ def test_commands_run_or_refuse_a_higher_order_spec(tmp_path):
     assert len(results) == 4 and not results.columns["representable"].any()
     assert cli.main(["report", str(tmp_path / "sweep")]) == 0
     assert cli.main(["falsify", str(path), "--require", "d >= 0", "--out", str(tmp_path / "f"), *quiet]) == 0
+    assert cli.main(["sobol", str(path), "--n", "4", "--out", str(tmp_path / "sobol"), *quiet]) == 0
     assert cli.main(["worst", str(path), *quiet]) == 2
     with pytest.raises(ValueError, match="plant.model = 'actuator_lag': the worst-case search"):
         worst_case(spec)

@@ -6,7 +6,8 @@ It is checked completely when it is built: every mistake is a ``ValueError`` nam
 (``plant.tau``, ``grid.p``, ``regulator.tau_p``) and the allowed range, before anything is computed.
 
 Sampled quantities
-    ``x0`` (top level); ``a, b, tau, d, delay_fraction, phi, gamma1, gamma2`` in ``[plant]``;
+    ``x0`` (top level); ``a, b, tau, d, delay_fraction, phi, gamma1, gamma2`` and the plant models' ``t_a,
+    pole_1 .. pole_5, zero_1 .. zero_5`` in ``[plant]``;
     ``p, phi_min, gamma_min, P0, k0`` in ``[regulator]``. Each is a fixed number or a distribution::
 
         { uniform = [lo, hi] }       lo < hi; draws in [lo, hi)
@@ -22,6 +23,24 @@ Plant forms
     ``tau = (d + delay_fraction) T``), sampled by ``jaxdelay.model.plant.zoh``; discrete: ``phi, gamma1,
     gamma2, d``. The regulator's ``p`` is given directly or as ``tau_p`` (``p = delay_bound_steps(tau_p,
     T)``, Assumption 1), in which case no delay may exceed ``tau_p``.
+
+Plant models (``[plant] model``, a fixed string)
+    ``"first_order"`` (the default, and absent from the canonical form): the paper's plant (4) as above.
+    ``"actuator_lag"``: (4) behind an unmodelled first-order actuator, ``x' = a x + b v``, ``t_a v' = -v +
+    u(t - tau)``, with ``t_a`` (seconds, > 0, at least ``T / 1e6``) sampled like ``a``. ``"state_space"``: (4)
+    behind up to five extra real poles, ``G(s) = b / (s - a) prod_i (1 - s / zero_i) / (1 - s / pole_i)``,
+    order ``1 + m <= 6``: ``pole_1 .. pole_m`` (< 0, numbered without gaps, each at least ``-1e6 / T``) and
+    an optional ``zero_i`` beside ``pole_i`` (non-zero; > 0 is a right-half-plane zero), each a number or a
+    distribution. Poles and zeros rather than A, B, C entries: every draw's plant is then a stable
+    perturbation of its own (4) with the same DC gain, sampled per draw like ``a`` and ``b``, and no draw can
+    be unobservable, improper or unsampleable; complex pole pairs are not offered. Both need the continuous
+    form; each draw is sampled once by exact ZOH with the fractional delay (Van Loan's augmented matrix
+    exponential, ``jaxdelay.model.plant.van_loan``). The regulator measures ``x``, the output of (4); the
+    columns ``phi, gamma1, gamma2`` hold (4)'s own sampling, the plant the regulator's model (6) describes.
+    Such a plant has no theta of (6): no draw is ``representable`` (the metrics that need the true theta read
+    "undefined") and every draw but an order-1 ``state_space`` one is ``assumption_broken``. ``stress.drift``
+    (it re-samples (4) each step) and an oracle controller (told the true plant (5)) are refused with them,
+    and so is the worst-case search (it differentiates (4)'s sampling).
 
 Regulator options (fixed, not sampled; the same for every draw)
     ``projection = "paper" | "metric"``, ``rls = "covariance" | "ud"`` and ``project_theta0 = true | false``
