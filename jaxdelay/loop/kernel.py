@@ -4,9 +4,10 @@ One step k (``step``): the controller (any ``jaxdelay.protocol.Controller``, the
 ``jaxdelay.loop.controllers`` among them) sees ``x_k`` (plus noise) and its past commands, commands ``u_k``;
 the actuator applies it (clipped, with saturation); the plant (5) moves to ``x_{k+1}`` with its step-k
 parameters (drift, a delay change); a higher-order plant (``DrawParams.plant``) moves its state by the vector
-form of (5) instead (``state_space_step``), and the controller sees its output. ``rollout`` scans it and returns every step's ``StepInfo``;
-``rollout_metrics`` folds each step into the per-draw accumulator (``jaxdelay.loop.accumulate``) and keeps no
-trajectory. Both are written for one draw and run on batches through ``jaxdelay.loop.batching``.
+form of (5) instead (``state_space_step``), and the controller sees its output. ``rollout`` scans it and
+returns every step's ``StepInfo``; ``rollout_metrics`` folds each step into the per-draw accumulator
+(``jaxdelay.loop.accumulate``) and keeps no trajectory. Both are written for one draw and run on batches
+through ``jaxdelay.loop.batching``.
 
 Everything static is one ``jaxdelay.options.Scenario`` (controller, projection, form of (18), stresses,
 Lyapunov metrics), plus the shapes: ``n = p_max + 3``, the plant's input-history length and the horizon.
