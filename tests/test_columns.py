@@ -8,8 +8,8 @@ import jaxdelay as jd
 from jaxdelay.study import columns as cols
 from jaxdelay.study.engine import column_dtypes
 
-#: Specs whose sweeps write, together, every column there is: the default (a grid), and one with every
-#: stress, saturation, the rounding-sensitivity check and variants.
+#: Specs whose sweeps write, together, every column there is: the default (a grid), one with every
+#: stress, saturation, the rounding-sensitivity check and variants, and the higher-order plant models.
 SPECS = {
     "default": jd.default_spec(),
     "everything": jd.SweepSpec.from_dict(
@@ -22,6 +22,31 @@ SPECS = {
             "stress": {"noise_std": 0.0, "u_max": 10.0, "drift": 0.0, "delay_change_step": 10, "d_after": 1},
             "sensitivity": {"peak_ratio_above": 10.0},
             "variants": [{"name": "paper"}, {"name": "told", "p": "d"}],
+        }
+    ),
+    "actuator_lag": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {"model": "actuator_lag", "a": 0.1, "b": 1.0, "tau": 0.1, "t_a": 0.2},
+            "regulator": {"p": 3},
+        }
+    ),
+    "order_6": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {
+                "model": "state_space",
+                "a": 0.1,
+                "b": 1.0,
+                "tau": 0.1,
+                **{f"pole_{i}": -2.0 * i for i in range(1, 6)},
+                **{f"zero_{i}": 3.0 * i for i in range(1, 6)},
+            },
+            "regulator": {"p": 3},
         }
     ),
 }

@@ -567,6 +567,7 @@ def test_draw_keys_follow_the_documented_contract():
     names = ("a", "b", "tau", "d", "delay_fraction", "phi", "gamma1", "gamma2", "x0")
     names += ("p", "phi_min", "gamma_min", "P0", "k0")
     names += ("noise_std", "u_max", "drift", "delay_change_step", "d_after", "noise_stream")  # issue 8, appended
+    names += ("t_a", *(f"pole_{i}" for i in range(1, 6)), *(f"zero_{i}" for i in range(1, 6)))  # appended
     assert QUANTITY_ID == {name: i + 1 for i, name in enumerate(names)}
     # every sampled quantity has an id; the noise stream is a key, not a sampled quantity
     assert sorted(QUANTITY_ID) == sorted([*QUANTITIES, "noise_stream"])
