@@ -261,7 +261,7 @@ def simulate(
             raise ValueError("give the plant (5) as phi, gamma1, gamma2 or a higher-order plant, not both")
         Phi, g1, g2, c = (np.asarray(v, dtype=np.float64) for v in plant)
         z = x0 * c / (c @ c)
-        phi = gamma1 = gamma2 = 0.0  # unused: the checks below see numbers
+        phi = gamma1 = gamma2 = 0.0  # (5) does not run; _check still checks everything else
     _check(phi, gamma1, gamma2, d, p, x0, n_steps, phi_min, gamma_min, P0, theta0, k0, projection, rls)
     _check_start(theta0, nominal, project_theta0)
     n = p + 3

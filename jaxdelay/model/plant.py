@@ -8,6 +8,10 @@ Continuous time (4): ``xdot = a x + b u(t - tau)``. Sampling with period ``T`` a
 with ``phi = exp(a T)``, ``gamma1 = b * int_0^(T-eps) exp(a s) ds`` and
 ``gamma2 = b * int_(T-eps)^T exp(a s) ds``: during the first ``eps`` of a sampling interval the
 hold still applies the older input.
+
+Plants of higher order (``[plant] model``, ``jaxdelay.study.spec``) put (4) behind extra first-order sections,
+an actuator lag or poles and zeros (``cascade``), and sample the whole state by the same exact hold with the
+fractional delay, the vector form of (5), through Van Loan's augmented matrix exponential (``van_loan``).
 """
 
 from __future__ import annotations
