@@ -192,6 +192,19 @@ def test_higher_order_draws_are_not_representable():
     assert cols["assumption_broken"].all()
 
 
+def test_state_space_of_order_one_runs_as_the_first_order_plant():
+    """No extra pole: the vector path runs (4) itself, metrics and the true theta included, to rounding."""
+    first = SweepSpec(**{**BASE, "n_draws": 8})
+    vector = SweepSpec(**{**BASE, "n_draws": 8, "plant": {**BASE["plant"], "model": "state_space"}})
+    runs = [Engine(spec, 8, jax.local_devices()[:1]) for spec in (first, vector)]
+    mine, theirs = (engine.run(np.arange(engine.call_size)) for engine in runs)
+    assert mine["representable"].all() and theirs["representable"].all()
+    for name in ("outcome", "settle_step", "n_projection"):
+        np.testing.assert_array_equal(theirs[name], mine[name], err_msg=name)
+    for name in ("peak_ratio", "final_theta_error", "control_effort"):
+        np.testing.assert_allclose(theirs[name], mine[name], rtol=1e-10, err_msg=name)
+
+
 def test_a_slow_actuator_changes_the_loop_and_a_fast_one_hardly():
     """The unmodelled lag matters in proportion to t_a: the first-order loop is its limit as t_a -> 0."""
     fixed = dict(a=0.2, b=1.0, tau=0.15)
@@ -251,6 +264,8 @@ def test_discrete_form_drift_and_oracle_are_refused_by_name():
         spec_of("actuator_lag", stress={"drift": 0.1})
     with pytest.raises(ValueError, match="controller = 'oracle' is told the true plant"):
         spec_of("actuator_lag", controller="oracle")
+    with pytest.raises(ValueError, match=r"variants\[1\].controller = 'oracle' is told the true plant"):
+        spec_of("actuator_lag", variants=[{"name": "paper"}, {"name": "known", "controller": "oracle"}])
 
 
 def test_grid_axis_over_the_actuator_lag():

@@ -61,8 +61,8 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None, plant=None) -> tuple[
         rls: the form of (18) (``Options.rls``): ``"ud"`` adds the initial U-D factors to ``Start``.
         theta0: one initial estimate (length ``p + 3``, a single ``p``), or ``None`` for the paper's.
         plant: a higher-order plant (``jaxdelay.model.plant.SampledStateSpace``, one per draw) that runs instead
-            of (5), or ``None``. It has no theta of (6), so no draw is ``representable`` (the metrics that
-            need the true theta read "undefined"); ``phi, gamma1, gamma2`` are then its first-order part's.
+            of (5), or ``None``. Past order 1 it has no theta of (6), so no draw is ``representable`` (the metrics
+            that need the true theta read "undefined"); ``phi, gamma1, gamma2`` are then its first-order part's.
     """
     per_draw = ("phi", "gamma1", "gamma2", "d", "x0", "p", "phi_min", "gamma_min", "k0")
     n_draws = max(np.size(columns[name]) for name in per_draw + (("P0",) if np.ndim(columns["P0"]) <= 1 else ()))
@@ -89,7 +89,9 @@ def draw_inputs(columns, *, n: int, rls: str, theta0=None, plant=None) -> tuple[
         gamma_min=settings["gamma_min"],
         k0=settings["k0"],
         theta_true=_true_thetas(draws["phi"], draws["gamma1"], draws["gamma2"], draws["d"], n),
-        representable=reg.representable(draws["gamma2"], draws["d"], settings["p"]) & (plant is None),
+        # A plant of order 1 is (5) itself (its phi, gamma1, gamma2); one of higher order has no theta of (6).
+        representable=reg.representable(draws["gamma2"], draws["d"], settings["p"])
+        & (plant is None or np.shape(plant.Phi)[-1] == 1),
         plant=plant,
     )
     start = Start(

@@ -239,9 +239,9 @@ def _plant_form(draws: Draws) -> str:
     return form
 
 
-#: The stiffest extra section sampled: ``T / t_a`` or ``-pole T`` up to this. Van Loan's exponential of a matrix
-#: with larger entries needs more squarings than float64 carries through accurately, and a section this fast
-#: has settled within a millionth of a step: leave it out of the model instead.
+#: The stiffest extra section sampled: ``T / t_a`` or ``-pole T`` up to this. Past it Van Loan's exponential
+#: needs ever more squarings, each compounding rounding, for a section that has settled within a millionth of
+#: a step: such a section belongs out of the model.
 MAX_STIFFNESS = 1e6
 
 
@@ -480,9 +480,10 @@ def _controller(controller, d_hat, draws: Draws, form: str):
     return controller, own, d_hat
 
 
-def _refuse_with_model(model: str, controller: str, draws: Draws) -> None:
+def _refuse_with_model(model: str, controller: str, draws: Draws, where: str = "controller") -> None:
     """What a higher-order plant cannot run with: drift, which re-samples the first-order plant (4) each step,
-    and an oracle, which is told the true plant (5) the higher-order plant does not have."""
+    and an oracle (the controller at ``where``), which is told the true plant (5) the higher-order plant does
+    not have."""
     if model == PLANT_MODELS[0]:
         return
     if "drift" in draws:
@@ -492,7 +493,7 @@ def _refuse_with_model(model: str, controller: str, draws: Draws) -> None:
         )
     if resolve_controller(controller).oracle:
         raise ValueError(
-            f"controller = {controller!r} is told the true plant (5), which plant.model = {model!r} does not have "
+            f"{where} = {controller!r} is told the true plant (5), which plant.model = {model!r} does not have "
             "(its true theta of (6) is undefined); choose another controller"
         )
 
@@ -856,4 +857,6 @@ def parse_spec(
     parsed_variants = ()
     if variants is not None:
         canonical["variants"], parsed_variants = _variants(variants, scenario, d_hat_, draws, theta0, T_)
+        for i, variant in enumerate(parsed_variants):
+            _refuse_with_model(model, variant.scenario.controller, draws, f"variants[{i}].controller")
     return ParsedSpec(canonical, draws, form, replicates, scenario, tuple(parsed_variants), model)

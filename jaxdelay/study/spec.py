@@ -31,16 +31,17 @@ Plant models (``[plant] model``, a fixed string)
     behind up to five extra real poles, ``G(s) = b / (s - a) prod_i (1 - s / zero_i) / (1 - s / pole_i)``,
     order ``1 + m <= 6``: ``pole_1 .. pole_m`` (< 0, numbered without gaps, each at least ``-1e6 / T``) and
     an optional ``zero_i`` beside ``pole_i`` (non-zero; > 0 is a right-half-plane zero), each a number or a
-    distribution. Poles and zeros rather than A, B, C entries: every draw's plant is then a stable
-    perturbation of its own (4) with the same DC gain, sampled per draw like ``a`` and ``b``, and no draw can
-    be unobservable, improper or unsampleable; complex pole pairs are not offered. Both need the continuous
-    form; each draw is sampled once by exact ZOH with the fractional delay (Van Loan's augmented matrix
-    exponential, ``jaxdelay.model.plant.van_loan``). The regulator measures ``x``, the output of (4); the
-    columns ``phi, gamma1, gamma2`` hold (4)'s own sampling, the plant the regulator's model (6) describes.
-    Such a plant has no theta of (6): no draw is ``representable`` (the metrics that need the true theta read
-    "undefined") and every draw but an order-1 ``state_space`` one is ``assumption_broken``. ``stress.drift``
-    (it re-samples (4) each step) and an oracle controller (told the true plant (5)) are refused with them,
-    and so is the worst-case search (it differentiates (4)'s sampling).
+    distribution. Poles and zeros rather than A, B, C entries: every draw's plant is then its own (4) behind
+    stable sections of unit DC gain, sampled per draw like ``a`` and ``b``, and no draw can be unobservable
+    or improper. Complex pole pairs (a lightly damped mode) are not offered yet; each would be a two-state
+    section of the cascade. Both models need the continuous form; each draw is sampled once by exact ZOH with
+    the fractional delay (Van Loan's augmented matrix exponential, ``jaxdelay.model.plant.van_loan``). The
+    regulator measures ``x``, the output of (4), and so do the metrics; the columns ``phi, gamma1, gamma2``
+    hold (4)'s own sampling, the plant the regulator's model (6) describes. Such a plant has no theta of (6):
+    no draw is ``representable`` (the metrics that need the true theta read "undefined") and every draw is
+    ``assumption_broken``, except a ``state_space`` plant with no extra pole, which is (4) itself.
+    ``stress.drift`` (it re-samples (4) each step) and an oracle controller (told the true plant (5)) are
+    refused with them, and so is the worst-case search (it differentiates (4)'s sampling).
 
 Regulator options (fixed, not sampled; the same for every draw)
     ``projection = "paper" | "metric"``, ``rls = "covariance" | "ud"`` and ``project_theta0 = true | false``
