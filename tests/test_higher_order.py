@@ -291,3 +291,19 @@ def test_commands_run_or_refuse_a_higher_order_spec(tmp_path):
     assert cli.main(["worst", str(path), *quiet]) == 2
     with pytest.raises(ValueError, match="plant.model = 'actuator_lag': the worst-case search"):
         worst_case(spec)
+
+
+@pytest.mark.parametrize("controller", ["paper", "multi_model"])
+def test_stresses_that_are_off_leave_a_higher_order_draw_bitwise_unchanged(controller):
+    """Noise, saturation and a delay change run with a higher-order plant; off, they change nothing."""
+    off = {"noise_std": 0.0, "u_max": 1e300, "delay_change_step": 10**6, "d_after": 1}
+    plain, stressed = (spec_of("order_6", controller=controller, n_steps=80, stress=stress) for stress in (None, off))
+    results = []
+    for spec in (plain, stressed):
+        engine = Engine(spec, 3, jax.local_devices()[:1])
+        results.append(engine.run(np.arange(engine.call_size)))
+    for name in ("outcome", "settle_step", "peak_ratio", "control_effort"):
+        np.testing.assert_array_equal(results[1][name], results[0][name], err_msg=name)
+    on = spec_of("order_6", controller=controller, n_steps=80, stress={**off, "noise_std": 1e-3, "u_max": 0.5})
+    engine = Engine(on, 3, jax.local_devices()[:1])
+    assert engine.run(np.arange(engine.call_size))["n_saturated"].max() > 0
