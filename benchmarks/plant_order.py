@@ -4,7 +4,7 @@ draws, medians of the repeats, with the ratios to (4) measured in the same run. 
 is the same plant as (4), so its ratio is the vector plant step's own overhead. The once-per-draw sampling
 (Van Loan's exponentials, ``jaxdelay.study.sampler.sampled_plant``) is timed apart, per draw.
 
-    python benchmarks/plant_order.py              # p 5, 1024 draws, 300 steps, 5 repeats
+    python benchmarks/plant_order.py              # p 5, 256 draws, 300 steps, 5 repeats
     python benchmarks/plant_order.py --quick      # p 5, 256 draws, 100 steps, 3 repeats
 
 Timings share the machine with whatever else runs on it: read the ratios, which are measured side by side.
@@ -74,7 +74,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="p 5, 256 draws, 100 steps, 3 repeats")
     args = parser.parse_args()
-    p, n_draws, n_steps, repeats = (5, 256, 100, 3) if args.quick else (5, 1024, 300, 5)
+    p, n_draws, n_steps, repeats = (5, 256, 100, 3) if args.quick else (5, 256, 300, 5)
     print(f"p = {p}, {n_draws} draws, {n_steps} steps, {len(jax.local_devices())} devices, medians of {repeats}")
     for name, row in measure(p, n_draws, n_steps, repeats).items():
         sampling = f", sampling {row['sampling_us_per_draw']:.1f} us/draw" if "sampling_us_per_draw" in row else ""
