@@ -9,7 +9,8 @@ from jaxdelay.study import columns as cols
 from jaxdelay.study.engine import column_dtypes
 
 #: Specs whose sweeps write, together, every column there is: the default (a grid), one with every stress
-#: that goes with a delay change, saturation, the rounding-sensitivity check and variants, and the packet delays.
+#: that goes with a delay change, saturation, the rounding-sensitivity check and variants, the packet delays
+#: and the higher-order plant models.
 SPECS = {
     "default": jd.default_spec(),
     "everything": jd.SweepSpec.from_dict(
@@ -51,6 +52,31 @@ SPECS = {
             "plant": {"a": 0.1, "b": 1.0, "tau": 0.1},
             "regulator": {"p": 3},
             "stress": {"ramp_from": 0, "ramp_to": 3},
+        }
+    ),
+    "actuator_lag": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {"model": "actuator_lag", "a": 0.1, "b": 1.0, "tau": 0.1, "t_a": 0.2},
+            "regulator": {"p": 3},
+        }
+    ),
+    "order_6": jd.SweepSpec.from_dict(
+        {
+            "n_draws": 2,
+            "n_steps": 20,
+            "x0": 1.0,
+            "plant": {
+                "model": "state_space",
+                "a": 0.1,
+                "b": 1.0,
+                "tau": 0.1,
+                **{f"pole_{i}": -2.0 * i for i in range(1, 6)},
+                **{f"zero_{i}": 3.0 * i for i in range(1, 6)},
+            },
+            "regulator": {"p": 3},
         }
     ),
 }

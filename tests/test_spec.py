@@ -570,6 +570,7 @@ def test_draw_keys_follow_the_documented_contract():
     names += ("jitter_lo", "jitter_hi", "ramp_from", "ramp_to")  # appended after them, and so on
     names += ("disturbance_const", "disturbance_sine", "disturbance_freq", "disturbance_random")
     names += ("jitter_stream", "disturbance_stream")
+    names += ("t_a", *(f"pole_{i}" for i in range(1, 6)), *(f"zero_{i}" for i in range(1, 6)))  # appended
     assert QUANTITY_ID == {name: i + 1 for i, name in enumerate(names)}
     # every sampled quantity has an id; the streams are keys, not sampled quantities
     assert sorted(QUANTITY_ID) == sorted([*QUANTITIES, "noise_stream", "jitter_stream", "disturbance_stream"])

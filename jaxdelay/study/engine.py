@@ -27,8 +27,8 @@ from jaxdelay.loop.batching import BLOCK
 from jaxdelay.loop.inputs import draw_inputs
 from jaxdelay.loop.stresses import noise_keys, stress_params
 from jaxdelay.options import Scenario
-from jaxdelay.study.sampler import compiled_overrides
-from jaxdelay.study.schema import QUANTITY_ID
+from jaxdelay.study.sampler import compiled_overrides, sampled_plant
+from jaxdelay.study.schema import MODEL_QUANTITIES, QUANTITY_ID
 from jaxdelay.study.spec import SweepSpec
 
 __all__ = [
@@ -82,7 +82,8 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
     ``phi < phi_min`` (Assumption 2), ``gamma1 + gamma2 < gamma_min`` (Assumption 3), ``noise_std > 0``
     (the regulator sees x exactly), ``drift != 0`` (constant a), a saturated input at some step
     (``n_saturated > 0``: the plant gets the commanded u), packet delays that vary (``jitter_lo !=
-    jitter_hi``, ``ramp_from != ramp_to``: a time-varying delay) or any disturbance (the plant (5) has none).
+    jitter_hi``, ``ramp_from != ramp_to``: a time-varying delay), any disturbance (the plant (5) has none) or a
+    plant of higher order than (4) (``plant.model`` ``"actuator_lag"``, or ``"state_space"`` with an extra pole).
     With jitter or a ramp the packets' delays replace d (``jaxdelay.loop.stresses``), all of them within
     ``[0, p]`` (the spec checks it), so ``d > p`` is not a broken assumption there.
     """
@@ -105,6 +106,8 @@ def assumption_broken(columns: dict, metric_columns: dict, n_steps: int) -> np.n
     for name in ("disturbance_const", "disturbance_sine", "disturbance_random"):
         if name in c:
             broken |= c[name] != 0
+    if any(name in c for model in MODEL_QUANTITIES.values() for name in model):
+        broken |= True
     return np.asarray(broken, bool)
 
 
@@ -186,9 +189,11 @@ class Engine:
 
     @property
     def labels_assumptions(self) -> bool:
-        """Whether results get ``assumption_broken``: with a controller other than the paper's or any stress
-        (in any variant)."""
-        return any(run.scenario.controller != "paper" or bool(run.scenario.stresses) for run in self.runs)
+        """Whether results get ``assumption_broken``: with a controller other than the paper's, any stress
+        (in any variant) or a plant model other than (4)."""
+        return self.spec.plant_model != "first_order" or any(
+            run.scenario.controller != "paper" or bool(run.scenario.stresses) for run in self.runs
+        )
 
     def sample(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """The sampled columns (numpy) of these draw indices."""
@@ -218,7 +223,8 @@ class Engine:
         (``stress`` is None when it needs none), with ``run``'s width, ``d_hat`` and initial estimate (default
         the first kernel's)."""
         run = self.runs[0] if run is None else run
-        params, start = draw_inputs(columns, n=run.n, rls=scenario.options.rls, theta0=run.theta0)
+        plant = sampled_plant(columns, self.spec.plant_model, self.spec.T)
+        params, start = draw_inputs(columns, n=run.n, rls=scenario.options.rls, theta0=run.theta0, plant=plant)
         stress = self.stress_params(columns, indices, run.d_hat) if scenario.needs_stress_params else None
         return params, start, stress
 
