@@ -49,6 +49,10 @@ def cell_rows(results: jd.Results) -> list[dict]:
         # about phi^(d+1); what the peak has beyond it comes from the closed loop (the undershoot).
         excess = c["peak_ratio"][m] / c["phi"][m] ** (d + 1)
         med_lo, med_hi = median_interval(settle)
+        # The practical rate (decades per step between the first and the last decade crossing of |x0|) and the
+        # step of the third crossing (|x| below 1e-3 |x0| for good), over the draws where each is defined.
+        transient = c["transient_rate"][m & c["transient_defined"]]
+        decade3 = c["decade3_step"][m & (c["decade3_step"] >= 0)]
         fail = C.rate(row["n"] - row["converged_count"], row["n"])
         rows.append(
             {
@@ -73,6 +77,8 @@ def cell_rows(results: jd.Results) -> list[dict]:
                 # The paper's "convergence speed" is a rate: decades per step, median over the draws with one.
                 "decay_rate_median": row["decay_rate_median"],
                 "excess_settle_median": row["excess_settle_median"],
+                "transient_rate_median": float(np.median(transient)) if transient.size else None,
+                "decade3_median": float(np.median(decade3)) if decade3.size else None,
             }
         )
     return rows
@@ -174,6 +180,10 @@ def main(argv=None) -> int:
     # "The convergence speed increases as d and p approach each other": the decay rate should fall with p - d.
     run.report("trend_fixed_p_decay_rate_vs_mismatch", trend(rows, "p", "mismatch", "decay_rate_median"))
     run.report("trend_fixed_p_excess_settle_vs_mismatch", trend(rows, "p", "mismatch", "excess_settle_median"))
+    # The same claim on the practical measures: the transient rate (higher is faster) and the third decade
+    # crossing; the asymptotic decay rate above is the frozen loop's spectral radius, reached near 1e-20.
+    run.report("trend_fixed_p_transient_rate_vs_mismatch", trend(rows, "p", "mismatch", "transient_rate_median"))
+    run.report("trend_fixed_p_decade3_vs_mismatch", trend(rows, "p", "mismatch", "decade3_median"))
     run.report("trend_fixed_p_peak_ratio_vs_d", trend(rows, "p", "d", "peak_ratio_median"))
     # The excursion separated: the open-loop drift phi^(d+1) against what the closed loop adds.
     run.report("trend_fixed_p_excess_over_drift_vs_d", trend(rows, "p", "d", "excess_over_drift_median"))
