@@ -27,13 +27,22 @@ HAS = {
     # whether the initial estimate passes through L (or the phi_min guard): the controllers with an estimate to
     # start from; the oracle has none
     "project_theta0": ("paper", "fixed_delay_rls", "multi_model", "adaptive_predictor", "switching"),
+    # how a 3-parameter model reads theta0's psi entries: the controllers built of such models
+    "initial_gain": ("fixed_delay_rls", "multi_model", "adaptive_predictor", "switching"),
     # the forgetting factor and the hysteresis of the switching: multi_model's alone (adaptive_predictor and
     # switching have their own, [controller] options, not these [regulator] keys)
     "forgetting": ("multi_model",),
     "hysteresis": ("multi_model",),
 }
 #: A value other than the default, for each option.
-OTHER = {"projection": "metric", "rls": "ud", "project_theta0": False, "forgetting": 0.95, "hysteresis": 0.2}
+OTHER = {
+    "projection": "metric",
+    "rls": "ud",
+    "project_theta0": False,
+    "initial_gain": "total",
+    "forgetting": 0.95,
+    "hysteresis": 0.2,
+}
 MEANINGFUL = [(c, option) for option, cs in HAS.items() for c in cs]
 MEANINGLESS = [(c, option) for option in HAS for c in NAMES if c not in HAS[option]]
 
@@ -163,7 +172,7 @@ def test_a_combination_without_a_meaning_is_refused_naming_both_keys(controller,
         jd.Scenario(controller, jd.Options(**{option: OTHER[option]}))
     with pytest.raises(ValueError, match=pattern):
         spec(controller, options={option: OTHER[option]})
-    if option in ("projection", "rls", "project_theta0"):  # RegulatorConfig's; simulate refuses before it runs
+    if option in ("projection", "rls", "project_theta0", "initial_gain"):  # RegulatorConfig's; simulate refuses
         config = jd.RegulatorConfig(p=2, phi_min=0.5, gamma_min=0.01, **{option: OTHER[option]})
         with pytest.raises(ValueError, match=pattern):
             jd.simulate(jd.paper.plant(1), config, 1.0, 10, controller=controller)
